@@ -1,0 +1,251 @@
+//! Configuration files: TOML in, validated Rust structs out.
+//!
+//! Every config file of quadpilot goes through [`load`]: serde rejects unknown keys and missing
+//! fields (each struct is `deny_unknown_fields`), then the struct's [`Validate`] impl checks
+//! ranges with a [`Checker`]. Every error names the file, the dotted key and what is allowed, so a
+//! user never has to guess which line broke a flight. The structs themselves live next to the
+//! code that uses them (vehicle in `physics`, tasks in `tasks`, PPO in `train`, ...); this module
+//! holds only the mechanism and the program file `config/quadpilot.toml`'s top level.
+
+use serde::de::DeserializeOwned;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// A configuration problem: which file, which key, what is wrong and what is allowed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    /// Dotted key path, e.g. `vehicle.mass`; empty when the file itself is the problem.
+    pub key: String,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.key.is_empty() {
+            write!(f, "{}: {}", self.file.display(), self.message)
+        } else {
+            write!(
+                f,
+                "{}: `{}`: {}",
+                self.file.display(),
+                self.key,
+                self.message
+            )
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// Range and consistency checks of a parsed config struct.
+pub trait Validate {
+    /// Report every problem through `c`; `prefix` is the dotted path of this struct in its file.
+    fn validate(&self, c: &mut Checker, prefix: &str);
+}
+
+/// Collects the first validation error with its key, so [`load`] can name it.
+#[derive(Debug, Default)]
+pub struct Checker {
+    first: Option<(String, String)>,
+}
+
+impl Checker {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Record a problem with `key` (joined to `prefix`) unless one was already recorded.
+    pub fn fail(&mut self, prefix: &str, key: &str, message: impl Into<String>) {
+        if self.first.is_none() {
+            self.first = Some((join_key(prefix, key), message.into()));
+        }
+    }
+
+    /// `value` must be finite and inside `[lo, hi]`.
+    pub fn range(&mut self, prefix: &str, key: &str, value: f64, lo: f64, hi: f64) {
+        if !value.is_finite() || value < lo || value > hi {
+            self.fail(
+                prefix,
+                key,
+                format!("{value} is out of range; allowed {lo} ..= {hi}"),
+            );
+        }
+    }
+
+    /// Every element of `values` must be finite and inside `[lo, hi]`.
+    pub fn range_all(&mut self, prefix: &str, key: &str, values: &[f64], lo: f64, hi: f64) {
+        for (i, v) in values.iter().enumerate() {
+            self.range(prefix, &format!("{key}[{i}]"), *v, lo, hi);
+        }
+    }
+
+    /// Integer range check.
+    pub fn range_u(&mut self, prefix: &str, key: &str, value: u64, lo: u64, hi: u64) {
+        if value < lo || value > hi {
+            self.fail(
+                prefix,
+                key,
+                format!("{value} is out of range; allowed {lo} ..= {hi}"),
+            );
+        }
+    }
+
+    /// `value` must be one of `allowed`.
+    pub fn one_of(&mut self, prefix: &str, key: &str, value: &str, allowed: &[&str]) {
+        if !allowed.contains(&value) {
+            self.fail(
+                prefix,
+                key,
+                format!("{value:?} is not allowed; allowed: {}", allowed.join(", ")),
+            );
+        }
+    }
+
+    pub fn into_result(self, file: &Path) -> Result<(), ConfigError> {
+        match self.first {
+            None => Ok(()),
+            Some((key, message)) => Err(ConfigError {
+                file: file.to_path_buf(),
+                key,
+                message,
+            }),
+        }
+    }
+}
+
+/// `prefix.key`, or `key` when the prefix is empty.
+pub fn join_key(prefix: &str, key: &str) -> String {
+    if prefix.is_empty() {
+        key.to_string()
+    } else {
+        format!("{prefix}.{key}")
+    }
+}
+
+/// Read, parse and validate a TOML config file.
+pub fn load<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        file: path.to_path_buf(),
+        key: String::new(),
+        message: format!("cannot read file: {e}"),
+    })?;
+    parse(path, &text)
+}
+
+/// Parse and validate TOML text; `path` is used only to name the file in errors.
+pub fn parse<T: DeserializeOwned + Validate>(path: &Path, text: &str) -> Result<T, ConfigError> {
+    let value: T = toml::from_str(text).map_err(|e| toml_error(path, text, e))?;
+    let mut c = Checker::new();
+    value.validate(&mut c, "");
+    c.into_result(path)?;
+    Ok(value)
+}
+
+/// Turn a toml/serde error into a [`ConfigError`] that names the key where toml knows it.
+fn toml_error(path: &Path, text: &str, e: toml::de::Error) -> ConfigError {
+    let message = e.message().trim().to_string();
+    // serde's messages for unknown/missing fields already name the field; add the line so the
+    // table it sits in can be found.
+    let location = e
+        .span()
+        .map(|s| {
+            let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+            format!(" (line {line})")
+        })
+        .unwrap_or_default();
+    let key = key_from_message(&message);
+    ConfigError {
+        file: path.to_path_buf(),
+        key,
+        message: format!("{message}{location}"),
+    }
+}
+
+/// serde spells the offending field in backticks: ``unknown field `foo`, expected ...``.
+fn key_from_message(message: &str) -> String {
+    let mut parts = message.split('`');
+    parts.next();
+    parts.next().unwrap_or_default().to_string()
+}
+
+/// Directory that holds `config/`: the working directory, or the crate root in tests.
+pub fn default_config_dir() -> PathBuf {
+    let here = PathBuf::from("config");
+    if here.is_dir() {
+        return here;
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Inner {
+        gain: f64,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Outer {
+        name: String,
+        inner: Inner,
+    }
+
+    impl Validate for Outer {
+        fn validate(&self, c: &mut Checker, prefix: &str) {
+            c.one_of(prefix, "name", &self.name, &["a", "b"]);
+            c.range(
+                &join_key(prefix, "inner"),
+                "gain",
+                self.inner.gain,
+                0.0,
+                1.0,
+            );
+        }
+    }
+
+    fn err(text: &str) -> ConfigError {
+        parse::<Outer>(Path::new("x.toml"), text).unwrap_err()
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = err("name = \"a\"\n[inner]\ngain = 0.5\nbogus = 1\n");
+        assert_eq!(e.key, "bogus");
+        assert!(e.to_string().contains("x.toml"), "{e}");
+        assert!(e.message.contains("expected"), "{e}");
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let e = err("name = \"a\"\n[inner]\n");
+        assert_eq!(e.key, "gain");
+        assert!(e.message.contains("missing"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_names_key_and_range() {
+        let e = err("name = \"a\"\n[inner]\ngain = 2.0\n");
+        assert_eq!(e.key, "inner.gain");
+        assert!(e.message.contains("0 ..= 1"), "{e}");
+    }
+
+    #[test]
+    fn bad_enum_lists_allowed() {
+        let e = err("name = \"c\"\n[inner]\ngain = 0.5\n");
+        assert_eq!(e.key, "name");
+        assert!(e.message.contains("allowed: a, b"), "{e}");
+    }
+
+    #[test]
+    fn missing_file_is_named() {
+        let e = load::<Outer>(Path::new("/nonexistent/q.toml")).unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/q.toml"));
+        assert!(e.message.contains("cannot read"));
+    }
+}

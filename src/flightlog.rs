@@ -1,0 +1,1 @@
+//! The flight log every flight writes (state, observation, action, timing, mode, events).

@@ -1,0 +1,28 @@
+//! quadpilot: fly quadrotors with one learned multi-task controller.
+//!
+//! The library holds every part of the program; `main.rs` only parses the command line and
+//! calls in here. See ARCHITECTURE.md for the map and the invariants.
+
+pub mod config;
+pub mod control;
+pub mod eval;
+pub mod flightlog;
+pub mod fly;
+pub mod frames;
+pub mod link;
+pub mod operator;
+pub mod physics;
+pub mod plot;
+pub mod policy;
+pub mod sim;
+pub mod sitl;
+pub mod tasks;
+pub mod train;
+
+/// The error every subcommand returns to `main`, printed as a chain of causes.
+pub type Result<T> = anyhow::Result<T>;
+
+/// A subcommand that is not built yet says so plainly (and the process exits non-zero).
+pub fn not_built(what: &str, issue: &str) -> Result<()> {
+    anyhow::bail!("`quadpilot {what}` is not built yet (tracked in issue {issue})")
+}

@@ -1,0 +1,1 @@
+//! MAVLink and motion-capture wire formats and connections.

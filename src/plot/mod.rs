@@ -1,0 +1,13 @@
+//! PNG plots of flight logs and training curves: `quadpilot plot`.
+
+/// Command-line arguments of `quadpilot plot`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// (not built yet)
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    pub rest: Vec<String>,
+}
+
+pub fn run(_args: Args) -> crate::Result<()> {
+    crate::not_built("plot", "4")
+}

@@ -1,0 +1,213 @@
+//! The deployed multi-task actor as plain data: what training produces, what the ONNX exporter
+//! writes, and a reference forward pass the exported graph is checked against.
+//!
+//! Input row (the policy input, [`INPUT_WIDTH`] wide): `[shared obs (19) | task obs, zero
+//! padded to MAX_TASK_OBS (24) | task one-hot (N_TASKS)]`. The one-hot both identifies the task
+//! (SPEC 3) and routes: every task-specific branch is evaluated and the branch outputs are summed
+//! weighted by the one-hot, which selects exactly the active task's branch.
+//!
+//! Normalisation: the shared part has one normaliser (statistics over all tasks), each task's
+//! part its own; `x_norm = clamp((x - mean) * inv_std, -clip, clip)`.
+
+use crate::tasks::TaskKind;
+
+/// Width of the shared observation (SPEC 3).
+pub const SHARED_OBS: usize = 19;
+/// Longest task observation (racing, 24).
+pub const MAX_TASK_OBS: usize = 24;
+/// Number of learned tasks (racing, stabilize, track).
+pub const N_TASKS: usize = 3;
+/// Width of one policy input row.
+pub const INPUT_WIDTH: usize = SHARED_OBS + MAX_TASK_OBS + N_TASKS;
+/// Action width: collective thrust + three body rates, each in [-1, 1].
+pub const ACTION_DIM: usize = 4;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    Tanh,
+    Identity,
+}
+
+/// A dense layer `y = act(W x + b)`, `W` row-major `[outputs][inputs]` (ONNX Gemm transB = 1).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dense {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub activation: Activation,
+}
+
+impl Dense {
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        assert_eq!(x.len(), self.inputs, "dense layer input width");
+        (0..self.outputs)
+            .map(|o| {
+                let row = &self.weight[o * self.inputs..(o + 1) * self.inputs];
+                let z = self.bias[o] + row.iter().zip(x).map(|(w, x)| w * x).sum::<f32>();
+                match self.activation {
+                    Activation::Tanh => z.tanh(),
+                    Activation::Identity => z,
+                }
+            })
+            .collect()
+    }
+}
+
+/// A stack of dense layers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp {
+    pub layers: Vec<Dense>,
+}
+
+impl Mlp {
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let mut h = x.to_vec();
+        for l in &self.layers {
+            h = l.forward(&h);
+        }
+        h
+    }
+    pub fn inputs(&self) -> usize {
+        self.layers[0].inputs
+    }
+    pub fn outputs(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.outputs)
+    }
+}
+
+/// Affine normaliser with clipping.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalizer {
+    pub mean: Vec<f32>,
+    pub inv_std: Vec<f32>,
+    pub clip: f32,
+}
+
+impl Normalizer {
+    pub fn identity(n: usize) -> Self {
+        Self {
+            mean: vec![0.0; n],
+            inv_std: vec![1.0; n],
+            clip: 10.0,
+        }
+    }
+    pub fn apply(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .zip(&self.mean)
+            .zip(&self.inv_std)
+            .map(|((x, m), s)| ((x - m) * s).clamp(-self.clip, self.clip))
+            .collect()
+    }
+}
+
+/// The four architectures of SPEC 5. Branch vectors are indexed like [`ActorNetwork::tasks`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActorArch {
+    /// The paper's: shared encoder on the shared obs; task encoder k on
+    /// `[shared embedding | task obs k]`; shared actor on `[shared emb | task emb]`.
+    Mtrl {
+        shared: Mlp,
+        task: Vec<Mlp>,
+        actor: Mlp,
+    },
+    /// MTRL-Actor: encoder k on `[shared obs | task obs k]`; shared actor on its embedding.
+    Actor { encoders: Vec<Mlp>, actor: Mlp },
+    /// MTRL-Separate: shared encoder on the shared obs, task encoder k on task obs k alone;
+    /// shared actor on `[shared emb | task emb]`.
+    Separate {
+        shared: Mlp,
+        task: Vec<Mlp>,
+        actor: Mlp,
+    },
+    /// Single-task policies side by side: actor k on `[shared obs | task obs k]`.
+    Single { actors: Vec<Mlp> },
+}
+
+impl ActorArch {
+    pub fn name(&self) -> &'static str {
+        match self {
+            ActorArch::Mtrl { .. } => "mtrl",
+            ActorArch::Actor { .. } => "actor",
+            ActorArch::Separate { .. } => "separate",
+            ActorArch::Single { .. } => "single",
+        }
+    }
+}
+
+/// The whole deployable actor: architecture, normalisers, the tasks it knows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorNetwork {
+    pub arch: ActorArch,
+    /// Tasks in one-hot order. Always the [`N_TASKS`] learned tasks in [`TaskKind::LEARNED`]
+    /// order; a policy trained on fewer tasks still carries all slots (untrained branches).
+    pub tasks: Vec<TaskKind>,
+    pub shared_norm: Normalizer,
+    /// Per task, over its own task observation (its own width).
+    pub task_norm: Vec<Normalizer>,
+}
+
+impl ActorNetwork {
+    /// Reference forward pass (scalar, allocating; for tests and the exporter's self-check):
+    /// one policy input row of [`INPUT_WIDTH`] to the action in [-1, 1]^4.
+    pub fn forward(&self, row: &[f32]) -> [f32; ACTION_DIM] {
+        assert_eq!(row.len(), INPUT_WIDTH, "policy input width");
+        let shared = self.shared_norm.apply(&row[..SHARED_OBS]);
+        let onehot = &row[SHARED_OBS + MAX_TASK_OBS..];
+        let task_obs = |k: usize| {
+            let d = self.tasks[k].obs_dim();
+            self.task_norm[k].apply(&row[SHARED_OBS..SHARED_OBS + d])
+        };
+        let cat = |a: &[f32], b: &[f32]| [a, b].concat();
+        let routed = |f: &dyn Fn(usize) -> Vec<f32>| {
+            let mut acc: Vec<f32> = Vec::new();
+            for (k, &w) in onehot.iter().enumerate() {
+                let y = f(k);
+                if acc.is_empty() {
+                    acc = vec![0.0; y.len()];
+                }
+                for (a, y) in acc.iter_mut().zip(y) {
+                    *a += w * y;
+                }
+            }
+            acc
+        };
+        let out = match &self.arch {
+            ActorArch::Mtrl {
+                shared: s,
+                task,
+                actor,
+            } => {
+                let se = s.forward(&shared);
+                let te = routed(&|k| task[k].forward(&cat(&se, &task_obs(k))));
+                actor.forward(&cat(&se, &te))
+            }
+            ActorArch::Actor { encoders, actor } => {
+                let e = routed(&|k| encoders[k].forward(&cat(&shared, &task_obs(k))));
+                actor.forward(&e)
+            }
+            ActorArch::Separate {
+                shared: s,
+                task,
+                actor,
+            } => {
+                let se = s.forward(&shared);
+                let te = routed(&|k| task[k].forward(&task_obs(k)));
+                actor.forward(&cat(&se, &te))
+            }
+            ActorArch::Single { actors } => {
+                routed(&|k| actors[k].forward(&cat(&shared, &task_obs(k))))
+            }
+        };
+        [out[0], out[1], out[2], out[3]]
+    }
+}
+
+/// Pack an observation (`[shared (19) | task obs]`, as [`crate::tasks::observe`] writes it)
+/// into a policy input row for task slot `task_index`.
+pub fn pack_input(task_index: usize, obs: &[f32], row: &mut [f32; INPUT_WIDTH]) {
+    row.fill(0.0);
+    let n = obs.len().min(SHARED_OBS + MAX_TASK_OBS);
+    row[..n].copy_from_slice(&obs[..n]);
+    row[SHARED_OBS + MAX_TASK_OBS + task_index] = 1.0;
+}

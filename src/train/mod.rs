@@ -1,0 +1,13 @@
+//! PPO training of the multi-task actor: `quadpilot train`.
+
+/// Command-line arguments of `quadpilot train`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// (not built yet)
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    pub rest: Vec<String>,
+}
+
+pub fn run(_args: Args) -> crate::Result<()> {
+    crate::not_built("train", "4")
+}
