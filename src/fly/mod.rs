@@ -1,5 +1,7 @@
 //! The offboard controller daemon: `quadpilot fly`.
 
+pub mod safety;
+
 /// Command-line arguments of `quadpilot fly`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
