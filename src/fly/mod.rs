@@ -1,5 +1,6 @@
 //! The offboard controller daemon: `quadpilot fly`.
 
+pub mod latest;
 pub mod safety;
 
 /// Command-line arguments of `quadpilot fly`.
