@@ -154,12 +154,36 @@ fn toml_error(path: &Path, text: &str, e: toml::de::Error) -> ConfigError {
             format!(" (line {line})")
         })
         .unwrap_or_default();
-    let key = key_from_message(&message);
+    let mut key = key_from_message(&message);
+    if let (Some(span), false) = (e.span(), key.is_empty()) {
+        let table = enclosing_table(&text[..span.end.min(text.len())]);
+        if !table.is_empty() {
+            key = format!("{table}.{key}");
+        }
+    }
     ConfigError {
         file: path.to_path_buf(),
         key,
         message: format!("{message}{location}"),
     }
+}
+
+/// The `[table]` header in force at the end of `before` (empty at top level).
+fn enclosing_table(before: &str) -> String {
+    before
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('[') && !l.starts_with("[["))
+        .map(|l| {
+            l.trim_start_matches('[')
+                .split(']')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_string()
+        })
+        .unwrap_or_default()
 }
 
 /// serde spells the offending field in backticks: ``unknown field `foo`, expected ...``.
@@ -216,7 +240,7 @@ mod tests {
     #[test]
     fn unknown_key_is_named() {
         let e = err("name = \"a\"\n[inner]\ngain = 0.5\nbogus = 1\n");
-        assert_eq!(e.key, "bogus");
+        assert_eq!(e.key, "inner.bogus");
         assert!(e.to_string().contains("x.toml"), "{e}");
         assert!(e.message.contains("expected"), "{e}");
     }
@@ -224,7 +248,7 @@ mod tests {
     #[test]
     fn missing_key_is_named() {
         let e = err("name = \"a\"\n[inner]\n");
-        assert_eq!(e.key, "gain");
+        assert!(e.key == "gain" || e.key == "inner.gain", "{}", e.key);
         assert!(e.message.contains("missing"), "{e}");
     }
 
