@@ -1,6 +1,9 @@
 //! The offboard controller daemon: `quadpilot fly`.
 
+pub mod clock;
+pub mod commander;
 pub mod latest;
+pub mod profile;
 pub mod safety;
 
 /// Command-line arguments of `quadpilot fly`.
