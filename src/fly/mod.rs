@@ -5,6 +5,7 @@ pub mod commander;
 pub mod latest;
 pub mod profile;
 pub mod safety;
+pub mod source;
 
 /// Command-line arguments of `quadpilot fly`.
 #[derive(Debug, clap::Args)]
