@@ -1,7 +1,9 @@
 //! The offboard controller daemon: `quadpilot fly`.
 
 pub mod clock;
+pub mod command;
 pub mod commander;
+pub mod config;
 pub mod latest;
 pub mod profile;
 pub mod safety;
