@@ -1,0 +1,950 @@
+//! The daemon's brain for one control tick, as a plain struct with no threads, sockets or
+//! clocks: newest state, autopilot status and operator commands in; the setpoint to stream,
+//! the commands for the autopilot and one flight-log record out.
+//!
+//! A flight is a sequence of phases: connect (heartbeat and fresh state), stream idle setpoints,
+//! request the offboard mode, arm, take off with the classical controller, fly the task with the
+//! task controller (the policy, or the classical controller on request), land, disarm. The
+//! safety gate ([`super::safety`]) is asked every tick in the air and can take authority away at
+//! any point: to the classical hover or land, to the autopilot (leave offboard), or to a kill.
+//! The action is produced before the gate's final word, so a non-finite policy output is caught
+//! in the same tick and never reaches the wire.
+//!
+//! Nothing here allocates, blocks or panics per tick (events are formatted into inline
+//! buffers); the control thread ([`super::control_loop`]) only adds timing around it.
+
+use super::command::{Command, CommandReceiver, Status};
+use super::config::{ControllerKind, FlyConfig};
+use super::metrics::FlightMetrics;
+use super::profile::{AutopilotStatus, Mode, Profile};
+use super::safety::{Authority, Evidence, SafetyGate, Verdict};
+use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
+use crate::flightlog::{TickRecord, TickSender};
+use crate::frames;
+use crate::link::thrust_curve::ThrustCurve;
+use crate::physics::{ActionMap, QuadState};
+use crate::tasks::reference::{ReferenceLimits, VelocityReference};
+use crate::tasks::{self, Crossing, TaskContext, TaskKind, Track};
+use nalgebra::Vector3;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use std::sync::Arc;
+
+/// What to stream this tick: SET_ATTITUDE_TARGET's thrust and body rates (wire units).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setpoint {
+    /// Normalised throttle through the thrust curve, 0..1.
+    pub thrust: f32,
+    /// Body rates, FRD, rad/s.
+    pub rates_frd: [f32; 3],
+    /// Tick start, s since the daemon started.
+    pub t: f64,
+    /// Receive time of the state this setpoint answers (for the latency figure).
+    pub state_t: f64,
+}
+
+/// A command for the I/O side to carry out with the autopilot (acknowledged, with retries).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Request {
+    SetMode(Mode, &'static str),
+    Arm,
+    Disarm,
+    /// Disarm even in flight (operator kill).
+    ForceDisarm,
+    /// Stop streaming and request the profile's hand-over mode (if any).
+    Handover,
+}
+
+/// How the I/O side's last command ended, as the loop needs it (details are in the log).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandReport {
+    /// Increments with every finished command.
+    pub seq: u64,
+    pub label: &'static str,
+    pub accepted: bool,
+}
+
+impl CommandReport {
+    pub const NONE: CommandReport = CommandReport {
+        seq: 0,
+        label: "",
+        accepted: false,
+    };
+}
+
+/// Everything the pilot is told at one tick.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs {
+    /// Tick start, s since the daemon started (wall clock).
+    pub t: f64,
+    /// Flight time for controllers: `t`, or tick count x period in lockstep.
+    pub flight_t: f64,
+    /// Newest state (`t` = its receive time), `None` before the first.
+    pub state: Option<QuadState>,
+    pub autopilot: AutopilotStatus,
+    pub report: CommandReport,
+    pub consecutive_overruns: u32,
+    /// Lateness of this tick's start, µs (logged).
+    pub lateness_us: f32,
+}
+
+/// How the flight ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ending {
+    /// Landed and disarmed as planned (or stopped cleanly on the ground).
+    pub clean: bool,
+    pub why: &'static str,
+    /// The failsafe in force at the end, if any.
+    pub verdict: Verdict,
+}
+
+/// Up to two requests per tick (e.g. hand over, then nothing else).
+pub type Requests = [Option<Request>; 2];
+
+/// What one tick produced.
+#[derive(Debug, Clone, Copy)]
+pub struct Outputs {
+    /// `None`: do not stream (handed over, or nothing to say yet).
+    pub setpoint: Option<Setpoint>,
+    pub requests: Requests,
+    pub ending: Option<Ending>,
+}
+
+/// The phase of the flight.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Phase {
+    Connecting,
+    Streaming { since: f64 },
+    Offboard { since: f64 },
+    Arming { since: f64 },
+    Takeoff { target: [f64; 3], settled_since: Option<f64> },
+    /// Stabilize only: the classical controller builds up the entry velocity.
+    Entry { since: f64 },
+    Task { since: f64 },
+    Landing,
+    Disarming { since: f64 },
+    HandedOver { since: f64 },
+    Killed { since: f64 },
+    Done,
+}
+
+impl Phase {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Phase::Connecting => "connecting",
+            Phase::Streaming { .. } => "streaming",
+            Phase::Offboard { .. } => "offboard",
+            Phase::Arming { .. } => "arming",
+            Phase::Takeoff { .. } => "takeoff",
+            Phase::Entry { .. } => "entry",
+            Phase::Task { .. } => "task",
+            Phase::Landing => "landing",
+            Phase::Disarming { .. } => "disarming",
+            Phase::HandedOver { .. } => "handed_over",
+            Phase::Killed { .. } => "killed",
+            Phase::Done => "done",
+        }
+    }
+
+    /// The vehicle may be in the air and is ours to fly.
+    fn airborne(&self) -> bool {
+        matches!(
+            self,
+            Phase::Takeoff { .. } | Phase::Entry { .. } | Phase::Task { .. } | Phase::Landing
+        )
+    }
+}
+
+fn authority_name(a: Authority) -> &'static str {
+    match a {
+        Authority::Policy => "policy",
+        Authority::Hover => "hover",
+        Authority::Land => "land",
+        Authority::Autopilot => "autopilot",
+        Authority::Killed => "killed",
+    }
+}
+
+/// Everything fixed for the flight.
+pub struct PilotSetup {
+    pub cfg: FlyConfig,
+    pub profile: Profile,
+    pub map: ActionMap,
+    pub curve: ThrustCurve,
+    pub gate: SafetyGate,
+    /// Flies the task (the policy adapter, or a classical controller in FollowTask).
+    pub task_controller: Box<dyn Controller>,
+    pub task_controller_kind: ControllerKind,
+    /// The fallback: takeoff, hover, land.
+    pub fallback: ClassicalController,
+    pub track: Arc<Track>,
+    /// Control period, s.
+    pub period: f64,
+}
+
+/// The per-tick state machine.
+pub struct Pilot {
+    s: PilotSetup,
+    phase: Phase,
+    verdict: Verdict,
+    task: TaskContext,
+    /// Reference generator of the track task (`None` when the operator set v_d).
+    reference: Option<VelocityReference>,
+    rng: StdRng,
+    a_prev: [f32; 4],
+    /// Start position on the ground (takeoff origin).
+    origin: Option<Vector3<f64>>,
+    z_d: f64,
+    hover_since: Option<f64>,
+    shutdown_land_at: Option<f64>,
+    shutting_down: bool,
+    last_report_seq: u64,
+    left_offboard_since: Option<f64>,
+    prev_p: Option<Vector3<f64>>,
+    obs: [f32; tasks::MAX_OBS_LEN],
+    pub metrics: Option<FlightMetrics>,
+    record: TickRecord,
+    tick: u64,
+}
+
+impl Pilot {
+    pub fn new(s: PilotSetup) -> Self {
+        let task = context_for(s.cfg.task, &s.track, 0.0, Vector3::zeros());
+        let seed = s.cfg.track_seed;
+        Self {
+            verdict: s.gate.verdict(),
+            s,
+            phase: Phase::Connecting,
+            task,
+            reference: None,
+            rng: StdRng::seed_from_u64(seed),
+            a_prev: [0.0; 4],
+            origin: None,
+            z_d: 0.0,
+            hover_since: None,
+            shutdown_land_at: None,
+            shutting_down: false,
+            last_report_seq: 0,
+            left_offboard_since: None,
+            prev_p: None,
+            obs: [0.0; tasks::MAX_OBS_LEN],
+            metrics: None,
+            record: TickRecord::EMPTY,
+            tick: 0,
+        }
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    pub fn verdict(&self) -> Verdict {
+        self.verdict
+    }
+
+    pub fn task_kind(&self) -> TaskKind {
+        self.task.kind()
+    }
+
+    /// The record of the last tick (the loop adds its timings and sends it to the log).
+    pub fn record_mut(&mut self) -> &mut TickRecord {
+        &mut self.record
+    }
+
+    pub fn status(&self, t: f64, autopilot: &AutopilotStatus, loop_rate_hz: f64) -> Status {
+        Status {
+            t,
+            task: self.task.kind(),
+            phase: self.phase.name(),
+            authority: authority_name(self.verdict.authority),
+            reason: self.verdict.reason,
+            armed: autopilot.armed,
+            autopilot_mode: autopilot.mode_name,
+            loop_rate_hz,
+            last_latency_us: self.record.latency_us as f64,
+            position: self.record.p,
+            done: self.phase == Phase::Done,
+        }
+    }
+
+    fn set_phase(&mut self, p: Phase, t: f64, log: &mut TickSender) {
+        if std::mem::discriminant(&p) != std::mem::discriminant(&self.phase) {
+            log.event(t, format_args!("phase {} -> {}", self.phase.name(), p.name()));
+        }
+        self.phase = p;
+    }
+
+    fn idle(t: f64, state_t: f64) -> Setpoint {
+        Setpoint {
+            thrust: 0.0,
+            rates_frd: [0.0; 3],
+            t,
+            state_t,
+        }
+    }
+
+    fn start_task(&mut self, t: f64, state: &QuadState, log: &mut TickSender) {
+        let kind = self.task.kind();
+        self.task = context_for(kind, &self.s.track, self.z_d, Vector3::zeros());
+        if kind == TaskKind::Track {
+            let [xy, z] = self.s.cfg.track_speed_mps;
+            self.reference = (xy > 0.0 || z > 0.0).then(|| {
+                VelocityReference::new(
+                    ReferenceLimits {
+                        speed_xy: xy,
+                        speed_z: z,
+                        accel_xy: 2.0,
+                        accel_z: 1.0,
+                        walk: 2.0,
+                        z_range: [self.z_d - 1.0, self.z_d + 1.0],
+                    },
+                    state.p,
+                )
+            });
+        }
+        self.s.task_controller.reset();
+        self.metrics = Some(FlightMetrics::new(kind, t, self.s.track.len()));
+        self.set_phase(Phase::Task { since: t }, t, log);
+        let by = match self.s.task_controller_kind {
+            ControllerKind::Policy => "the policy",
+            ControllerKind::Classical => "the classical controller",
+        };
+        log.event(t, format_args!("task {kind} started, flown by {by}"));
+    }
+
+    /// One tick. `cmds` is drained here.
+    pub fn tick(&mut self, inp: &Inputs, cmds: &CommandReceiver, log: &mut TickSender) -> Outputs {
+        self.tick += 1;
+        let t = inp.t;
+        let mut out = Outputs {
+            setpoint: None,
+            requests: [None, None],
+            ending: None,
+        };
+        let ap = inp.autopilot;
+        let state_age = inp.state.map_or(f64::INFINITY, |s| t - s.t);
+        let link_age = t - ap.t;
+        let cfg_safety = self.s.gate.config().clone();
+        let healthy_link = link_age <= cfg_safety.autopilot_timeout_s;
+        let fresh_state = state_age <= cfg_safety.state_timeout_s
+            && inp.state.is_some_and(|s| s.is_finite());
+        let state_t = inp.state.map_or(f64::NEG_INFINITY, |s| s.t);
+        // Controllers see the flight clock (lockstep-safe); the gate sees receive ages.
+        let state = inp.state.map(|mut s| {
+            s.t = inp.flight_t;
+            s
+        });
+
+        // Reports from the autopilot about our commands.
+        let report = (inp.report.seq != self.last_report_seq).then_some(inp.report);
+        self.last_report_seq = inp.report.seq;
+
+        // Operator commands and signals.
+        let kill = cmds.killed();
+        while let Some(c) = cmds.next() {
+            self.operator(c, t, state.as_ref(), log);
+        }
+
+        let mut evidence = Evidence {
+            state_age_s: state_age,
+            state_finite: inp.state.is_some_and(|s| s.is_finite()),
+            autopilot_age_s: link_age,
+            action_finite: true,
+            consecutive_overruns: inp.consecutive_overruns,
+            position: state.map_or(Vector3::zeros(), |s| s.p),
+            tilt_rad: state.map_or(0.0, |s| s.tilt()),
+            operator_kill: kill,
+        };
+
+        // Ground phases: the handshake.
+        match self.phase {
+            Phase::Connecting => {
+                if kill || self.shutting_down {
+                    return self.finish(t, true, "stopped before takeoff", &mut out, log);
+                }
+                if healthy_link && fresh_state {
+                    if ap.armed {
+                        return self.finish(
+                            t,
+                            false,
+                            "the vehicle is already armed; quadpilot fly starts from a disarmed vehicle on the ground",
+                            &mut out,
+                            log,
+                        );
+                    }
+                    log.event(
+                        t,
+                        format_args!(
+                            "autopilot {} (system {}) in {}, state from the estimator is fresh",
+                            self.s.profile.stack.name(),
+                            ap.system,
+                            ap.mode_name
+                        ),
+                    );
+                    self.set_phase(Phase::Streaming { since: t }, t, log);
+                }
+                out.setpoint = Some(Self::idle(t, state_t));
+            }
+            Phase::Streaming { since } => {
+                out.setpoint = Some(Self::idle(t, state_t));
+                if kill || self.shutting_down {
+                    return self.finish(t, true, "stopped before takeoff", &mut out, log);
+                }
+                if !(healthy_link && fresh_state) {
+                    self.set_phase(Phase::Connecting, t, log);
+                } else if t - since >= self.s.cfg.stream_before_mode_s {
+                    let m = self.s.profile.offboard_mode();
+                    out.requests[0] = Some(Request::SetMode(m, "offboard"));
+                    log.event(t, format_args!("requesting {}", self.s.profile.mode_name(m)));
+                    self.set_phase(Phase::Offboard { since: t }, t, log);
+                }
+            }
+            Phase::Offboard { since } => {
+                out.setpoint = Some(Self::idle(t, state_t));
+                if kill || self.shutting_down {
+                    return self.finish(t, true, "stopped before takeoff", &mut out, log);
+                }
+                if let Some(r) = report.filter(|r| r.label == "offboard" && !r.accepted) {
+                    let _ = r;
+                    return self.finish(t, false, "the autopilot refused the offboard mode (its reason is in the log)", &mut out, log);
+                }
+                if ap.offboard {
+                    out.requests[0] = Some(Request::Arm);
+                    log.event(t, format_args!("in {}; arming", ap.mode_name));
+                    self.set_phase(Phase::Arming { since: t }, t, log);
+                } else if t - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(t, false, "the autopilot did not enter the offboard mode in time", &mut out, log);
+                }
+            }
+            Phase::Arming { since } => {
+                out.setpoint = Some(Self::idle(t, state_t));
+                if kill || self.shutting_down {
+                    out.requests[0] = Some(Request::Disarm);
+                    self.set_phase(Phase::Disarming { since: t }, t, log);
+                } else if let Some(_r) = report.filter(|r| r.label == "arm" && !r.accepted) {
+                    return self.finish(t, false, "the autopilot refused to arm (its reason is in the log)", &mut out, log);
+                } else if ap.armed {
+                    if let Some(s) = state.filter(|_| fresh_state) {
+                        let target = s.p + Vector3::new(0.0, 0.0, self.s.cfg.takeoff_height_m);
+                        self.origin = Some(s.p);
+                        self.z_d = s.p.z + self.s.cfg.stabilize_height_m;
+                        self.s.fallback.set_mode(ClassicalMode::Hover(Some(target)));
+                        log.event(
+                            t,
+                            format_args!("armed; taking off to ({:.2}, {:.2}, {:.2})", target.x, target.y, target.z),
+                        );
+                        self.set_phase(
+                            Phase::Takeoff {
+                                target: target.into(),
+                                settled_since: None,
+                            },
+                            t,
+                            log,
+                        );
+                    }
+                } else if !ap.offboard && t - since > 0.5 {
+                    return self.finish(t, false, "the autopilot left the offboard mode before arming", &mut out, log);
+                } else if t - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(t, false, "the autopilot did not arm in time", &mut out, log);
+                }
+            }
+            _ => {}
+        }
+        if !self.phase.airborne() {
+            return self.after_flight(t, inp, &ap, state_t, out, log);
+        }
+
+        // In the air (or about to be): the autopilot must stay with us.
+        if ap.armed && !ap.offboard && link_age <= cfg_safety.autopilot_timeout_s {
+            let since = *self.left_offboard_since.get_or_insert(t);
+            if t - since > 0.3 {
+                log.event(t, format_args!("the autopilot left offboard (now {}): it has control", ap.mode_name));
+                self.set_phase(Phase::HandedOver { since: t }, t, log);
+                return self.after_flight(t, inp, &ap, state_t, out, log);
+            }
+        } else {
+            self.left_offboard_since = None;
+        }
+        if !ap.armed && healthy_link {
+            log.event(t, format_args!("the autopilot disarmed in flight"));
+            return self.finish(t, false, "disarmed by the autopilot", &mut out, log);
+        }
+
+        // The gate's first word (no action yet), then the controllers, then its final word.
+        self.assess(&evidence, t, log);
+        let Some(s) = state else {
+            // Unreachable in practice (the gate hands over without state); stay safe anyway.
+            return self.after_flight(t, inp, &ap, state_t, out, log);
+        };
+        let mut action = [0.0f32; 4];
+        let mut task_flew = false;
+        let ctrl_start = std::time::Instant::now();
+        if self.verdict.authority == Authority::Policy {
+            self.advance_task_context(&s, t, log);
+            self.advance_phase(&s, t, log);
+            if let Phase::Task { since } = self.phase {
+                if self.task_finished(t, since) {
+                    log.event(t, format_args!("task {} complete; landing", self.task.kind()));
+                    self.s.fallback.set_mode(ClassicalMode::Land);
+                    self.set_phase(Phase::Landing, t, log);
+                } else {
+                    self.fault_injection(t - since);
+                    let input = ControlInput {
+                        state: &s,
+                        task: &self.task,
+                        a_prev: self.a_prev,
+                    };
+                    action = self.s.task_controller.act(&input);
+                    if action.iter().all(|x| x.is_finite()) {
+                        task_flew = true;
+                        self.task_metrics(&s, t);
+                    } else {
+                        evidence.action_finite = false;
+                        self.assess(&evidence, t, log);
+                    }
+                }
+            }
+        }
+        let mut controller = match self.s.task_controller_kind {
+            ControllerKind::Policy => "policy",
+            ControllerKind::Classical => "classical-task",
+        };
+        if !task_flew {
+            // Takeoff, entry, landing and every failsafe: the classical controller.
+            controller = "classical";
+            self.timeouts(&evidence, t, log);
+            match self.verdict.authority {
+                Authority::Policy | Authority::Hover | Authority::Land => {
+                    let input = ControlInput {
+                        state: &s,
+                        task: &self.task,
+                        a_prev: self.a_prev,
+                    };
+                    action = self.s.fallback.act(&input);
+                    if self.phase == Phase::Landing && self.s.fallback.landed() {
+                        log.event(
+                            t,
+                            format_args!(
+                                "touchdown at ({:.2}, {:.2}, {:.2}); disarming",
+                                s.p.x, s.p.y, s.p.z
+                            ),
+                        );
+                        out.requests[0] = Some(Request::Disarm);
+                        self.set_phase(Phase::Disarming { since: t }, t, log);
+                        action = [-1.0, 0.0, 0.0, 0.0];
+                    }
+                }
+                Authority::Autopilot | Authority::Killed => {
+                    return self.after_flight(t, inp, &ap, state_t, out, log);
+                }
+            }
+        }
+        let controller_us = ctrl_start.elapsed().as_secs_f64() * 1e6;
+        if !action.iter().all(|x| x.is_finite()) {
+            // Belt and braces: the classical controller never does this, but nothing
+            // non-finite may reach the wire.
+            action = self.s.fallback.hover_action();
+        }
+        let cmd = self.s.map.command(&action);
+        let rates = frames::flu_to_frd(&Vector3::from(cmd.rates));
+        let sp = Setpoint {
+            thrust: self.s.curve.throttle(cmd.thrust) as f32,
+            rates_frd: [rates.x as f32, rates.y as f32, rates.z as f32],
+            t,
+            state_t,
+        };
+        out.setpoint = Some(sp);
+        self.fill_record(inp, &s, state_age, &action, cmd.thrust, &sp, controller, controller_us);
+        self.a_prev = action;
+        self.prev_p = Some(s.p);
+        out
+    }
+
+    /// Takeoff settles into the task (through the stabilize entry); nominal authority only.
+    fn advance_phase(&mut self, s: &QuadState, t: f64, log: &mut TickSender) {
+        match self.phase {
+            Phase::Takeoff {
+                target,
+                settled_since,
+            } => {
+                let tv = Vector3::from(target);
+                let settled = (s.p - tv).norm() < self.s.cfg.takeoff_tolerance_m
+                    && s.v.norm() < self.s.cfg.takeoff_speed_mps;
+                let since = settled.then(|| settled_since.unwrap_or(t));
+                self.phase = Phase::Takeoff {
+                    target,
+                    settled_since: since,
+                };
+                if since.is_some_and(|x| t - x >= self.s.cfg.takeoff_settle_s) {
+                    log.event(t, format_args!("takeoff complete at z = {:.2} m", s.p.z));
+                    if self.task.kind() == TaskKind::Stabilize && self.s.cfg.stabilize_entry_s > 0.0 {
+                        let v = Vector3::from(self.s.cfg.stabilize_entry_velocity_mps);
+                        self.s.fallback.set_mode(ClassicalMode::Velocity(v));
+                        self.set_phase(Phase::Entry { since: t }, t, log);
+                    } else {
+                        self.start_task(t, s, log);
+                    }
+                }
+            }
+            Phase::Entry { since } if t - since >= self.s.cfg.stabilize_entry_s => {
+                self.start_task(t, s, log);
+            }
+            _ => {}
+        }
+    }
+
+    /// A hover that lasts too long lands; a shutdown's hover lands after its pause.
+    fn timeouts(&mut self, evidence: &Evidence, t: f64, log: &mut TickSender) {
+        if self.verdict.authority == Authority::Hover {
+            let since = *self.hover_since.get_or_insert(t);
+            let timeout = self.s.cfg.hover_timeout_s;
+            if timeout > 0.0 && t - since >= timeout {
+                log.event(t, format_args!("hovered {timeout:.0} s without a resume; landing"));
+                self.s.gate.request(Authority::Land);
+                self.assess(evidence, t, log);
+            }
+        } else {
+            self.hover_since = None;
+        }
+        if let Some(at) = self.shutdown_land_at {
+            if t >= at && self.phase != Phase::Landing {
+                self.s.gate.request(Authority::Land);
+                self.assess(evidence, t, log);
+                if self.phase != Phase::Landing {
+                    // The gate already holds something more severe than land; it acts.
+                    self.shutdown_land_at = None;
+                }
+            }
+        }
+    }
+
+    /// Phases after the vehicle left our hands: disarming, handed over, killed, done.
+    fn after_flight(
+        &mut self,
+        t: f64,
+        inp: &Inputs,
+        ap: &AutopilotStatus,
+        state_t: f64,
+        mut out: Outputs,
+        log: &mut TickSender,
+    ) -> Outputs {
+        // A failsafe decided in this tick moves the phase first.
+        match self.verdict.authority {
+            Authority::Killed if !matches!(self.phase, Phase::Killed { .. } | Phase::Done) => {
+                out.requests[0] = Some(Request::ForceDisarm);
+                self.set_phase(Phase::Killed { since: t }, t, log);
+            }
+            Authority::Autopilot
+                if !matches!(self.phase, Phase::HandedOver { .. } | Phase::Killed { .. } | Phase::Done) =>
+            {
+                out.requests[0] = Some(Request::Handover);
+                self.set_phase(Phase::HandedOver { since: t }, t, log);
+            }
+            _ => {}
+        }
+        match self.phase {
+            Phase::Disarming { since } => {
+                out.setpoint = Some(Self::idle(t, state_t));
+                if !ap.armed {
+                    return self.finish(t, self.verdict.reason.is_none(), "landed and disarmed", &mut out, log);
+                }
+                if t - since > self.s.cfg.handshake_timeout_s {
+                    out.requests[0] = Some(Request::ForceDisarm);
+                    self.set_phase(Phase::Killed { since: t }, t, log);
+                }
+            }
+            Phase::Killed { since } => {
+                out.setpoint = Some(Self::idle(t, state_t));
+                if !ap.armed && t - ap.t < 1.0 && ap.t > since {
+                    return self.finish(t, false, "killed: motors stopped and disarmed", &mut out, log);
+                }
+                if t - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(t, false, "killed, but the autopilot never confirmed the disarm", &mut out, log);
+                }
+            }
+            Phase::HandedOver { since } => {
+                if !ap.armed && ap.t > since {
+                    return self.finish(t, false, "handed over; the autopilot landed and disarmed", &mut out, log);
+                }
+                if t - since > self.s.cfg.handover_wait_s {
+                    return self.finish(t, false, "handed over to the autopilot", &mut out, log);
+                }
+            }
+            Phase::Done => {}
+            _ => {}
+        }
+        let mut r = TickRecord::EMPTY;
+        r.t = t;
+        r.tick = self.tick;
+        if let Some(s) = inp.state {
+            r.state_t = s.t;
+            r.state_age_s = t - s.t;
+            r.p = s.p.into();
+            r.q = frames::quat_to_wxyz(&s.q);
+            r.v = s.v.into();
+            r.omega = s.omega.into();
+            r.acc = s.acc.into();
+        }
+        if let Some(sp) = out.setpoint {
+            r.thrust_norm = sp.thrust;
+            r.rates_frd = sp.rates_frd;
+        }
+        r.lateness_us = inp.lateness_us;
+        r.consecutive_overruns = inp.consecutive_overruns;
+        self.fill_names(&mut r, "none", ap);
+        self.record = r;
+        out
+    }
+
+    fn finish(&mut self, t: f64, clean: bool, why: &'static str, out: &mut Outputs, log: &mut TickSender) -> Outputs {
+        log.event(t, format_args!("flight ended: {why} ({})", ReasonText(self.verdict)));
+        self.set_phase(Phase::Done, t, log);
+        out.ending = Some(Ending {
+            clean,
+            why,
+            verdict: self.verdict,
+        });
+        let mut r = TickRecord::EMPTY;
+        r.t = t;
+        r.tick = self.tick;
+        self.fill_names(&mut r, "none", &AutopilotStatus::UNKNOWN);
+        self.record = r;
+        *out
+    }
+
+    fn assess(&mut self, e: &Evidence, t: f64, log: &mut TickSender) {
+        let v = self.s.gate.assess(e);
+        if v != self.verdict {
+            log.event(
+                t,
+                format_args!("authority {} -> {}: {}", authority_name(self.verdict.authority), authority_name(v.authority), ReasonText(v)),
+            );
+            match v.authority {
+                Authority::Hover => {
+                    self.hover_since = None;
+                    self.s.fallback.set_mode(ClassicalMode::Hover(None));
+                }
+                Authority::Land => {
+                    self.s.fallback.set_mode(ClassicalMode::Land);
+                    self.phase = Phase::Landing;
+                    log.event(t, format_args!("phase -> landing"));
+                }
+                _ => {}
+            }
+            self.verdict = v;
+        }
+    }
+
+    fn operator(&mut self, c: Command, t: f64, state: Option<&QuadState>, log: &mut TickSender) {
+        log.event(t, format_args!("operator: {c:?}"));
+        match c {
+            Command::Task(kind) => {
+                self.task = context_for(kind, &self.s.track, self.z_d, self.task_v_d());
+                if matches!(self.phase, Phase::Task { .. }) {
+                    if let Some(s) = state {
+                        self.start_task(t, s, log);
+                    }
+                }
+            }
+            Command::Hover => {
+                self.s.gate.request(Authority::Hover);
+            }
+            Command::Land => {
+                self.s.gate.request(Authority::Land);
+            }
+            Command::Kill => {} // the kill flag is read every tick
+            Command::Resume => {
+                let e = Evidence {
+                    state_age_s: 0.0,
+                    state_finite: state.is_some_and(|s| s.is_finite()),
+                    autopilot_age_s: 0.0,
+                    action_finite: true,
+                    consecutive_overruns: 0,
+                    position: state.map_or(Vector3::zeros(), |s| s.p),
+                    tilt_rad: state.map_or(0.0, |s| s.tilt()),
+                    operator_kill: false,
+                };
+                match self.s.gate.reset(&e) {
+                    Ok(()) => {
+                        self.verdict = self.s.gate.verdict();
+                        self.shutdown_land_at = None;
+                        if self.phase.airborne() {
+                            if let Some(s) = state {
+                                self.start_task(t, s, log);
+                            }
+                        }
+                    }
+                    Err(why) => log.event(t, format_args!("resume refused: {why}")),
+                }
+            }
+            Command::Velocity(v) => {
+                self.reference = None;
+                if let TaskContext::Track { v_d } = &mut self.task {
+                    *v_d = Vector3::from(v);
+                }
+            }
+            Command::Height(z) => {
+                self.z_d = z;
+                if let TaskContext::Stabilize { z_d } = &mut self.task {
+                    *z_d = z;
+                }
+            }
+            Command::Shutdown => {
+                self.shutting_down = true;
+                if self.phase.airborne() && self.phase != Phase::Landing {
+                    self.s.gate.request(Authority::Hover);
+                    self.shutdown_land_at = Some(t + self.s.cfg.shutdown_hover_s);
+                }
+            }
+        }
+    }
+
+    fn task_v_d(&self) -> Vector3<f64> {
+        match &self.task {
+            TaskContext::Track { v_d } => *v_d,
+            _ => Vector3::zeros(),
+        }
+    }
+
+    /// Racing: advance the next gate on a pass; track: step the reference.
+    fn advance_task_context(&mut self, s: &QuadState, t: f64, log: &mut TickSender) {
+        if !matches!(self.phase, Phase::Task { .. }) {
+            return;
+        }
+        let prev = self.prev_p;
+        match &mut self.task {
+            TaskContext::Racing(rc) => {
+                let Some(p0) = prev else { return };
+                let n = rc.track.len();
+                if n == 0 {
+                    return;
+                }
+                let k = rc.next % n;
+                match rc.track.gates[k].crossing(&p0, &s.p) {
+                    Crossing::Pass { error, .. } => {
+                        rc.next = rc.track.after(k);
+                        rc.passed += 1;
+                        if let Some(m) = &mut self.metrics {
+                            m.gate_pass(t, error);
+                        }
+                        log.event(t, format_args!("gate {} passed, {error:.3} m from its centre", k + 1));
+                    }
+                    Crossing::Frame { .. } => {
+                        if let Some(m) = &mut self.metrics {
+                            m.gate_frame();
+                        }
+                        log.event(t, format_args!("gate {} frame hit", k + 1));
+                    }
+                    Crossing::None => {}
+                }
+            }
+            TaskContext::Track { v_d } => {
+                if let Some(r) = &mut self.reference {
+                    r.step(self.s.period, &mut self.rng);
+                    *v_d = r.v;
+                }
+            }
+            TaskContext::Stabilize { .. } => {}
+        }
+    }
+
+    fn task_metrics(&mut self, s: &QuadState, t: f64) {
+        let v_d = self.task_v_d();
+        if let Some(m) = &mut self.metrics {
+            match m.task {
+                TaskKind::Stabilize => m.stabilize(t, &s.v),
+                TaskKind::Track => m.track(t, &s.v, &v_d),
+                TaskKind::Racing => m.tick(t),
+            }
+        }
+    }
+
+    fn task_finished(&self, t: f64, since: f64) -> bool {
+        let c = &self.s.cfg;
+        if self.shutting_down {
+            return false; // the shutdown path lands
+        }
+        if let (TaskContext::Racing(rc), true) = (&self.task, c.racing_laps > 0) {
+            if rc.laps() >= c.racing_laps {
+                return true;
+            }
+        }
+        c.task_duration_s > 0.0 && t - since >= c.task_duration_s
+    }
+
+    /// FAULT INJECTION (`[fly.fault_injection]`, tests only): make the task tick slow.
+    fn fault_injection(&self, task_time: f64) {
+        let f = &self.s.cfg.fault_injection;
+        if f.tick_delay_ms > 0.0 && task_time >= f.tick_delay_after_s {
+            std::thread::sleep(std::time::Duration::from_secs_f64(f.tick_delay_ms * 1e-3));
+        }
+    }
+
+    fn fill_names(&self, r: &mut TickRecord, controller: &'static str, ap: &AutopilotStatus) {
+        r.task = self.task.kind().name();
+        r.phase = self.phase.name();
+        r.authority = authority_name(self.verdict.authority);
+        r.controller = controller;
+        r.armed = ap.armed;
+        r.autopilot_mode = ap.mode_name;
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn fill_record(
+        &mut self,
+        inp: &Inputs,
+        s: &QuadState,
+        state_age: f64,
+        action: &[f32; 4],
+        thrust_n: f64,
+        sp: &Setpoint,
+        controller: &'static str,
+        controller_us: f64,
+    ) {
+        let mut r = TickRecord::EMPTY;
+        r.t = inp.t;
+        r.tick = self.tick;
+        r.state_t = inp.state.map_or(f64::NAN, |x| x.t);
+        r.state_age_s = state_age;
+        r.p = s.p.into();
+        r.q = frames::quat_to_wxyz(&s.q);
+        r.v = s.v.into();
+        r.omega = s.omega.into();
+        r.acc = s.acc.into();
+        // The observation as the policy sees it (the one builder), for every controller.
+        tasks::observe(&self.task, s, &self.a_prev, &mut self.obs);
+        let n = tasks::obs_len(self.task.kind());
+        r.obs[..n].copy_from_slice(&self.obs[..n]);
+        r.obs_len = n as u8;
+        r.action = *action;
+        r.thrust_n = thrust_n;
+        r.thrust_norm = sp.thrust;
+        r.rates_frd = sp.rates_frd;
+        r.lateness_us = inp.lateness_us;
+        r.controller_us = controller_us as f32;
+        r.consecutive_overruns = inp.consecutive_overruns;
+        self.fill_names(&mut r, controller, &inp.autopilot);
+        self.record = r;
+    }
+}
+
+/// A verdict's reason, formatted without allocating.
+struct ReasonText(Verdict);
+
+impl std::fmt::Display for ReasonText {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0.reason {
+            None => f.write_str("nominal"),
+            Some(r) => write!(f, "{r}"),
+        }
+    }
+}
+
+/// A fresh context for `kind`.
+pub fn context_for(kind: TaskKind, track: &Arc<Track>, z_d: f64, v_d: Vector3<f64>) -> TaskContext {
+    match kind {
+        TaskKind::Racing => TaskContext::racing(track.clone()),
+        TaskKind::Stabilize => TaskContext::Stabilize { z_d },
+        TaskKind::Track => TaskContext::Track { v_d },
+    }
+}
