@@ -211,3 +211,90 @@ pub fn pack_input(task_index: usize, obs: &[f32], row: &mut [f32; INPUT_WIDTH]) 
     row[..n].copy_from_slice(&obs[..n]);
     row[SHARED_OBS + MAX_TASK_OBS + task_index] = 1.0;
 }
+
+/// The architecture names of SPEC 5, as `--arch` and the policy file spell them.
+pub const ARCH_NAMES: [&str; 4] = ["mtrl", "actor", "separate", "single"];
+
+impl ActorNetwork {
+    /// A network with SPEC 5's layer sizes, seeded random weights and random (non-trivial)
+    /// normalisers, for export round trips, tests and benches; never a policy to fly.
+    /// Hidden layers are tanh, embeddings (encoder outputs) identity, the action layer tanh, so
+    /// both activations reach the exporter. Unknown `arch` names are an error listing the four.
+    pub fn random(arch: &str, seed: u64) -> crate::Result<Self> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut mlp = |widths: &[usize], last: Activation| {
+            let layers = widths
+                .windows(2)
+                .enumerate()
+                .map(|(i, w)| {
+                    let (inputs, outputs) = (w[0], w[1]);
+                    // Xavier-like scale keeps tanh units out of saturation, so the comparison
+                    // against the exported graph exercises the non-linear range.
+                    let a = (6.0 / (inputs + outputs) as f32).sqrt();
+                    Dense {
+                        inputs,
+                        outputs,
+                        weight: (0..inputs * outputs)
+                            .map(|_| rng.random_range(-a..a))
+                            .collect(),
+                        bias: (0..outputs).map(|_| rng.random_range(-0.1..0.1)).collect(),
+                        activation: if i + 2 == widths.len() {
+                            last
+                        } else {
+                            Activation::Tanh
+                        },
+                    }
+                })
+                .collect();
+            Mlp { layers }
+        };
+        let tasks = TaskKind::LEARNED.to_vec();
+        let d = |k: usize| tasks[k].obs_dim();
+        use Activation::{Identity, Tanh};
+        let arch = match arch {
+            "mtrl" => ActorArch::Mtrl {
+                shared: mlp(&[SHARED_OBS, 128, 128, 32], Identity),
+                task: (0..N_TASKS)
+                    .map(|k| mlp(&[32 + d(k), 128, 128, 32], Identity))
+                    .collect(),
+                actor: mlp(&[64, 256, 256, ACTION_DIM], Tanh),
+            },
+            "actor" => ActorArch::Actor {
+                encoders: (0..N_TASKS)
+                    .map(|k| mlp(&[SHARED_OBS + d(k), 128, 128, 32], Identity))
+                    .collect(),
+                actor: mlp(&[32, 256, 256, ACTION_DIM], Tanh),
+            },
+            "separate" => ActorArch::Separate {
+                shared: mlp(&[SHARED_OBS, 128, 128, 32], Identity),
+                task: (0..N_TASKS)
+                    .map(|k| mlp(&[d(k), 128, 128, 32], Identity))
+                    .collect(),
+                actor: mlp(&[64, 256, 256, ACTION_DIM], Tanh),
+            },
+            "single" => ActorArch::Single {
+                actors: (0..N_TASKS)
+                    .map(|k| mlp(&[SHARED_OBS + d(k), 256, 256, ACTION_DIM], Tanh))
+                    .collect(),
+            },
+            other => anyhow::bail!(
+                "unknown architecture {other:?}; allowed: {}",
+                ARCH_NAMES.join(", ")
+            ),
+        };
+        let mut norm = |n: usize| Normalizer {
+            mean: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            inv_std: (0..n).map(|_| rng.random_range(0.2..2.0)).collect(),
+            clip: 5.0,
+        };
+        let shared_norm = norm(SHARED_OBS);
+        let task_norm = (0..N_TASKS).map(|k| norm(d(k))).collect();
+        Ok(Self {
+            arch,
+            tasks,
+            shared_norm,
+            task_norm,
+        })
+    }
+}
