@@ -4,10 +4,11 @@
 //! Everything that can be wrong with a file is found in [`OnnxPolicy::load`], before anything
 //! flies: the bytes, the metadata (layouts, vehicle, action mapping, control rate), the graph's
 //! declared input and output, non-finite weights, and whether tract can plan it. The batch-1
-//! plan is built and optimised once; [`OnnxPolicy::act`] reuses one input tensor and never
-//! blocks or panics. tract itself allocates each operator's output tensor on every run (about
-//! two dozen small buffers per call for the paper's network, see `tests/policy_onnx.rs`), which
-//! is bounded and constant per call.
+//! plan is built and optimised once; [`OnnxPolicy::act`] reuses it, tract's state and one input
+//! tensor, and never blocks or panics. tract itself allocates each operator's output on every
+//! run (108 small heap allocations per call for the paper's `mtrl` network, the same count every
+//! call, nothing retained; measured in `tests/policy_onnx.rs`). Avoiding them would mean another
+//! inference engine; the SPEC names tract.
 
 use super::error::{PolicyFileError, Problem};
 use super::metadata::{Expectations, PolicyMetadata, INPUT_NAME, OUTPUT_NAME};
