@@ -23,7 +23,8 @@ pub const EVENT_TEXT: usize = 160;
 /// One control tick, as the loop saw and decided it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TickRecord {
-    /// Tick start, s since the daemon started.
+    /// Flight time of the tick, s: wall time since the daemon started, or ticks x period when
+    /// the loop runs in lockstep with a simulator.
     pub t: f64,
     pub tick: u64,
     pub task: &'static str,
@@ -34,7 +35,7 @@ pub struct TickRecord {
     pub armed: bool,
     /// The autopilot's mode name as the profile decodes it.
     pub autopilot_mode: &'static str,
-    /// Receive time of the state used, s since start; state in world ENU / body FLU.
+    /// Receive time of the state used, wall s since start; state in world ENU / body FLU.
     pub state_t: f64,
     pub state_age_s: f64,
     pub p: [f64; 3],

@@ -205,6 +205,9 @@ pub struct Pilot {
     pub metrics: Option<FlightMetrics>,
     record: TickRecord,
     tick: u64,
+    /// Wall clock of this tick and of the last phase change (compared with receive times).
+    wall: f64,
+    phase_wall: f64,
 }
 
 impl Pilot {
@@ -231,6 +234,8 @@ impl Pilot {
             metrics: None,
             record: TickRecord::EMPTY,
             tick: 0,
+            wall: 0.0,
+            phase_wall: 0.0,
         }
     }
 
@@ -272,6 +277,7 @@ impl Pilot {
             log.event(t, format_args!("phase {} -> {}", self.phase.name(), p.name()));
         }
         self.phase = p;
+        self.phase_wall = self.wall;
     }
 
     fn idle(t: f64, state_t: f64) -> Setpoint {
@@ -315,15 +321,18 @@ impl Pilot {
     /// One tick. `cmds` is drained here.
     pub fn tick(&mut self, inp: &Inputs, cmds: &CommandReceiver, log: &mut TickSender) -> Outputs {
         self.tick += 1;
-        let t = inp.t;
+        // Mission timers run on flight time (lockstep-safe); ages of samples on the wall clock.
+        let t = inp.flight_t;
+        let wall = inp.t;
+        self.wall = wall;
         let mut out = Outputs {
             setpoint: None,
             requests: [None, None],
             ending: None,
         };
         let ap = inp.autopilot;
-        let state_age = inp.state.map_or(f64::INFINITY, |s| t - s.t);
-        let link_age = t - ap.t;
+        let state_age = inp.state.map_or(f64::INFINITY, |s| wall - s.t);
+        let link_age = wall - ap.t;
         let cfg_safety = self.s.gate.config().clone();
         let healthy_link = link_age <= cfg_safety.autopilot_timeout_s;
         let fresh_state = state_age <= cfg_safety.state_timeout_s
@@ -655,7 +664,7 @@ impl Pilot {
             }
             Phase::Killed { since } => {
                 out.setpoint = Some(Self::idle(t, state_t));
-                if !ap.armed && t - ap.t < 1.0 && ap.t > since {
+                if !ap.armed && ap.t > self.phase_wall {
                     return self.finish(t, false, "killed: motors stopped and disarmed", &mut out, log);
                 }
                 if t - since > self.s.cfg.handshake_timeout_s {
@@ -663,7 +672,7 @@ impl Pilot {
                 }
             }
             Phase::HandedOver { since } => {
-                if !ap.armed && ap.t > since {
+                if !ap.armed && ap.t > self.phase_wall {
                     return self.finish(t, false, "handed over; the autopilot landed and disarmed", &mut out, log);
                 }
                 if t - since > self.s.cfg.handover_wait_s {
@@ -678,7 +687,7 @@ impl Pilot {
         r.tick = self.tick;
         if let Some(s) = inp.state {
             r.state_t = s.t;
-            r.state_age_s = t - s.t;
+            r.state_age_s = self.wall - s.t;
             r.p = s.p.into();
             r.q = frames::quat_to_wxyz(&s.q);
             r.v = s.v.into();
@@ -902,7 +911,7 @@ impl Pilot {
         controller_us: f64,
     ) {
         let mut r = TickRecord::EMPTY;
-        r.t = inp.t;
+        r.t = inp.flight_t;
         r.tick = self.tick;
         r.state_t = inp.state.map_or(f64::NAN, |x| x.t);
         r.state_age_s = state_age;
