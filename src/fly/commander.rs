@@ -247,7 +247,7 @@ mod tests {
     fn gives_up_after_the_last_attempt_and_moves_on() {
         let mut c = Commander::new(0.1, 3);
         c.submit(
-            Profile::px4().set_mode(crate::fly::profile::px4::OFFBOARD, (1, 1)),
+            Profile::px4().set_mode(Profile::px4().offboard_mode(), (1, 1)),
             "mode",
         );
         c.submit(Profile::px4().arm(true, false, (1, 1)), "arm");
@@ -276,7 +276,7 @@ mod tests {
     fn in_progress_waits_and_preempt_jumps_the_queue() {
         let mut c = Commander::new(0.1, 3);
         c.submit(
-            Profile::px4().set_mode(crate::fly::profile::px4::OFFBOARD, (1, 1)),
+            Profile::px4().set_mode(Profile::px4().offboard_mode(), (1, 1)),
             "mode",
         );
         c.poll(0.0);

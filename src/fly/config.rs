@@ -4,9 +4,9 @@
 //! [`super::safety::SafetyConfig`].
 
 use super::clock::Trigger;
+use super::profile::{ArdupilotGuidedMode, HandoverMode};
 use super::source::{Derivatives, SourceKind};
 use crate::config::{join_key, Checker, Validate};
-use crate::frames::MocapWorld;
 use crate::tasks::TaskKind;
 use serde::{Deserialize, Serialize};
 
@@ -56,10 +56,10 @@ pub struct FlyConfig {
     pub stream_before_mode_s: f64,
     /// Each handshake step (mode, arm) must succeed within this, s.
     pub handshake_timeout_s: f64,
-    /// Resend an unacknowledged command after this, s.
-    pub command_retry_s: f64,
-    /// Attempts per command before it counts as lost.
-    pub command_attempts: u32,
+    /// ArduPilot: fly in GUIDED or GUIDED_NOGPS.
+    pub ardupilot_mode: ArdupilotGuidedMode,
+    /// Mode requested when the daemon hands the vehicle back (failsafe handover).
+    pub handover_mode: HandoverMode,
     /// How long the task runs before the daemon lands by itself, s (0 = until told).
     pub task_duration_s: f64,
     /// Racing: land after this many laps (0 = until `task_duration_s` or told).
@@ -84,19 +84,14 @@ pub struct FlyConfig {
     pub log_dir: String,
     /// Records in flight between the loop and the log writer (full = dropped and counted).
     pub log_capacity: usize,
-    pub vicon: ViconConfig,
+    pub mocap: MocapConfig,
     pub fault_injection: FaultInjection,
 }
 
-/// `[fly.vicon]`: Vicon Tracker's UDP object stream.
+/// `[fly.mocap]`: how the Vicon stream (`[link.vicon]` says where it arrives) becomes a state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ViconConfig {
-    /// Address to receive the stream on.
-    pub listen: String,
-    /// Name of the vehicle's object in Tracker.
-    pub object: String,
-    pub world: MocapWorld,
+pub struct MocapConfig {
     /// Tracker's frame rate, Hz (frame numbers give exact time steps).
     pub rate_hz: f64,
     /// Low-pass cutoff of the differentiated velocity, rates and acceleration, Hz.
@@ -130,8 +125,8 @@ impl Default for FlyConfig {
             takeoff_settle_s: 1.0,
             stream_before_mode_s: 1.0,
             handshake_timeout_s: 10.0,
-            command_retry_s: 0.5,
-            command_attempts: 6,
+            ardupilot_mode: ArdupilotGuidedMode::GuidedNogps,
+            handover_mode: HandoverMode::Land,
             task_duration_s: 10.0,
             racing_laps: 1,
             stabilize_height_m: 2.0,
@@ -144,10 +139,7 @@ impl Default for FlyConfig {
             handover_wait_s: 30.0,
             log_dir: "flights".into(),
             log_capacity: 4096,
-            vicon: ViconConfig {
-                listen: "0.0.0.0:51001".into(),
-                object: "quadpilot".into(),
-                world: MocapWorld::Zup,
+            mocap: MocapConfig {
                 rate_hz: 100.0,
                 cutoff_hz: 15.0,
                 derivatives: Derivatives::Differentiate,
@@ -200,14 +192,6 @@ impl Validate for FlyConfig {
             0.5,
             300.0,
         );
-        c.range(prefix, "command_retry_s", self.command_retry_s, 0.05, 10.0);
-        c.range_u(
-            prefix,
-            "command_attempts",
-            self.command_attempts as u64,
-            1,
-            100,
-        );
         c.range(
             prefix,
             "task_duration_s",
@@ -251,32 +235,9 @@ impl Validate for FlyConfig {
             16,
             1 << 20,
         );
-        let v = join_key(prefix, "vicon");
-        if self.vicon.listen.parse::<std::net::SocketAddr>().is_err() {
-            c.fail(
-                &v,
-                "listen",
-                format!(
-                    "{:?} is not an address; expected IP:PORT, e.g. \"0.0.0.0:51001\"",
-                    self.vicon.listen
-                ),
-            );
-        }
-        if self.vicon.object.is_empty() || self.vicon.object.len() > 24 {
-            c.fail(
-                &v,
-                "object",
-                "must be 1 to 24 characters (Vicon's name field)",
-            );
-        }
-        c.range(&v, "rate_hz", self.vicon.rate_hz, 1.0, 2000.0);
-        c.range(
-            &v,
-            "cutoff_hz",
-            self.vicon.cutoff_hz,
-            0.1,
-            self.vicon.rate_hz.max(0.2) / 2.0,
-        );
+        let v = join_key(prefix, "mocap");
+        c.range(&v, "rate_hz", self.mocap.rate_hz, 1.0, 2000.0);
+        c.range(&v, "cutoff_hz", self.mocap.cutoff_hz, 0.1, self.mocap.rate_hz.max(0.2) / 2.0);
         let f = join_key(prefix, "fault_injection");
         c.range(
             &f,
@@ -313,13 +274,10 @@ mod tests {
     #[test]
     fn bad_values_name_their_key() {
         let mut cfg = FlyConfig::default();
-        cfg.vicon.listen = "nowhere".into();
+        cfg.mocap.cutoff_hz = 80.0;
         let e = check(&cfg).unwrap_err();
-        assert_eq!(e.key, "fly.vicon.listen");
-        assert!(e.message.contains("IP:PORT"), "{e}");
-        let mut cfg = FlyConfig::default();
-        cfg.vicon.cutoff_hz = 80.0;
-        assert_eq!(check(&cfg).unwrap_err().key, "fly.vicon.cutoff_hz");
+        assert_eq!(e.key, "fly.mocap.cutoff_hz");
+        assert!(e.message.contains("0.1 ..= 50"), "{e}");
         let mut cfg = FlyConfig::default();
         cfg.fault_injection.tick_delay_ms = -1.0;
         assert_eq!(

@@ -1,34 +1,15 @@
-//! What differs between PX4 and ArduPilot for an offboard controller: how a mode is requested and
-//! recognised in HEARTBEAT, which mode means "the companion computer flies", which mode to hand
-//! the vehicle back in, and how to force a disarm. Pure functions over MAVLink messages, so each
-//! stack's numbers are unit-tested without a socket.
-//!
-//! PX4: `DO_SET_MODE(base = CUSTOM_MODE_ENABLED, main, sub)`, HEARTBEAT `custom_mode = main << 16
-//! | sub << 24`; OFFBOARD is main mode 6. ArduPilot Copter: `DO_SET_MODE(base = CUSTOM_MODE_ENABLED,
-//! mode)`, HEARTBEAT `custom_mode = mode`; attitude/thrust setpoints are accepted in GUIDED (4) and
-//! GUIDED_NOGPS (20), and read as thrust (not climb rate) only with GUID_OPTIONS bit 3.
+//! What differs between PX4 and ArduPilot for an offboard controller, on top of the shared
+//! MAVLink mapping ([`crate::link::mavlink_map`], which both the daemon and the SITL use for
+//! the numbers): which mode means "the companion computer flies" (PX4 OFFBOARD; ArduCopter
+//! GUIDED or GUIDED_NOGPS, which read SET_ATTITUDE_TARGET thrust as thrust only with
+//! GUID_OPTIONS bit 3), which mode the vehicle is handed back in, and what the autopilot's
+//! HEARTBEAT says. Pure functions, unit-tested without a socket.
 
-use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavModeFlag, COMMAND_LONG_DATA, HEARTBEAT_DATA,
+use crate::link::mavlink_map::{
+    arm_disarm, parse_heartbeat, set_mode_command, AutopilotKind, CopterMode, FlightMode, Px4Mode,
 };
+use mavlink::dialects::common::{MavMessage, COMMAND_LONG_DATA, HEARTBEAT_DATA};
 use serde::{Deserialize, Serialize};
-
-/// The flight stack on the other end of the link.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FlightStack {
-    Px4,
-    Ardupilot,
-}
-
-impl FlightStack {
-    pub fn name(self) -> &'static str {
-        match self {
-            FlightStack::Px4 => "px4",
-            FlightStack::Ardupilot => "ardupilot",
-        }
-    }
-}
 
 /// ArduPilot's mode for offboard attitude/thrust setpoints.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -36,42 +17,6 @@ impl FlightStack {
 pub enum ArdupilotGuidedMode {
     Guided,
     GuidedNogps,
-}
-
-/// A mode as the autopilot encodes it in DO_SET_MODE and HEARTBEAT.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Mode {
-    /// PX4 main mode or ArduPilot mode number.
-    pub main: u8,
-    /// PX4 sub mode (0 for ArduPilot).
-    pub sub: u8,
-}
-
-/// PX4 main modes (px4_custom_mode.h).
-pub mod px4 {
-    use super::Mode;
-    pub const MANUAL: Mode = Mode { main: 1, sub: 0 };
-    pub const ALTCTL: Mode = Mode { main: 2, sub: 0 };
-    pub const POSCTL: Mode = Mode { main: 3, sub: 0 };
-    pub const AUTO_LOITER: Mode = Mode { main: 4, sub: 3 };
-    pub const AUTO_RTL: Mode = Mode { main: 4, sub: 5 };
-    pub const AUTO_LAND: Mode = Mode { main: 4, sub: 6 };
-    pub const ACRO: Mode = Mode { main: 5, sub: 0 };
-    pub const OFFBOARD: Mode = Mode { main: 6, sub: 0 };
-    pub const STABILIZED: Mode = Mode { main: 7, sub: 0 };
-}
-
-/// ArduPilot Copter modes (mode.h).
-pub mod ardupilot {
-    use super::Mode;
-    pub const STABILIZE: Mode = Mode { main: 0, sub: 0 };
-    pub const ALT_HOLD: Mode = Mode { main: 2, sub: 0 };
-    pub const GUIDED: Mode = Mode { main: 4, sub: 0 };
-    pub const LOITER: Mode = Mode { main: 5, sub: 0 };
-    pub const RTL: Mode = Mode { main: 6, sub: 0 };
-    pub const LAND: Mode = Mode { main: 9, sub: 0 };
-    pub const BRAKE: Mode = Mode { main: 17, sub: 0 };
-    pub const GUIDED_NOGPS: Mode = Mode { main: 20, sub: 0 };
 }
 
 /// Where the daemon hands the vehicle back when it stops flying it.
@@ -87,20 +32,17 @@ pub enum HandoverMode {
     None,
 }
 
-/// Magic number of MAV_CMD_COMPONENT_ARM_DISARM's param2 that disarms even in flight.
-pub const FORCE_DISARM_MAGIC: f32 = 21196.0;
-
-/// What the autopilot's HEARTBEAT says.
+/// What the autopilot's HEARTBEAT says, with its receive time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AutopilotStatus {
     pub armed: bool,
-    pub mode: Mode,
+    pub mode: Option<FlightMode>,
     /// The mode is the one this daemon flies in.
     pub offboard: bool,
     pub mode_name: &'static str,
-    /// Receive time of the HEARTBEAT, s since the daemon started (`-inf` before the first).
+    /// Receive time of the HEARTBEAT, wall s since the daemon started (`-inf` before the first).
     pub t: f64,
-    /// The autopilot's system id (learned from its HEARTBEAT).
+    /// The autopilot's MAVLink ids.
     pub system: u8,
     pub component: u8,
 }
@@ -108,7 +50,7 @@ pub struct AutopilotStatus {
 impl AutopilotStatus {
     pub const UNKNOWN: AutopilotStatus = AutopilotStatus {
         armed: false,
-        mode: Mode { main: 0, sub: 0 },
+        mode: None,
         offboard: false,
         mode_name: "unknown",
         t: f64::NEG_INFINITY,
@@ -117,278 +59,153 @@ impl AutopilotStatus {
     };
 }
 
-/// One flight stack's conventions.
+/// One flight stack's conventions as this daemon uses them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Profile {
-    pub stack: FlightStack,
+    pub kind: AutopilotKind,
     pub ardupilot_guided: ArdupilotGuidedMode,
     pub handover: HandoverMode,
 }
 
-impl Profile {
-    pub fn px4() -> Self {
-        Self {
-            stack: FlightStack::Px4,
-            ardupilot_guided: ArdupilotGuidedMode::GuidedNogps,
-            handover: HandoverMode::Land,
-        }
-    }
+/// Why a HEARTBEAT is not the autopilot we fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NotOurs {
+    /// A ground station, another companion, a camera...
+    NotAnAutopilot,
+    /// An autopilot of the other stack (the config names the wrong one).
+    OtherStack(AutopilotKind),
+}
 
-    pub fn ardupilot(guided: ArdupilotGuidedMode) -> Self {
+impl Profile {
+    pub fn new(kind: AutopilotKind, guided: ArdupilotGuidedMode, handover: HandoverMode) -> Self {
         Self {
-            stack: FlightStack::Ardupilot,
+            kind,
             ardupilot_guided: guided,
-            handover: HandoverMode::Land,
+            handover,
         }
     }
 
     /// The mode in which the autopilot follows our SET_ATTITUDE_TARGET.
-    pub fn offboard_mode(&self) -> Mode {
-        match (self.stack, self.ardupilot_guided) {
-            (FlightStack::Px4, _) => px4::OFFBOARD,
-            (FlightStack::Ardupilot, ArdupilotGuidedMode::Guided) => ardupilot::GUIDED,
-            (FlightStack::Ardupilot, ArdupilotGuidedMode::GuidedNogps) => ardupilot::GUIDED_NOGPS,
+    pub fn offboard_mode(&self) -> FlightMode {
+        match (self.kind, self.ardupilot_guided) {
+            (AutopilotKind::Px4, _) => FlightMode::Px4(Px4Mode::Offboard),
+            (AutopilotKind::Ardupilot, ArdupilotGuidedMode::Guided) => {
+                FlightMode::Copter(CopterMode::Guided)
+            }
+            (AutopilotKind::Ardupilot, ArdupilotGuidedMode::GuidedNogps) => {
+                FlightMode::Copter(CopterMode::GuidedNoGps)
+            }
         }
     }
 
     /// The mode to request when handing the vehicle back, if any.
-    pub fn handover_mode(&self) -> Option<Mode> {
-        match (self.stack, self.handover) {
+    pub fn handover_mode(&self) -> Option<FlightMode> {
+        match (self.kind, self.handover) {
             (_, HandoverMode::None) => None,
-            (FlightStack::Px4, HandoverMode::Land) => Some(px4::AUTO_LAND),
-            (FlightStack::Px4, HandoverMode::Hold) => Some(px4::AUTO_LOITER),
-            (FlightStack::Ardupilot, HandoverMode::Land) => Some(ardupilot::LAND),
-            (FlightStack::Ardupilot, HandoverMode::Hold) => Some(ardupilot::LOITER),
+            (AutopilotKind::Px4, HandoverMode::Land) => Some(FlightMode::Px4(Px4Mode::AutoLand)),
+            (AutopilotKind::Px4, HandoverMode::Hold) => Some(FlightMode::Px4(Px4Mode::AutoLoiter)),
+            (AutopilotKind::Ardupilot, HandoverMode::Land) => {
+                Some(FlightMode::Copter(CopterMode::Land))
+            }
+            (AutopilotKind::Ardupilot, HandoverMode::Hold) => {
+                Some(FlightMode::Copter(CopterMode::Loiter))
+            }
         }
     }
 
-    /// The autopilot HEARTBEAT's custom_mode for `m`.
-    pub fn encode_custom_mode(&self, m: Mode) -> u32 {
-        match self.stack {
-            FlightStack::Px4 => ((m.main as u32) << 16) | ((m.sub as u32) << 24),
-            FlightStack::Ardupilot => m.main as u32,
-        }
-    }
-
-    pub fn decode_custom_mode(&self, custom_mode: u32) -> Mode {
-        match self.stack {
-            FlightStack::Px4 => Mode {
-                main: ((custom_mode >> 16) & 0xff) as u8,
-                sub: ((custom_mode >> 24) & 0xff) as u8,
-            },
-            FlightStack::Ardupilot => Mode {
-                main: custom_mode.min(255) as u8,
-                sub: 0,
-            },
-        }
-    }
-
-    /// A mode's name as the stack's ground stations show it.
-    pub fn mode_name(&self, m: Mode) -> &'static str {
-        match self.stack {
-            FlightStack::Px4 => match (m.main, m.sub) {
-                (1, _) => "MANUAL",
-                (2, _) => "ALTCTL",
-                (3, _) => "POSCTL",
-                (4, 1) => "AUTO.READY",
-                (4, 2) => "AUTO.TAKEOFF",
-                (4, 3) => "AUTO.LOITER",
-                (4, 4) => "AUTO.MISSION",
-                (4, 5) => "AUTO.RTL",
-                (4, 6) => "AUTO.LAND",
-                (4, _) => "AUTO",
-                (5, _) => "ACRO",
-                (6, _) => "OFFBOARD",
-                (7, _) => "STABILIZED",
-                (8, _) => "RATTITUDE",
-                _ => "unknown",
-            },
-            FlightStack::Ardupilot => match m.main {
-                0 => "STABILIZE",
-                1 => "ACRO",
-                2 => "ALT_HOLD",
-                3 => "AUTO",
-                4 => "GUIDED",
-                5 => "LOITER",
-                6 => "RTL",
-                9 => "LAND",
-                16 => "POSHOLD",
-                17 => "BRAKE",
-                20 => "GUIDED_NOGPS",
-                _ => "unknown",
-            },
-        }
-    }
-
-    /// The autopilot kind its HEARTBEAT should announce (others are refused at start).
-    pub fn autopilot(&self) -> MavAutopilot {
-        match self.stack {
-            FlightStack::Px4 => MavAutopilot::MAV_AUTOPILOT_PX4,
-            FlightStack::Ardupilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-        }
-    }
-
-    /// Read the autopilot's HEARTBEAT received at `t` from `(system, component)`.
+    /// Read a HEARTBEAT received at `t` from `(system, component)`.
     pub fn status(
         &self,
         hb: &HEARTBEAT_DATA,
         t: f64,
         system: u8,
         component: u8,
-    ) -> AutopilotStatus {
-        let custom = hb
-            .base_mode
-            .contains(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED);
-        let mode = if custom {
-            self.decode_custom_mode(hb.custom_mode)
-        } else {
-            Mode { main: 0, sub: 0 }
-        };
-        let off = self.offboard_mode();
-        AutopilotStatus {
-            armed: hb
-                .base_mode
-                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
-            mode,
-            offboard: custom
-                && mode.main == off.main
-                && (self.stack == FlightStack::Ardupilot || mode.sub == off.sub),
-            mode_name: if custom {
-                self.mode_name(mode)
-            } else {
-                "unknown"
-            },
+    ) -> Result<AutopilotStatus, NotOurs> {
+        let v = parse_heartbeat(hb).ok_or(NotOurs::NotAnAutopilot)?;
+        if v.autopilot != self.kind {
+            return Err(NotOurs::OtherStack(v.autopilot));
+        }
+        Ok(AutopilotStatus {
+            armed: v.armed,
+            mode: Some(v.mode),
+            offboard: v.mode == self.offboard_mode(),
+            mode_name: v.mode.name(),
             t,
             system,
             component,
-        }
+        })
+    }
+
+    /// PX4 with the defaults (hand over by landing).
+    pub fn px4() -> Self {
+        Self::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land)
     }
 
     /// MAV_CMD_DO_SET_MODE for `m`.
-    pub fn set_mode(&self, m: Mode, target: (u8, u8)) -> COMMAND_LONG_DATA {
-        let (p2, p3) = match self.stack {
-            FlightStack::Px4 => (m.main as f32, m.sub as f32),
-            FlightStack::Ardupilot => (m.main as f32, 0.0),
-        };
-        command(
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            [
-                MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32,
-                p2,
-                p3,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            ],
-            target,
-        )
+    pub fn set_mode(&self, m: FlightMode, target: (u8, u8)) -> COMMAND_LONG_DATA {
+        long(set_mode_command(m, target.0, target.1))
     }
 
     /// MAV_CMD_COMPONENT_ARM_DISARM; `force` disarms even in flight (the operator kill).
     pub fn arm(&self, arm: bool, force: bool, target: (u8, u8)) -> COMMAND_LONG_DATA {
-        let p2 = if force { FORCE_DISARM_MAGIC } else { 0.0 };
-        command(
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            [if arm { 1.0 } else { 0.0 }, p2, 0.0, 0.0, 0.0, 0.0, 0.0],
-            target,
-        )
+        long(arm_disarm(arm, force, target.0, target.1))
     }
 }
 
-/// A COMMAND_LONG to `(system, component)`.
-pub fn command(cmd: MavCmd, p: [f32; 7], target: (u8, u8)) -> COMMAND_LONG_DATA {
-    COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command: cmd,
-        target_system: target.0,
-        target_component: target.1,
-        confirmation: 0,
+/// The payload of a COMMAND_LONG built by the shared mapping (which builds nothing else; a
+/// default command would be ignored by the autopilot rather than crash the daemon).
+fn long(m: MavMessage) -> COMMAND_LONG_DATA {
+    match m {
+        MavMessage::COMMAND_LONG(d) => d,
+        _ => COMMAND_LONG_DATA::default(),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mavlink::dialects::common::{MavState, MavType};
+    use crate::link::mavlink_map::heartbeat;
+    use mavlink::dialects::common::{MavCmd, MavState};
 
-    fn hb(base: MavModeFlag, custom_mode: u32) -> HEARTBEAT_DATA {
-        HEARTBEAT_DATA {
-            custom_mode,
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-            base_mode: base,
-            system_status: MavState::MAV_STATE_ACTIVE,
-            mavlink_version: 3,
+    fn hb(mode: FlightMode, armed: bool) -> HEARTBEAT_DATA {
+        match heartbeat(mode, armed, MavState::MAV_STATE_ACTIVE) {
+            MavMessage::HEARTBEAT(h) => h,
+            _ => unreachable!(),
         }
     }
 
     #[test]
-    fn px4_offboard_is_main_mode_6_in_bits_16_to_23() {
-        let p = Profile::px4();
-        assert_eq!(p.encode_custom_mode(px4::OFFBOARD), 6 << 16);
-        assert_eq!(p.encode_custom_mode(px4::AUTO_LAND), (4 << 16) | (6 << 24));
-        let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
-        let s = p.status(&hb(base, 6 << 16), 1.0, 1, 1);
+    fn px4_offboard_is_recognised_and_other_modes_are_not() {
+        let p = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land);
+        let s = p.status(&hb(FlightMode::Px4(Px4Mode::Offboard), true), 1.0, 1, 1).unwrap();
         assert!(s.armed && s.offboard);
         assert_eq!(s.mode_name, "OFFBOARD");
-        let s = p.status(&hb(base, (4 << 16) | (6 << 24)), 1.0, 1, 1);
+        let s = p.status(&hb(FlightMode::Px4(Px4Mode::AutoLand), true), 1.0, 1, 1).unwrap();
         assert!(!s.offboard);
-        assert_eq!(s.mode_name, "AUTO.LAND");
-        // custom mode bits mean nothing without the custom-mode flag
-        let s = p.status(&hb(MavModeFlag::empty(), 6 << 16), 1.0, 1, 1);
-        assert!(!s.offboard && !s.armed);
-    }
-
-    #[test]
-    fn px4_set_mode_command_carries_base_main_and_sub() {
-        let c = Profile::px4().set_mode(px4::AUTO_LAND, (1, 1));
+        assert_eq!(p.handover_mode(), Some(FlightMode::Px4(Px4Mode::AutoLand)));
+        let c = p.set_mode(FlightMode::Px4(Px4Mode::AutoLand), (1, 1));
         assert_eq!(c.command, MavCmd::MAV_CMD_DO_SET_MODE);
         assert_eq!((c.param1, c.param2, c.param3), (1.0, 4.0, 6.0));
-        assert_eq!((c.target_system, c.target_component), (1, 1));
     }
 
     #[test]
-    fn ardupilot_modes_are_plain_numbers() {
-        let p = Profile::ardupilot(ArdupilotGuidedMode::GuidedNogps);
-        assert_eq!(p.offboard_mode(), ardupilot::GUIDED_NOGPS);
-        assert_eq!(p.encode_custom_mode(ardupilot::GUIDED_NOGPS), 20);
-        let c = p.set_mode(ardupilot::GUIDED_NOGPS, (1, 1));
-        assert_eq!((c.param1, c.param2, c.param3), (1.0, 20.0, 0.0));
-        let s = p.status(
-            &hb(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 20),
-            0.0,
-            1,
-            1,
-        );
-        assert!(s.offboard && !s.armed);
-        assert_eq!(s.mode_name, "GUIDED_NOGPS");
-        let g = Profile::ardupilot(ArdupilotGuidedMode::Guided);
-        assert!(
-            !g.status(
-                &hb(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 20),
-                0.0,
-                1,
-                1
-            )
-            .offboard
-        );
-        assert_eq!(g.handover_mode(), Some(ardupilot::LAND));
+    fn ardupilot_guided_flavour_is_configurable_and_the_wrong_stack_is_named() {
+        let nogps = Profile::new(AutopilotKind::Ardupilot, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Hold);
+        let guided = Profile::new(AutopilotKind::Ardupilot, ArdupilotGuidedMode::Guided, HandoverMode::Land);
+        let h = hb(FlightMode::Copter(CopterMode::GuidedNoGps), false);
+        assert!(nogps.status(&h, 0.0, 1, 1).unwrap().offboard);
+        assert!(!guided.status(&h, 0.0, 1, 1).unwrap().offboard);
+        assert_eq!(nogps.handover_mode(), Some(FlightMode::Copter(CopterMode::Loiter)));
+        let px4 = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::None);
+        assert_eq!(px4.status(&h, 0.0, 1, 1), Err(NotOurs::OtherStack(AutopilotKind::Ardupilot)));
+        assert_eq!(px4.handover_mode(), None);
     }
 
     #[test]
     fn force_disarm_uses_the_magic_number() {
-        let c = Profile::px4().arm(false, true, (1, 1));
+        let p = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land);
+        let c = p.arm(false, true, (1, 1));
         assert_eq!(c.command, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM);
         assert_eq!((c.param1, c.param2), (0.0, 21196.0));
-        let c = Profile::px4().arm(true, false, (1, 1));
-        assert_eq!((c.param1, c.param2), (1.0, 0.0));
     }
 }
