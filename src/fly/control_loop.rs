@@ -36,8 +36,13 @@ pub struct LoopStats {
     pub requests_dropped: u64,
 }
 
-/// Run the flight to its end on the calling thread.
-pub fn run(mut pilot: Pilot, mut io: LoopIo, mut ticker: Ticker, epoch: Instant) -> (Ending, LoopStats) {
+/// Run the flight to its end on the calling thread; the pilot comes back for its metrics.
+pub fn run(
+    mut pilot: Pilot,
+    mut io: LoopIo,
+    mut ticker: Ticker,
+    epoch: Instant,
+) -> (Ending, LoopStats, Pilot) {
     io.state.wake_me();
     let period = ticker.period().as_secs_f64();
     let lockstep = ticker.trigger() == Trigger::Lockstep;
@@ -99,7 +104,7 @@ pub fn run(mut pilot: Pilot, mut io: LoopIo, mut ticker: Ticker, epoch: Instant)
             consecutive = 0;
         }
         if let Some(e) = out.ending {
-            return (e, stats);
+            return (e, stats, pilot);
         }
     }
 }

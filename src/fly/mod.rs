@@ -1,22 +1,570 @@
-//! The offboard controller daemon: `quadpilot fly`.
+//! The offboard controller daemon, `quadpilot fly`: state in (the autopilot's estimator or
+//! Vicon), the multi-task policy (or the classical controller) at the policy's rate on a
+//! dedicated thread, SET_ATTITUDE_TARGET out to PX4 or ArduPilot, behind the safety gate, with
+//! a flight log per flight.
+//!
+//! Cut the way the Agilicious pipeline is (state source -> controller -> bridge, one state
+//! type) and the way mini-redis is (one idea per file):
+//! - [`source`]: state sources behind [`source::StateSource`] (autopilot estimator, Vicon).
+//! - [`pilot`]: the per-tick state machine (handshake, takeoff, task, land; failsafes).
+//! - [`safety`]: the safety gate, a pure function with a latch.
+//! - [`control_loop`] + [`clock`]: the control thread and its absolute deadlines.
+//! - [`io`]: the tokio task that owns the sockets; [`commander`] its acknowledged commands;
+//!   [`profile`] what PX4 and ArduPilot differ in.
+//! - [`latest`]: the lock-free hand-off of newest values between the two sides.
+//! - [`command`]: the operator seam (issue 8's socket plugs in here), [`metrics`] the task's
+//!   figures, [`config`] `[fly]`.
 
 pub mod clock;
 pub mod command;
 pub mod commander;
 pub mod config;
+pub mod control_loop;
+pub mod io;
 pub mod latest;
+pub mod metrics;
+pub mod pilot;
 pub mod profile;
 pub mod safety;
 pub mod source;
 
+use crate::config::ProgramFile;
+use crate::control::{ClassicalConfig, ClassicalController, ClassicalMode, Controller};
+use crate::flightlog::FlightLog;
+use crate::link::thrust_curve::ThrustCurve;
+use crate::physics::QuadrotorFile;
+use crate::policy::{Expectations, OnnxPolicy, PolicyController};
+use crate::tasks::{TaskKind, TasksConfig};
+use anyhow::Context;
+use clock::{Ticker, Trigger};
+use command::{Command, CommandSender, Status};
+use config::ControllerKind;
+use pilot::{Ending, Pilot, PilotSetup};
+use profile::{AutopilotStatus, Profile};
+use safety::SafetyGate;
+use source::{AutopilotEstimator, MocapSource, SourceKind, StateSource};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
 /// Command-line arguments of `quadpilot fly`.
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// (not built yet)
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// Task to fly after takeoff: racing, stabilize, track (default: `[fly] task`).
+    #[arg(long)]
+    pub task: Option<TaskKind>,
+    /// Program file; quadrotor.toml, tasks.toml and classical.toml are read from its directory.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Policy file (default: `[fly] policy`).
+    #[arg(long, value_name = "FILE")]
+    pub policy: Option<PathBuf>,
+    /// Who flies the task (default: `[fly] controller`).
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerKind>,
+    /// Override `[link] connection`, e.g. udpin:0.0.0.0:14540.
+    #[arg(long)]
+    pub connection: Option<String>,
+    /// Override `[fly] trigger`: clock, state or lockstep.
+    #[arg(long, value_parser = parse_trigger)]
+    pub trigger: Option<Trigger>,
+    /// Override `[fly] state_source`: autopilot or vicon.
+    #[arg(long, value_parser = parse_source)]
+    pub state_source: Option<SourceKind>,
+    /// Flight log path (default: `[fly] log_dir`/flight-<unix time>.csv).
+    #[arg(long, value_name = "FILE")]
+    pub log: Option<PathBuf>,
+    /// Also draw the flight log to PNG (next to it) when the flight ends.
+    #[arg(long)]
+    pub plot: bool,
+    /// Start the built-in SITL (`quadpilot sitl`, lockstep) alongside and fly it; implies
+    /// --plot and the lockstep trigger.
+    #[arg(long)]
+    pub sitl: bool,
 }
 
-pub fn run(_args: Args) -> crate::Result<()> {
-    crate::not_built("fly", "7")
+fn parse_trigger(s: &str) -> Result<Trigger, String> {
+    match s {
+        "clock" => Ok(Trigger::Clock),
+        "state" => Ok(Trigger::State),
+        "lockstep" => Ok(Trigger::Lockstep),
+        _ => Err(format!("unknown trigger {s:?}; allowed: clock, state, lockstep")),
+    }
+}
+
+fn parse_source(s: &str) -> Result<SourceKind, String> {
+    match s {
+        "autopilot" => Ok(SourceKind::Autopilot),
+        "vicon" => Ok(SourceKind::Vicon),
+        _ => Err(format!("unknown state source {s:?}; allowed: autopilot, vicon")),
+    }
+}
+
+/// Everything `fly` reads from disk, checked before anything opens a socket.
+pub struct Loaded {
+    pub program: ProgramFile,
+    pub program_path: PathBuf,
+    pub vehicle: QuadrotorFile,
+    pub tasks: TasksConfig,
+    pub classical: ClassicalConfig,
+}
+
+/// Read the program file and the files next to it, applying the command line's overrides.
+pub fn load(args: &Args) -> crate::Result<Loaded> {
+    let program_path = args
+        .config
+        .clone()
+        .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
+    let mut program = ProgramFile::load(&program_path)?;
+    let dir = program_path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
+    let tasks = TasksConfig::load(&dir.join("tasks.toml"))?;
+    let classical = ClassicalConfig::load(&dir.join("classical.toml"))?;
+    let f = &mut program.fly;
+    if let Some(t) = args.task {
+        f.task = t;
+    }
+    if let Some(p) = &args.policy {
+        f.policy = p.display().to_string();
+    }
+    if let Some(c) = args.controller {
+        f.controller = c;
+    }
+    if let Some(t) = args.trigger {
+        f.trigger = t;
+    }
+    if let Some(s) = args.state_source {
+        f.state_source = s;
+    }
+    if args.sitl {
+        f.trigger = Trigger::Lockstep;
+    }
+    if let Some(c) = &args.connection {
+        program.link.connection = c.clone();
+        program
+            .link
+            .endpoint()
+            .map_err(|e| anyhow::anyhow!("--connection: {e}"))?;
+    }
+    Ok(Loaded {
+        program,
+        program_path,
+        vehicle,
+        tasks,
+        classical,
+    })
+}
+
+/// The task controller and the control rate it runs at (the policy file's, checked against the
+/// vehicle config; the vehicle config's for the classical controller).
+fn task_controller(l: &Loaded) -> crate::Result<(Box<dyn Controller>, f64, String)> {
+    let f = &l.program.fly;
+    match f.controller {
+        ControllerKind::Policy => {
+            let path = PathBuf::from(&f.policy);
+            let policy = OnnxPolicy::load(&path, &Expectations::for_vehicle(&l.vehicle))?;
+            let rate = policy.metadata().control_rate_hz;
+            let what = format!(
+                "policy {} ({}, {} samples, seed {})",
+                path.display(),
+                policy.metadata().provenance.architecture,
+                policy.metadata().provenance.samples,
+                policy.metadata().provenance.seed
+            );
+            Ok((Box::new(PolicyController::new(policy)), rate, what))
+        }
+        ControllerKind::Classical => {
+            let mut c = ClassicalController::new(l.classical.clone(), &l.vehicle);
+            c.set_mode(ClassicalMode::FollowTask);
+            Ok((
+                Box::new(c),
+                l.vehicle.action.control_rate_hz,
+                "the classical controller".into(),
+            ))
+        }
+    }
+}
+
+/// A running daemon's handles (for tests and the operator socket).
+pub struct Daemon {
+    pub commands: CommandSender,
+    pub status: latest::Reader<Status>,
+    pub log_path: PathBuf,
+    control: std::thread::JoinHandle<(Ending, control_loop::LoopStats)>,
+    io: std::thread::JoinHandle<crate::Result<io::IoStats>>,
+    stop: tokio::sync::watch::Sender<bool>,
+    log: FlightLog,
+    pilot_metrics: Arc<std::sync::Mutex<Option<metrics::FlightMetrics>>>,
+}
+
+/// How a flight went, with the figures the daemon measured.
+pub struct Report {
+    pub ending: Ending,
+    pub loop_stats: control_loop::LoopStats,
+    pub io_stats: io::IoStats,
+    pub metrics: Option<metrics::FlightMetrics>,
+    pub log_path: PathBuf,
+    pub log_rows: u64,
+}
+
+/// Start the daemon: load the controller, open the link, start the threads.
+pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
+    let epoch = Instant::now();
+    let (task_ctl, rate_hz, what) = task_controller(&l)?;
+    let f = l.program.fly.clone();
+    let params = l.vehicle.params();
+    let map = l.vehicle.action_map();
+    let curve = ThrustCurve::from_config(&l.program.link.thrust_curve, params.hover_thrust());
+    let profile = Profile::new(l.program.link.autopilot, f.ardupilot_mode, f.handover_mode);
+    let period = 1.0 / rate_hz;
+    tracing::info!(
+        "flying {} with {what} at {rate_hz} Hz over {} ({}), state from {:?}, trigger {:?}",
+        f.task,
+        l.program.link.connection,
+        profile.kind.name(),
+        f.state_source,
+        f.trigger
+    );
+
+    let (log, ticks) = FlightLog::create(&log_path, f.log_capacity, epoch)?;
+    log.events.event(&format!(
+        "quadpilot fly {}: task {} with {what} at {rate_hz} Hz; link {} ({}); state {:?}; trigger {:?}",
+        env!("CARGO_PKG_VERSION"),
+        f.task,
+        l.program.link.connection,
+        profile.kind.name(),
+        f.state_source,
+        f.trigger
+    ));
+
+    let (state_w, state_r) = latest::channel::<Option<crate::physics::QuadState>>(None);
+    let (ap_w, ap_r) = latest::channel(AutopilotStatus::UNKNOWN);
+    let (rep_w, rep_r) = latest::channel(pilot::CommandReport::NONE);
+    let (status_w, status_r) = latest::channel(Status {
+        t: 0.0,
+        task: f.task,
+        phase: "connecting",
+        authority: "policy",
+        reason: None,
+        armed: false,
+        autopilot_mode: "unknown",
+        loop_rate_hz: 0.0,
+        last_latency_us: 0.0,
+        position: [0.0; 3],
+        done: false,
+    });
+    let (sp_tx, sp_rx) = tokio::sync::mpsc::channel(8);
+    let (req_tx, req_rx) = tokio::sync::mpsc::channel(16);
+    let (cmd_tx, cmd_rx) = command::channel(32);
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+
+    let source: Box<dyn StateSource> = match f.state_source {
+        SourceKind::Autopilot => Box::new(AutopilotEstimator::new(params.gravity)),
+        SourceKind::Vicon => Box::new(MocapSource::new(
+            f.mocap.rate_hz,
+            f.mocap.cutoff_hz,
+            f.mocap.derivatives,
+            params.gravity,
+        )),
+    };
+    let vicon = match f.state_source {
+        SourceKind::Vicon => {
+            let addr = l
+                .program
+                .link
+                .vicon
+                .listen_addr()
+                .map_err(|e| anyhow::anyhow!("[link.vicon] listen: {e}"))?;
+            let sock = std::net::UdpSocket::bind(addr)
+                .with_context(|| format!("binding the Vicon socket {addr}"))?;
+            sock.set_nonblocking(true)?;
+            Some((
+                sock,
+                l.program.link.vicon.object.clone(),
+                l.program.link.vicon.world,
+            ))
+        }
+        SourceKind::Autopilot => None,
+    };
+    let io_setup_link = l.program.link.clone();
+    let forward = f.forward_mocap;
+    let publish_on_system_time =
+        f.trigger == Trigger::Lockstep && f.state_source == SourceKind::Autopilot;
+    let events = log.events.clone();
+    let io = std::thread::Builder::new()
+        .name("fly-io".into())
+        .spawn(move || -> crate::Result<io::IoStats> {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            rt.block_on(async move {
+                let vicon = match vicon {
+                    Some((s, o, w)) => Some((tokio::net::UdpSocket::from_std(s)?, o, w)),
+                    None => None,
+                };
+                io::run(
+                    io::IoSetup {
+                        link: io_setup_link,
+                        profile,
+                        source,
+                        vicon,
+                        forward,
+                        curve,
+                        publish_on_system_time,
+                        epoch,
+                    },
+                    io::IoEnds {
+                        state: state_w,
+                        autopilot: ap_w,
+                        report: rep_w,
+                        setpoints: sp_rx,
+                        requests: req_rx,
+                        log: events,
+                        stop: stop_rx,
+                    },
+                )
+                .await
+            })
+        })?;
+
+    let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
+    fallback.set_mode(ClassicalMode::Hover(None));
+    let setup = PilotSetup {
+        cfg: f.clone(),
+        profile,
+        map,
+        curve,
+        gate: SafetyGate::new(l.program.safety.clone()),
+        task_controller: task_ctl,
+        task_controller_kind: f.controller,
+        fallback,
+        track: l.tasks.track.clone(),
+        period,
+    };
+    let pilot = Pilot::new(setup);
+    let metrics_slot = Arc::new(std::sync::Mutex::new(None));
+    let slot = metrics_slot.clone();
+    let ticker = Ticker::new(
+        epoch,
+        Duration::from_secs_f64(period),
+        Duration::from_micros(f.spin_us as u64),
+        f.trigger,
+    );
+    let loop_io = control_loop::LoopIo {
+        state: state_r,
+        autopilot: ap_r,
+        report: rep_r,
+        setpoints: sp_tx,
+        requests: req_tx,
+        status: status_w,
+        commands: cmd_rx,
+        log: ticks,
+    };
+    let control = std::thread::Builder::new()
+        .name("fly-control".into())
+        .spawn(move || {
+            let (ending, stats, pilot) = control_loop::run(pilot, loop_io, ticker, epoch);
+            // After the loop: the one place the pilot's metrics leave the thread.
+            if let Ok(mut m) = slot.lock() {
+                *m = pilot.metrics.clone();
+            }
+            (ending, stats)
+        })?;
+    Ok(Daemon {
+        commands: cmd_tx,
+        status: status_r,
+        log_path,
+        control,
+        io,
+        stop: stop_tx,
+        log,
+        pilot_metrics: metrics_slot,
+    })
+}
+
+impl Daemon {
+    /// Wait for the flight to end, stop the I/O side, close the log.
+    pub fn wait(self) -> crate::Result<Report> {
+        let (ending, loop_stats) = self
+            .control
+            .join()
+            .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+        let _ = self.stop.send(true);
+        let io_stats = self
+            .io
+            .join()
+            .map_err(|_| anyhow::anyhow!("the I/O thread panicked"))??;
+        let rows = self.log.finish()?;
+        let metrics = self.pilot_metrics.lock().ok().and_then(|m| m.clone());
+        Ok(Report {
+            ending,
+            loop_stats,
+            io_stats,
+            metrics,
+            log_path: self.log_path,
+            log_rows: rows,
+        })
+    }
+}
+
+/// Default flight-log path: `log_dir/flight-<unix seconds>.csv`.
+fn default_log_path(dir: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from(dir).join(format!("flight-{secs}.csv"))
+}
+
+/// Median and 99th percentile of `v` (sorted in place).
+pub fn median_p99(v: &mut [f32]) -> Option<(f32, f32)> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    Some((at(0.5), at(0.99)))
+}
+
+pub fn run(args: Args) -> crate::Result<()> {
+    let l = load(&args)?;
+    let log_path = args
+        .log
+        .clone()
+        .unwrap_or_else(|| default_log_path(&l.program.fly.log_dir));
+    let sitl = if args.sitl {
+        Some(SitlChild::start(&l.program_path)?)
+    } else {
+        None
+    };
+    let daemon = start(l, log_path)?;
+    let signals = spawn_signal_handler(daemon.commands.clone())?;
+    let report = daemon.wait();
+    drop(signals);
+    drop(sitl);
+    let report = report?;
+    print_report(&report);
+    if args.plot || args.sitl {
+        let png = report.log_path.with_extension("png");
+        crate::plot::flightlog::plot_file(&report.log_path, &png)?;
+        println!("plot: {}", png.display());
+    }
+    if report.ending.clean {
+        Ok(())
+    } else {
+        anyhow::bail!(
+            "flight ended: {} ({})",
+            report.ending.why,
+            report.ending.verdict.describe()
+        )
+    }
+}
+
+fn print_report(r: &Report) {
+    println!("flight log: {} ({} rows)", r.log_path.display(), r.log_rows);
+    println!(
+        "ended: {} (authority {:?}: {})",
+        r.ending.why,
+        r.ending.verdict.authority,
+        r.ending.verdict.describe()
+    );
+    if let Some(m) = &r.metrics {
+        println!("{}", m.describe());
+        println!("{}", m.to_json());
+    }
+    let mut lat = r.io_stats.latency_us.clone();
+    if let Some((med, p99)) = median_p99(&mut lat) {
+        println!(
+            "state-to-setpoint latency: median {med:.0} us, p99 {p99:.0} us over {} setpoints",
+            lat.len()
+        );
+    }
+    println!(
+        "loop: {} ticks, {} overruns, {} skipped deadlines",
+        r.loop_stats.ticks, r.loop_stats.overruns, r.loop_stats.skipped_deadlines
+    );
+}
+
+/// SIGINT / SIGTERM become `Command::Shutdown` (hover, land, disarm, exit); a second signal
+/// is reported and ignored (the landing is already under way).
+fn spawn_signal_handler(tx: CommandSender) -> crate::Result<SignalHandler> {
+    let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let thread = std::thread::Builder::new()
+        .name("fly-signals".into())
+        .spawn(move || {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else {
+                return;
+            };
+            rt.block_on(async move {
+                let Ok(mut term) =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                else {
+                    return;
+                };
+                let mut count = 0;
+                loop {
+                    tokio::select! {
+                        _ = &mut stop_rx => return,
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                    count += 1;
+                    if count == 1 {
+                        eprintln!("signal: hovering, then landing and disarming (signal again does not skip the landing)");
+                        let _ = tx.send(Command::Shutdown);
+                    } else {
+                        eprintln!("signal: already landing");
+                    }
+                }
+            });
+        })?;
+    Ok(SignalHandler {
+        stop: Some(stop_tx),
+        thread: Some(thread),
+    })
+}
+
+struct SignalHandler {
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for SignalHandler {
+    fn drop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// `quadpilot sitl` started by `fly --sitl`, killed when the flight is over.
+struct SitlChild(std::process::Child);
+
+impl SitlChild {
+    fn start(config: &Path) -> crate::Result<Self> {
+        let exe = std::env::current_exe().context("locating the quadpilot binary")?;
+        let child = std::process::Command::new(exe)
+            .arg("sitl")
+            .arg("--config")
+            .arg(config)
+            .arg("--lockstep")
+            .stdin(std::process::Stdio::null())
+            .spawn()
+            .context("starting `quadpilot sitl`")?;
+        Ok(Self(child))
+    }
+}
+
+impl Drop for SitlChild {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
 }

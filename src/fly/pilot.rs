@@ -21,8 +21,10 @@ use super::safety::{Authority, Evidence, SafetyGate, Verdict};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::flightlog::{TickRecord, TickSender};
 use crate::frames;
+use crate::link::mavlink_map::set_attitude_target_rates;
 use crate::link::thrust_curve::ThrustCurve;
-use crate::physics::{ActionMap, QuadState};
+use crate::physics::{ActionMap, Command, QuadState};
+use mavlink::dialects::common::MavMessage;
 use crate::tasks::reference::{ReferenceLimits, VelocityReference};
 use crate::tasks::{self, Crossing, TaskContext, TaskKind, Track};
 use nalgebra::Vector3;
@@ -30,9 +32,12 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use std::sync::Arc;
 
-/// What to stream this tick: SET_ATTITUDE_TARGET's thrust and body rates (wire units).
+/// What to stream this tick: the command, and what the shared mapping puts on the wire for it
+/// (SET_ATTITUDE_TARGET's normalised thrust and FRD rates, for the log).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Setpoint {
+    /// Collective thrust (N) and body rates (FLU, rad/s).
+    pub cmd: Command<f64>,
     /// Normalised throttle through the thrust curve, 0..1.
     pub thrust: f32,
     /// Body rates, FRD, rad/s.
@@ -282,6 +287,10 @@ impl Pilot {
 
     fn idle(t: f64, state_t: f64) -> Setpoint {
         Setpoint {
+            cmd: Command {
+                thrust: 0.0,
+                rates: [0.0; 3],
+            },
             thrust: 0.0,
             rates_frd: [0.0; 3],
             t,
@@ -555,13 +564,7 @@ impl Pilot {
             action = self.s.fallback.hover_action();
         }
         let cmd = self.s.map.command(&action);
-        let rates = frames::flu_to_frd(&Vector3::from(cmd.rates));
-        let sp = Setpoint {
-            thrust: self.s.curve.throttle(cmd.thrust) as f32,
-            rates_frd: [rates.x as f32, rates.y as f32, rates.z as f32],
-            t,
-            state_t,
-        };
+        let sp = setpoint(cmd, &self.s.curve, t, state_t);
         out.setpoint = Some(sp);
         self.fill_record(inp, &s, state_age, &action, cmd.thrust, &sp, controller, controller_us);
         self.a_prev = action;
@@ -934,6 +937,24 @@ impl Pilot {
         r.consecutive_overruns = inp.consecutive_overruns;
         self.fill_names(&mut r, controller, &inp.autopilot);
         self.record = r;
+    }
+}
+
+/// The setpoint for `cmd`, with the wire values read back from the shared mapping's message
+/// (so the log shows exactly what is sent).
+pub fn setpoint(cmd: Command<f64>, curve: &ThrustCurve, t: f64, state_t: f64) -> Setpoint {
+    let (thrust, rates_frd) = match set_attitude_target_rates(&cmd, curve, 0, 0, 0) {
+        MavMessage::SET_ATTITUDE_TARGET(m) => {
+            (m.thrust, [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate])
+        }
+        _ => (f32::NAN, [f32::NAN; 3]),
+    };
+    Setpoint {
+        cmd,
+        thrust,
+        rates_frd,
+        t,
+        state_t,
     }
 }
 

@@ -9,19 +9,21 @@
 //! [`crate::frames`]. So every source is unit-tested with hand-made messages, no socket.
 
 use crate::frames;
+use crate::link::mavlink_map::StateAssembler;
 use crate::physics::QuadState;
-use mavlink::dialects::common::{MavFrame, MavMessage};
+use mavlink::dialects::common::MavMessage;
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// One motion-capture pose as the Vicon stream reports it (already decoded from the datagram).
+/// One motion-capture pose, decoded from its datagram and converted to world ENU / body FLU
+/// by the Vicon codec ([`crate::link::vicon`], through [`crate::frames`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MocapPose {
     /// Vicon frame number (exact time base: `frame / rate`).
     pub frame: u32,
-    /// Position in the mocap's world frame, m.
+    /// Position, world ENU, m.
     pub p: Vector3<f64>,
-    /// Attitude in the mocap's frames.
+    /// Attitude, body FLU -> world ENU.
     pub q: UnitQuaternion<f64>,
 }
 
@@ -91,101 +93,24 @@ fn imu_of(msg: &MavMessage, t: f64) -> Option<Imu> {
 }
 
 /// The autopilot's estimator: ODOMETRY, or LOCAL_POSITION_NED + ATTITUDE_QUATERNION, with
-/// HIGHRES_IMU for acceleration. A sample is emitted on every ODOMETRY, and on every
-/// LOCAL_POSITION_NED once an attitude has been seen. Acceleration comes from the newest IMU
-/// reading if it is younger than `imu_max_age_s`, else from differentiating the velocity.
+/// HIGHRES_IMU for acceleration, assembled by the shared mapping
+/// ([`StateAssembler`], the same code the SITL's tests read its telemetry with). A sample is
+/// emitted on every ODOMETRY and every LOCAL_POSITION_NED once an attitude has been seen,
+/// stamped with its receive time. Malformed messages (non-finite, bad quaternion, unknown
+/// frame) are refused by the mapping and counted here; the state then ages and the gate acts.
 #[derive(Debug, Clone)]
 pub struct AutopilotEstimator {
-    gravity: f64,
-    imu_max_age_s: f64,
-    /// Cutoff of the velocity-differentiation fallback, Hz.
-    acc_cutoff_hz: f64,
-    imu: Option<Imu>,
-    attitude: Option<(f64, UnitQuaternion<f64>, Vector3<f64>)>,
-    last_v: Option<(f64, Vector3<f64>)>,
-    acc_filtered: Vector3<f64>,
+    assembler: StateAssembler,
+    /// Messages the mapping refused.
+    pub refused: u64,
 }
 
 impl AutopilotEstimator {
     pub fn new(gravity: f64) -> Self {
         Self {
-            gravity,
-            imu_max_age_s: 0.05,
-            acc_cutoff_hz: 10.0,
-            imu: None,
-            attitude: None,
-            last_v: None,
-            acc_filtered: Vector3::zeros(),
+            assembler: StateAssembler::new(gravity),
+            refused: 0,
         }
-    }
-
-    fn acceleration(
-        &mut self,
-        t: f64,
-        q_enu: &UnitQuaternion<f64>,
-        v_enu: &Vector3<f64>,
-    ) -> Vector3<f64> {
-        let from_diff = match self.last_v {
-            Some((t0, v0)) if t > t0 => {
-                let dt = t - t0;
-                let raw = (v_enu - v0) / dt;
-                let a = alpha(self.acc_cutoff_hz, dt);
-                self.acc_filtered = self.acc_filtered * a + raw * (1.0 - a);
-                self.acc_filtered
-            }
-            _ => self.acc_filtered,
-        };
-        self.last_v = Some((t, *v_enu));
-        match self.imu {
-            Some(imu) if t - imu.t <= self.imu_max_age_s => {
-                frames::acc_enu_from_specific_force(q_enu, &imu.f_frd, self.gravity)
-            }
-            _ => from_diff,
-        }
-    }
-
-    fn assemble(
-        &mut self,
-        t: f64,
-        p_ned: Vector3<f64>,
-        v_ned: Vector3<f64>,
-        q_ned: UnitQuaternion<f64>,
-        w_frd: Vector3<f64>,
-    ) -> Option<QuadState> {
-        let q = frames::quat_ned_frd_to_enu_flu(&q_ned);
-        let v = frames::ned_to_enu(&v_ned);
-        let acc = self.acceleration(t, &q, &v);
-        let s = QuadState {
-            t,
-            p: frames::ned_to_enu(&p_ned),
-            q,
-            v,
-            omega: frames::frd_to_flu(&w_frd),
-            acc,
-        };
-        // A non-finite estimate is still passed on: the safety gate must see it and act.
-        Some(s)
-    }
-}
-
-fn quat(q: [f32; 4]) -> Option<UnitQuaternion<f64>> {
-    frames::quat_from_wxyz([q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64])
-}
-
-fn v3(x: f32, y: f32, z: f32) -> Vector3<f64> {
-    Vector3::new(x as f64, y as f64, z as f64)
-}
-
-/// A state whose every field is NaN: what a corrupt estimate turns into, so the gate trips.
-fn non_finite(t: f64) -> QuadState {
-    let nan = Vector3::repeat(f64::NAN);
-    QuadState {
-        t,
-        p: nan,
-        q: UnitQuaternion::identity(),
-        v: nan,
-        omega: nan,
-        acc: nan,
     }
 }
 
@@ -198,37 +123,20 @@ impl StateSource for AutopilotEstimator {
         let Input::Mavlink(msg) = input else {
             return None;
         };
-        if let Some(imu) = imu_of(msg, t) {
-            self.imu = Some(imu);
-            return None;
+        match self.assembler.update(msg) {
+            Ok(true) => {}
+            Ok(false) => return None,
+            Err(_) => {
+                self.refused += 1;
+                return None;
+            }
         }
         match msg {
-            MavMessage::ODOMETRY(m) => {
-                let Some(q_ned) = quat(m.q) else {
-                    return Some(non_finite(t));
-                };
-                let v_child = v3(m.vx, m.vy, m.vz);
-                // PX4 reports velocity in the body frame (child_frame_id BODY_FRD); others in
-                // the local frame.
-                #[allow(deprecated)]
-                let v_ned = match m.child_frame_id {
-                    MavFrame::MAV_FRAME_BODY_FRD | MavFrame::MAV_FRAME_BODY_NED => {
-                        q_ned.transform_vector(&v_child)
-                    }
-                    _ => v_child,
-                };
-                let w = v3(m.rollspeed, m.pitchspeed, m.yawspeed);
-                self.assemble(t, v3(m.x, m.y, m.z), v_ned, q_ned, w)
-            }
-            MavMessage::ATTITUDE_QUATERNION(m) => {
-                if let Some(q) = quat([m.q1, m.q2, m.q3, m.q4]) {
-                    self.attitude = Some((t, q, v3(m.rollspeed, m.pitchspeed, m.yawspeed)));
-                }
-                None
-            }
-            MavMessage::LOCAL_POSITION_NED(m) => {
-                let (_, q, w) = self.attitude?;
-                self.assemble(t, v3(m.x, m.y, m.z), v3(m.vx, m.vy, m.vz), q, w)
+            MavMessage::ODOMETRY(_) | MavMessage::LOCAL_POSITION_NED(_) => {
+                self.assembler.state().map(|mut s| {
+                    s.t = t;
+                    s
+                })
             }
             _ => None,
         }
@@ -238,7 +146,6 @@ impl StateSource for AutopilotEstimator {
 /// `[fly.vicon]`-configured motion-capture source.
 #[derive(Debug, Clone)]
 pub struct MocapSource {
-    world: frames::MocapWorld,
     rate_hz: f64,
     derivatives: Derivatives,
     gravity: f64,
@@ -255,15 +162,8 @@ pub struct MocapSource {
 
 impl MocapSource {
     /// Poses at `rate_hz` (Vicon frame rate), derivatives low-passed at `cutoff_hz`.
-    pub fn new(
-        world: frames::MocapWorld,
-        rate_hz: f64,
-        cutoff_hz: f64,
-        derivatives: Derivatives,
-        gravity: f64,
-    ) -> Self {
+    pub fn new(rate_hz: f64, cutoff_hz: f64, derivatives: Derivatives, gravity: f64) -> Self {
         Self {
-            world,
             rate_hz,
             derivatives,
             gravity,
@@ -279,7 +179,7 @@ impl MocapSource {
     }
 
     fn pose(&mut self, pose: &MocapPose, t: f64) -> Option<QuadState> {
-        let (p, q) = frames::mocap_to_enu_flu(&pose.p, &pose.q, self.world);
+        let (p, q) = (pose.p, pose.q);
         if let Some((f0, p0, q0)) = self.last {
             let frames_elapsed = pose.frame.wrapping_sub(f0);
             if frames_elapsed == 0 {
@@ -473,7 +373,6 @@ mod tests {
     #[test]
     fn mocap_differentiation_recovers_constant_velocity_and_yaw_rate() {
         let mut s = MocapSource::new(
-            frames::MocapWorld::Zup,
             100.0,
             20.0,
             Derivatives::Differentiate,
@@ -501,7 +400,6 @@ mod tests {
     #[test]
     fn mocap_duplicates_are_dropped_and_a_gap_restarts_the_filter() {
         let mut s = MocapSource::new(
-            frames::MocapWorld::Zup,
             100.0,
             20.0,
             Derivatives::Differentiate,
@@ -524,7 +422,7 @@ mod tests {
 
     #[test]
     fn mocap_with_imu_takes_rates_and_acceleration_from_the_autopilot() {
-        let mut s = MocapSource::new(frames::MocapWorld::Zup, 100.0, 20.0, Derivatives::Imu, 9.81);
+        let mut s = MocapSource::new(100.0, 20.0, Derivatives::Imu, 9.81);
         let imu = MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
             zacc: -9.81,
             xgyro: 0.5,

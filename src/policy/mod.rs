@@ -9,11 +9,13 @@
 //! The file format is documented key by key in `docs/POLICY_FILE.md`.
 
 mod error;
+pub mod controller;
 pub mod export;
 mod loader;
 pub mod metadata;
 pub mod network;
 
 pub use error::{PolicyFileError, Problem};
+pub use controller::PolicyController;
 pub use loader::OnnxPolicy;
 pub use metadata::{Expectations, PolicyMetadata, Provenance};

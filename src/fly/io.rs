@@ -1,0 +1,298 @@
+//! The daemon's I/O side: one tokio task that owns the MAVLink connection (and the Vicon socket
+//! when motion capture is the state source) and does everything that waits on the outside:
+//! receives and stamps state, watches the autopilot's HEARTBEAT, sends our 1 Hz HEARTBEAT,
+//! streams the control loop's setpoints, carries its commands to the autopilot with
+//! acknowledgement and retries ([`Commander`]), forwards the mocap pose, and reports the
+//! autopilot's STATUSTEXT to the log.
+//!
+//! It meets the control thread only through lock-free triple buffers (state, status, command
+//! reports: written here) and bounded channels (setpoints, requests: read here), so nothing the
+//! network does can stall a tick.
+
+use super::commander::{Commander, Outcome};
+use super::config::MocapForward;
+use super::latest;
+use super::pilot::{CommandReport, Request, Setpoint};
+use super::profile::{AutopilotStatus, NotOurs, Profile};
+use super::source::{Input, MocapPose, StateSource};
+use crate::flightlog::LogSender;
+use crate::frames;
+use crate::link::connection::MavConnection;
+use crate::link::mavlink_map::{self, statustext_str};
+use crate::link::vicon;
+use crate::link::LinkConfig;
+use crate::physics::QuadState;
+use mavlink::dialects::common::*;
+use std::time::{Duration, Instant};
+use tokio::net::UdpSocket;
+use tokio::sync::{mpsc, watch};
+
+/// What the I/O task is set up with.
+pub struct IoSetup {
+    pub link: LinkConfig,
+    pub profile: Profile,
+    pub source: Box<dyn StateSource>,
+    /// Receive the Vicon stream (object name, world frame) on this socket.
+    pub vicon: Option<(UdpSocket, String, frames::MocapWorld)>,
+    pub forward: MocapForward,
+    pub curve: crate::link::thrust_curve::ThrustCurve,
+    /// Publish the autopilot's state only when its lockstep burst ends (SYSTEM_TIME), so one
+    /// burst is one tick.
+    pub publish_on_system_time: bool,
+    pub epoch: Instant,
+}
+
+/// The I/O task's ends of the channels.
+pub struct IoEnds {
+    pub state: latest::Writer<Option<QuadState>>,
+    pub autopilot: latest::Writer<AutopilotStatus>,
+    pub report: latest::Writer<CommandReport>,
+    pub setpoints: mpsc::Receiver<Setpoint>,
+    pub requests: mpsc::Receiver<Request>,
+    pub log: LogSender,
+    /// Turns true when the control loop has ended: flush and stop.
+    pub stop: watch::Receiver<bool>,
+}
+
+/// What the I/O task measured.
+#[derive(Debug, Clone, Default)]
+pub struct IoStats {
+    /// State receive to setpoint on the wire, µs, one per setpoint sent (capped).
+    pub latency_us: Vec<f32>,
+    pub setpoints_sent: u64,
+    pub state_samples: u64,
+    pub mocap_bad: u64,
+    pub link_bad_frames: u64,
+}
+
+const LATENCY_SAMPLES: usize = 1 << 20;
+
+/// Run until `stop` turns true. Errors only when the link cannot be used at all.
+pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
+    use anyhow::Context;
+    let endpoint = s.link.endpoint().map_err(|err| anyhow::anyhow!("{err}"))?;
+    let mut conn = MavConnection::open(&endpoint, s.link.system_id, s.link.component_id)
+        .await
+        .with_context(|| format!("opening the autopilot link {endpoint}"))?;
+    e.log.event(&format!("link {endpoint} open"));
+    let target = (s.link.target_system, s.link.target_component);
+    let mut commander = Commander::new(s.link.command_timeout_s, s.link.command_retries + 1);
+    let mut stats = IoStats {
+        latency_us: Vec::with_capacity(LATENCY_SAMPLES.min(1 << 16)),
+        ..Default::default()
+    };
+    let mut streaming = true;
+    let mut report = CommandReport::NONE;
+    let mut wrong_stack_reported = false;
+    let mut pending_state: Option<QuadState> = None;
+    let mut vicon_buf = vec![0u8; 2048];
+    let hb_period = Duration::from_secs_f64(1.0 / s.link.heartbeat_hz.max(0.1));
+    let mut heartbeat = tokio::time::interval(hb_period);
+    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut poll = tokio::time::interval(Duration::from_millis(20));
+    poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let now = |epoch: Instant| epoch.elapsed().as_secs_f64();
+    let boot_ms = |epoch: Instant| epoch.elapsed().as_millis() as u32;
+    loop {
+        tokio::select! {
+            biased;
+            _ = e.stop.changed() => break,
+            frame = conn.recv() => {
+                let f = match frame {
+                    Ok(f) => f,
+                    Err(err) => {
+                        // UDP errors (ICMP port unreachable when the peer is gone) are not
+                        // fatal: the heartbeat ages and the gate acts.
+                        tracing::debug!("link receive: {err}");
+                        continue;
+                    }
+                };
+                let t = now(s.epoch);
+                match &f.msg {
+                    MavMessage::HEARTBEAT(hb) => {
+                        match s.profile.status(hb, t, f.header.system_id, f.header.component_id) {
+                            Ok(st) if f.header.system_id == target.0 => {
+                                e.autopilot.publish(st);
+                            }
+                            Ok(_) => {}
+                            Err(NotOurs::OtherStack(k)) if !wrong_stack_reported => {
+                                wrong_stack_reported = true;
+                                let msg = format!(
+                                    "the autopilot on the link is {} but [link] autopilot = {}; not flying it",
+                                    k.name(),
+                                    s.profile.kind.name()
+                                );
+                                tracing::error!("{msg}");
+                                e.log.event(&msg);
+                            }
+                            Err(_) => {}
+                        }
+                    }
+                    MavMessage::COMMAND_ACK(ack) => {
+                        if let Some(o) = commander.on_ack(ack, t) {
+                            finished(&o, &mut report, &mut e);
+                        }
+                    }
+                    MavMessage::STATUSTEXT(st) => {
+                        let text = statustext_str(st);
+                        commander.on_statustext(&text, t);
+                        tracing::info!("autopilot says: {text}");
+                        e.log.event(&format!("autopilot ({:?}): {text}", st.severity));
+                    }
+                    MavMessage::SYSTEM_TIME(_) if s.publish_on_system_time => {
+                        if let Some(st) = pending_state.take() {
+                            stats.state_samples += 1;
+                            e.state.publish(Some(st));
+                        }
+                    }
+                    msg => {
+                        if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
+                            st.t = t;
+                            if s.publish_on_system_time {
+                                pending_state = Some(st);
+                            } else {
+                                stats.state_samples += 1;
+                                e.state.publish(Some(st));
+                            }
+                        }
+                    }
+                }
+            }
+            got = recv_vicon(&s.vicon, &mut vicon_buf) => {
+                let Some(n) = got else { continue };
+                let t = now(s.epoch);
+                let Some((_, object, world)) = &s.vicon else { continue };
+                match vicon::decode(&vicon_buf[..n]) {
+                    Ok(packet) => {
+                        let Some(o) = packet.find(object) else { continue };
+                        let (p, q) = o.pose_enu_flu(*world);
+                        let pose = MocapPose { frame: packet.frame_number, p, q };
+                        if let Some(st) = s.source.feed(Input::Mocap(&pose), t) {
+                            stats.state_samples += 1;
+                            e.state.publish(Some(st));
+                            if let Some(m) = forward(s.forward, &st, s.epoch) {
+                                let _ = conn.send(&m).await;
+                            }
+                        }
+                    }
+                    Err(err) => {
+                        stats.mocap_bad += 1;
+                        if stats.mocap_bad == 1 || stats.mocap_bad % 100 == 0 {
+                            tracing::warn!("bad Vicon datagram ({} so far): {err}", stats.mocap_bad);
+                        }
+                    }
+                }
+            }
+            Some(sp) = e.setpoints.recv() => {
+                if !streaming {
+                    continue;
+                }
+                let msg = mavlink_map::set_attitude_target_rates(&sp.cmd, &s.curve, target.0, target.1, boot_ms(s.epoch));
+                if let Ok(true) = conn.send(&msg).await {
+                    stats.setpoints_sent += 1;
+                    if sp.state_t.is_finite() && stats.latency_us.len() < LATENCY_SAMPLES {
+                        stats.latency_us.push(((now(s.epoch) - sp.state_t) * 1e6) as f32);
+                    }
+                }
+            }
+            Some(r) = e.requests.recv() => {
+                request(r, &s.profile, target, &mut commander, &mut streaming, &e.log);
+            }
+            _ = heartbeat.tick() => {
+                let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
+            }
+            _ = poll.tick() => {}
+        }
+        // Commands due for a (re)send, or timed out.
+        let (cmd, outcome) = commander.poll(now(s.epoch));
+        if let Some(c) = cmd {
+            let _ = conn.send(&MavMessage::COMMAND_LONG(c)).await;
+        }
+        if let Some(o) = outcome {
+            finished(&o, &mut report, &mut e);
+        }
+    }
+    stats.link_bad_frames = conn.stats().bad_frames;
+    Ok(stats)
+}
+
+async fn recv_vicon(v: &Option<(UdpSocket, String, frames::MocapWorld)>, buf: &mut [u8]) -> Option<usize> {
+    match v {
+        Some((sock, _, _)) => sock.recv(buf).await.ok(),
+        None => std::future::pending().await,
+    }
+}
+
+fn finished(o: &Outcome, report: &mut CommandReport, e: &mut IoEnds) {
+    let text = o.describe();
+    match o {
+        Outcome::Accepted { .. } => tracing::info!("{text}"),
+        _ => tracing::warn!("{text}"),
+    }
+    e.log.event(&text);
+    report.seq += 1;
+    report.label = o.label();
+    report.accepted = matches!(o, Outcome::Accepted { .. });
+    e.report.publish(*report);
+}
+
+fn request(
+    r: Request,
+    profile: &Profile,
+    target: (u8, u8),
+    commander: &mut Commander,
+    streaming: &mut bool,
+    log: &LogSender,
+) {
+    match r {
+        Request::SetMode(m, label) => commander.submit(profile.set_mode(m, target), label),
+        Request::Arm => commander.submit(profile.arm(true, false, target), "arm"),
+        Request::Disarm => commander.submit(profile.arm(false, false, target), "disarm"),
+        Request::ForceDisarm => {
+            let dropped = commander.preempt(profile.arm(false, true, target), "kill");
+            if !dropped.is_empty() {
+                log.event(&format!("kill preempts pending commands {dropped:?}"));
+            }
+        }
+        Request::Handover => {
+            *streaming = false;
+            match profile.handover_mode() {
+                Some(m) => {
+                    log.event(&format!("setpoints stopped; requesting {}", m.name()));
+                    commander.preempt(profile.set_mode(m, target), "handover");
+                }
+                None => log.event("setpoints stopped; the autopilot's offboard-loss failsafe takes over"),
+            }
+        }
+    }
+}
+
+/// The mocap pose for the autopilot's estimator, as configured.
+fn forward(how: MocapForward, s: &QuadState, epoch: Instant) -> Option<MavMessage> {
+    let usec = epoch.elapsed().as_micros() as u64;
+    match how {
+        MocapForward::None => None,
+        MocapForward::Odometry => Some(mavlink_map::odometry(
+            s,
+            usec,
+            MavEstimatorType::MAV_ESTIMATOR_TYPE_MOCAP,
+        )),
+        MocapForward::VisionPositionEstimate => {
+            let n = frames::NedState::from_enu(s);
+            let [roll, pitch, yaw] = frames::euler_ned_frd(&n.q);
+            let mut covariance = [0.0f32; 21];
+            covariance[0] = f32::NAN; // unknown
+            Some(MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
+                usec,
+                x: n.p.x as f32,
+                y: n.p.y as f32,
+                z: n.p.z as f32,
+                roll: roll as f32,
+                pitch: pitch as f32,
+                yaw: yaw as f32,
+                covariance,
+                reset_counter: 0,
+            }))
+        }
+    }
+}
