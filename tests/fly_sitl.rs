@@ -1,0 +1,451 @@
+//! `quadpilot fly` against `quadpilot sitl`, both real processes talking MAVLink over UDP on
+//! loopback (issue 7's acceptance): take off, hover and land on PX4 and ArduPilot, in lockstep
+//! and in real time, from the estimator and from Vicon; every failsafe triggered for real
+//! (stale state and a lost link through a proxy that drops datagrams, a NaN policy file, the
+//! geofence, the tilt limit, an injected deadline overrun, an operator kill), each logging its
+//! reason and ending hovering or landed and disarmed; SIGINT landing; the learned policy's
+//! tasks when `policies/mtrl.onnx` exists.
+//!
+//! Most flights run in lockstep (the SITL advances one control period per setpoint), so a
+//! 15 s flight takes a second or two of wall time.
+
+mod fly_rig;
+
+use fly_rig::*;
+use std::time::Duration;
+
+/// A SITL + config for one test. `peer` is where the SITL sends telemetry (the daemon's port,
+/// or a proxy's).
+struct Flight {
+    cfg: ConfigDir,
+    daemon_port: u16,
+    sitl_port: u16,
+    vicon_port: u16,
+}
+
+impl Flight {
+    fn new(test: &str) -> Flight {
+        let cfg = ConfigDir::new(test);
+        let daemon_port = free_port();
+        let sitl_port = free_port();
+        let vicon_port = free_port();
+        cfg.set("quadpilot.toml", "link.connection", &format!("\"udpin:127.0.0.1:{daemon_port}\""))
+            .set("quadpilot.toml", "link.vicon.listen", &format!("\"127.0.0.1:{vicon_port}\""))
+            .set("quadpilot.toml", "fly.trigger", "\"lockstep\"")
+            .set("quadpilot.toml", "fly.controller", "\"classical\"")
+            .set("quadpilot.toml", "fly.task", "\"stabilize\"")
+            .set("quadpilot.toml", "fly.stabilize_entry_s", "0.0")
+            .set("quadpilot.toml", "fly.task_duration_s", "3.0")
+            .set("quadpilot.toml", "fly.stream_before_mode_s", "0.5")
+            .set("quadpilot.toml", "fly.takeoff_settle_s", "0.5")
+            .set("quadpilot.toml", "fly.hover_timeout_s", "1.0")
+            .set("quadpilot.toml", "fly.handover_wait_s", "20.0");
+        Flight {
+            cfg,
+            daemon_port,
+            sitl_port,
+            vicon_port,
+        }
+    }
+
+    fn set(&self, key: &str, value: &str) -> &Self {
+        self.cfg.set("quadpilot.toml", key, value);
+        self
+    }
+
+    fn sitl(&self, extra: &[&str], peer: u16) -> Proc {
+        let mut args: Vec<String> = vec![
+            "sitl".into(),
+            "--config".into(),
+            self.cfg.program().display().to_string(),
+            "--vehicle".into(),
+            self.cfg.path("quadrotor.toml").display().to_string(),
+            "--bind".into(),
+            format!("127.0.0.1:{}", self.sitl_port),
+            "--peer".into(),
+            format!("127.0.0.1:{peer}"),
+            "--truth-log".into(),
+            self.cfg.path("truth.csv").display().to_string(),
+        ];
+        if !extra.iter().any(|a| a.starts_with("--vicon")) {
+            args.push("--vicon".into());
+            args.push("off".into());
+        }
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Proc::spawn("sitl", &self.cfg.dir, &args)
+    }
+
+    fn fly(&self, extra: &[&str]) -> Proc {
+        let mut args: Vec<String> = vec![
+            "fly".into(),
+            "--config".into(),
+            self.cfg.program().display().to_string(),
+            "--log".into(),
+            self.log_path().display().to_string(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Proc::spawn("fly", &self.cfg.dir, &args)
+    }
+
+    fn log_path(&self) -> std::path::PathBuf {
+        self.cfg.path("flight.csv")
+    }
+
+    /// Run the daemon to its end against a SITL sending straight to it; the flight log, the
+    /// truth log and the daemon's exit status.
+    fn run(&self, sitl_args: &[&str], fly_args: &[&str], limit: Duration) -> Outcome {
+        let mut sitl = self.sitl(sitl_args, self.daemon_port);
+        let mut fly = self.fly(fly_args);
+        let status = fly.wait(limit);
+        sitl.terminate(Duration::from_secs(5));
+        self.outcome(status, &fly, &sitl)
+    }
+
+    fn outcome(&self, status: std::process::ExitStatus, fly: &Proc, sitl: &Proc) -> Outcome {
+        Outcome {
+            ok: status.success(),
+            fly_out: fly.output(),
+            sitl_out: sitl.output(),
+            log: flight_log(&self.log_path()),
+            truth: Truth::read(&self.cfg.path("truth.csv")),
+        }
+    }
+}
+
+struct Outcome {
+    ok: bool,
+    fly_out: String,
+    sitl_out: String,
+    log: quadpilot::flightlog::Table,
+    truth: Truth,
+}
+
+impl Outcome {
+    fn context(&self) -> String {
+        format!(
+            "--- fly output ---\n{}\n--- events ---\n{}\n--- sitl output (tail) ---\n{}",
+            self.fly_out,
+            events(&self.log),
+            tail(&self.sitl_out, 30)
+        )
+    }
+
+    fn event(&self, needle: &str) -> bool {
+        !self.log.events_containing(needle).is_empty()
+    }
+
+    /// The vehicle ended disarmed on the ground (SITL truth).
+    fn landed_and_disarmed(&self) -> bool {
+        self.truth.last("armed") == "0" && self.truth.last("on_ground") == "1"
+    }
+
+    fn assert_event(&self, needle: &str) {
+        assert!(self.event(needle), "no event containing {needle:?}\n{}", self.context());
+    }
+}
+
+fn tail(s: &str, n: usize) -> String {
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// A hover flight ends well: took off, held the task height, landed, disarmed.
+fn assert_clean_hover(o: &Outcome) {
+    assert!(o.ok, "the daemon did not end cleanly\n{}", o.context());
+    o.assert_event("takeoff complete");
+    o.assert_event("landed and disarmed");
+    let z = mean_in_phase(&o.log, "pz", "task");
+    assert!((z - 2.0).abs() < 0.15, "hover height {z:.3}\n{}", o.context());
+    assert!(o.landed_and_disarmed(), "SITL truth does not end landed and disarmed\n{}", o.context());
+    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+}
+
+const LIMIT: Duration = Duration::from_secs(60);
+
+#[test]
+fn px4_lockstep_takeoff_hover_land() {
+    let f = Flight::new("px4-hover");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_clean_hover(&o);
+    // The handshake went in the order PX4 needs: setpoints, then OFFBOARD, then arming.
+    let ev = events(&o.log);
+    let streaming = ev.find("phase connecting -> streaming").expect("streaming");
+    let offboard = ev.find("offboard: accepted").expect("offboard acked");
+    let arm = ev.find("arm: accepted").expect("arm acked");
+    assert!(streaming < offboard && offboard < arm, "{ev}");
+    // Setpoints carry hover-ish thrust in the task: the log's thrust against the curve.
+    let thrust = mean_in_phase(&o.log, "thrust_n", "task");
+    assert!((thrust - 0.6 * 9.81).abs() < 0.6, "hover thrust {thrust}");
+}
+
+#[test]
+fn realtime_flight_reaches_the_same_hover_as_lockstep() {
+    let lock = Flight::new("hover-lockstep");
+    let a = lock.run(&["--lockstep"], &[], LIMIT);
+    assert_clean_hover(&a);
+    let real = Flight::new("hover-realtime");
+    real.set("fly.trigger", "\"clock\"");
+    let b = real.run(&["--realtime"], &[], LIMIT);
+    assert_clean_hover(&b);
+    for c in ["px", "py", "pz"] {
+        let (x, y) = (mean_in_phase(&a.log, c, "task"), mean_in_phase(&b.log, c, "task"));
+        assert!((x - y).abs() < 0.05, "{c}: lockstep {x:.3} vs realtime {y:.3}");
+    }
+    // Real time really ran on the wall clock: ticks at the control rate.
+    let t = b.log.f64s("t").unwrap();
+    let span = t.last().unwrap() - t.first().unwrap();
+    let rate = t.len() as f64 / span;
+    assert!((rate - 50.0).abs() < 5.0, "real-time tick rate {rate:.1} Hz");
+}
+
+#[test]
+fn vicon_path_flies_the_same_hover() {
+    let f = Flight::new("vicon-hover");
+    f.set("fly.state_source", "\"vicon\"")
+        .set("fly.forward_mocap", "\"vision_position_estimate\"")
+        .set("fly.mocap.rate_hz", "50.0");
+    f.cfg.set("quadpilot.toml", "sitl.vicon.rate_hz", "50.0");
+    let vicon = format!("--vicon=127.0.0.1:{}", f.vicon_port);
+    let o = f.run(&["--lockstep", &vicon], &[], LIMIT);
+    assert_clean_hover(&o);
+    let src = o.log.events_containing("state Vicon");
+    assert!(!src.is_empty(), "{}", o.context());
+}
+
+#[test]
+fn ardupilot_profile_takeoff_hover_land() {
+    let f = Flight::new("ardupilot-hover");
+    f.set("link.autopilot", "\"ardupilot\"");
+    let o = f.run(&["--lockstep", "--profile", "ardupilot"], &[], LIMIT);
+    assert_clean_hover(&o);
+    o.assert_event("GUIDED_NOGPS");
+}
+
+#[test]
+fn wrong_autopilot_kind_is_refused_by_name() {
+    let f = Flight::new("wrong-stack");
+    f.set("fly.handshake_timeout_s", "2.0");
+    let mut sitl = f.sitl(&["--lockstep", "--profile", "ardupilot"], f.daemon_port);
+    let mut fly = f.fly(&[]);
+    // Never connects: the daemon waits in `connecting`; stop it with SIGINT.
+    std::thread::sleep(Duration::from_millis(1500));
+    fly.signal("INT");
+    let status = fly.wait(Duration::from_secs(10));
+    sitl.terminate(Duration::from_secs(5));
+    let log = flight_log(&f.log_path());
+    assert!(status.success(), "{}", fly.output());
+    assert!(
+        !log.events_containing("is ardupilot but [link] autopilot = px4").is_empty(),
+        "{}",
+        events(&log)
+    );
+    assert!(log.events_containing("arm").iter().all(|(_, e)| !e.contains("arm: accepted")));
+}
+
+// ---- failsafes ---------------------------------------------------------------------------------
+
+/// A failsafe flight: the reason is logged and the vehicle ends landed and disarmed.
+fn assert_failsafe(o: &Outcome, reason: &str) {
+    o.assert_event(reason);
+    assert!(!o.ok, "a failsafe flight exits non-zero\n{}", o.context());
+    assert!(
+        o.fly_out.contains(reason),
+        "the daemon's exit message names the reason {reason:?}\n{}",
+        o.context()
+    );
+    assert!(o.landed_and_disarmed(), "not landed and disarmed\n{}", o.context());
+    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+}
+
+fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool) -> Outcome {
+    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
+    proxy.when_above(1.5, mode);
+    let mut sitl = f.sitl(&["--lockstep"], proxy.sitl_side);
+    let mut fly = f.fly(&[]);
+    let status = fly.wait(LIMIT);
+    if wait_disarm {
+        // The autopilot's own failsafe lands on its own clock: watch its heartbeats.
+        let end = std::time::Instant::now() + Duration::from_secs(30);
+        while proxy.seen().armed && std::time::Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        // ... and let the truth log record a few steps on the ground.
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    sitl.terminate(Duration::from_secs(5));
+    assert_ne!(proxy.mode(), ProxyMode::Pass, "the proxy never triggered");
+    f.outcome(status, &fly, &sitl)
+}
+
+#[test]
+fn failsafe_state_stale_hands_over_and_the_autopilot_lands() {
+    let f = Flight::new("fs-stale");
+    f.set("fly.task_duration_s", "30.0");
+    let o = run_with_proxy(&f, ProxyMode::DropState, false);
+    assert_failsafe(&o, "state stale");
+    o.assert_event("requesting AUTO.LAND");
+    o.assert_event("the autopilot landed and disarmed");
+}
+
+#[test]
+fn failsafe_link_lost_hands_over_and_the_autopilot_lands() {
+    let f = Flight::new("fs-link");
+    f.set("fly.task_duration_s", "30.0").set("fly.handover_wait_s", "2.0");
+    let o = run_with_proxy(&f, ProxyMode::Cut, true);
+    assert_failsafe(&o, "autopilot link lost");
+}
+
+#[test]
+fn failsafe_nan_policy_output_hovers_then_lands() {
+    let f = Flight::new("fs-nan");
+    let policy = f.cfg.path("broken.onnx");
+    write_nan_policy(&policy);
+    f.set("fly.controller", "\"policy\"")
+        .set("fly.policy", &format!("{:?}", policy.display().to_string()));
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "policy output not finite");
+    o.assert_event("authority policy -> hover");
+    o.assert_event("landing");
+    // The NaN never reached the wire: every logged setpoint is finite.
+    for c in ["thrust_norm", "rate_frd_x", "rate_frd_y", "rate_frd_z"] {
+        assert!(o.log.f64s(c).unwrap().iter().all(|x| x.is_finite()), "{c}");
+    }
+}
+
+#[test]
+fn failsafe_geofence_lands() {
+    let f = Flight::new("fs-fence");
+    f.set("fly.stabilize_entry_s", "2.0")
+        .set("fly.stabilize_entry_velocity_mps", "[2.0, 0.0, 0.0]")
+        .set("safety.geofence_max_m", "[1.0, 30.0, 20.0]");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "geofence breach");
+    o.assert_event("authority policy -> land");
+}
+
+#[test]
+fn failsafe_tilt_hovers_then_lands() {
+    let f = Flight::new("fs-tilt");
+    f.set("fly.stabilize_entry_s", "1.0")
+        .set("fly.stabilize_entry_velocity_mps", "[3.0, 0.0, 0.0]")
+        .set("safety.tilt_max_deg", "12.0");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "tilt");
+    o.assert_event("authority policy -> hover");
+}
+
+#[test]
+fn failsafe_deadline_overrun_hovers_then_lands() {
+    let f = Flight::new("fs-overrun");
+    // FAULT INJECTION: every task tick sleeps 30 ms (the period is 20 ms) after 0.5 s.
+    f.set("fly.fault_injection.tick_delay_ms", "30.0")
+        .set("fly.fault_injection.tick_delay_after_s", "0.5")
+        .set("fly.task_duration_s", "10.0");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "deadline overrun");
+    let overruns = o.log.f64s("consecutive_overruns").unwrap();
+    assert!(overruns.iter().any(|&x| x >= 5.0));
+}
+
+#[test]
+fn sigint_hovers_lands_and_disarms() {
+    let f = Flight::new("sigint");
+    f.set("fly.task_duration_s", "60.0");
+    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
+    let mut sitl = f.sitl(&["--lockstep"], proxy.sitl_side);
+    let mut fly = f.fly(&[]);
+    let end = std::time::Instant::now() + Duration::from_secs(30);
+    while proxy.seen().z < 1.9 && std::time::Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    fly.signal("INT");
+    let status = fly.wait(LIMIT);
+    std::thread::sleep(Duration::from_millis(200));
+    sitl.terminate(Duration::from_secs(5));
+    let o = f.outcome(status, &fly, &sitl);
+    assert!(o.ok, "{}", o.context());
+    o.assert_event("operator: Shutdown");
+    o.assert_event("authority policy -> hover");
+    o.assert_event("landed and disarmed");
+    assert!(o.landed_and_disarmed(), "{}", o.context());
+}
+
+/// A policy file whose stabilize branch turns NaN in flight (inf - inf once the height and
+/// z_d are about 2 m) but gives a finite action at the loader's trial observation (all zero).
+fn write_nan_policy(path: &std::path::Path) {
+    use quadpilot::physics::QuadrotorFile;
+    use quadpilot::policy::network::{ActorArch, ActorNetwork, SHARED_OBS};
+    use quadpilot::policy::{export, PolicyMetadata, Provenance};
+    let mut net = ActorNetwork::random("single", 3).unwrap();
+    let ActorArch::Single { actors } = &mut net.arch else {
+        unreachable!()
+    };
+    let l = &mut actors[quadpilot::tasks::TaskKind::Stabilize.index()].layers[0];
+    let n = l.inputs;
+    l.weight[2] = 3e38; // p_z
+    l.weight[SHARED_OBS + 3] = -3e38; // z_d
+    assert_eq!(n, SHARED_OBS + 4);
+    for norm in std::iter::once(&mut net.shared_norm).chain(net.task_norm.iter_mut()) {
+        norm.mean.iter_mut().for_each(|m| *m = 0.0);
+        norm.inv_std.iter_mut().for_each(|s| *s = 1.0);
+    }
+    let q = QuadrotorFile::load_default().unwrap();
+    let meta = PolicyMetadata::new(&net, &q, Provenance::now("single", 0, 3, "test: NaN policy"));
+    export::write(path, &net, &meta).unwrap();
+}
+
+// ---- the learned policy ------------------------------------------------------------------------
+
+fn mtrl() -> Option<std::path::PathBuf> {
+    let p = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("policies/mtrl.onnx");
+    if p.is_file() {
+        Some(p)
+    } else {
+        eprintln!("SKIPPED: policies/mtrl.onnx does not exist yet (the trained policy ships with issue 4)");
+        None
+    }
+}
+
+fn fly_task_with_policy(task: &str) -> Option<Outcome> {
+    let policy = mtrl()?;
+    let f = Flight::new(&format!("policy-{task}"));
+    f.set("fly.controller", "\"policy\"")
+        .set("fly.policy", &format!("{:?}", policy.display().to_string()))
+        .set("fly.task", &format!("\"{task}\""))
+        .set("fly.task_duration_s", "12.0")
+        .set("fly.stabilize_entry_s", "1.0");
+    Some(f.run(&["--lockstep"], &[], LIMIT))
+}
+
+fn metric(o: &Outcome, key: &str) -> f64 {
+    let line = o
+        .fly_out
+        .lines()
+        .find(|l| l.starts_with("{\"task\""))
+        .unwrap_or_else(|| panic!("no metrics line\n{}", o.context()));
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    v[key].as_f64().unwrap_or(f64::NAN)
+}
+
+#[test]
+fn learned_policy_races_a_lap() {
+    let Some(o) = fly_task_with_policy("racing") else { return };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "laps") >= 1.0, "{}", o.context());
+    assert!(metric(&o, "mean_gate_error_m") < 0.5, "{}", o.context());
+}
+
+#[test]
+fn learned_policy_stabilizes() {
+    let Some(o) = fly_task_with_policy("stabilize") else { return };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "t_full_s") < 4.0, "{}", o.context());
+}
+
+#[test]
+fn learned_policy_tracks_velocity() {
+    let Some(o) = fly_task_with_policy("track") else { return };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "velocity_error_mps") < 1.5, "{}", o.context());
+}
