@@ -18,6 +18,10 @@ pub struct VehicleParams {
     pub arm_length: f64,
     /// Maximum thrust of one motor, N.
     pub motor_thrust_max: f64,
+    /// Per-motor factor on `motor_thrust_max` (1 = healthy). The mixer does not know it: a
+    /// weakened motor simply saturates earlier, as a failing ESC or damaged propeller does.
+    /// Used by the SITL's motor-failure fault; every config-built vehicle has `[1; 4]`.
+    pub motor_max_scale: [f64; 4],
     /// First-order motor time constant, s.
     pub motor_time_constant: f64,
     /// Yaw torque per unit thrust, m.
@@ -59,6 +63,7 @@ impl VehicleParams {
             inertia: [0.00250, 0.00251, 0.00432],
             arm_length: 0.15,
             motor_thrust_max: 8.5,
+            motor_max_scale: [1.0; 4],
             motor_time_constant: 0.033,
             yaw_torque_per_thrust: 0.016,
             gravity: 9.81,
@@ -173,12 +178,12 @@ pub fn mix<R: Real>(params: &VehicleParams, thrust: R, torque: [R; 3]) -> [R; 4]
     let tz = torque[2] * R::splat(1.0 / params.yaw_torque_per_thrust);
     let quarter = R::splat(0.25);
     let lo = R::splat(0.0);
-    let hi = R::splat(params.motor_thrust_max);
+    let hi = |i: usize| R::splat(params.motor_thrust_max * params.motor_max_scale[i]);
     [
-        ((thrust - tx - ty - tz) * quarter).clamp(lo, hi),
-        ((thrust + tx + ty - tz) * quarter).clamp(lo, hi),
-        ((thrust + tx - ty + tz) * quarter).clamp(lo, hi),
-        ((thrust - tx + ty + tz) * quarter).clamp(lo, hi),
+        ((thrust - tx - ty - tz) * quarter).clamp(lo, hi(0)),
+        ((thrust + tx + ty - tz) * quarter).clamp(lo, hi(1)),
+        ((thrust + tx - ty + tz) * quarter).clamp(lo, hi(2)),
+        ((thrust - tx + ty + tz) * quarter).clamp(lo, hi(3)),
     ]
 }
 
@@ -368,4 +373,18 @@ pub fn substep<R: Real>(params: &VehicleParams, x: &mut RigidBody<R>, act: &Actu
 pub fn acceleration<R: Real>(params: &VehicleParams, x: &RigidBody<R>) -> [R; 3] {
     let (thrust, _) = wrench_of_motors(params, x.motors);
     linear_acceleration(params, x.q, x.v, thrust)
+}
+
+#[cfg(test)]
+mod motor_scale_tests {
+    use super::*;
+
+    #[test]
+    fn a_weakened_motor_saturates_at_its_scaled_maximum() {
+        let mut p = VehicleParams::paper();
+        p.motor_max_scale = [1.0, 0.25, 1.0, 1.0];
+        let f = mix(&p, 30.0, [0.0; 3]);
+        assert!((f[1] - 0.25 * p.motor_thrust_max).abs() < 1e-12, "{f:?}");
+        assert!((f[0] - 7.5).abs() < 1e-12, "{f:?}");
+    }
 }

@@ -191,6 +191,7 @@ impl QuadrotorFile {
             inertia: v.inertia_kg_m2,
             arm_length: v.arm_length_m,
             motor_thrust_max: v.motor_thrust_max_n,
+            motor_max_scale: [1.0; 4],
             motor_time_constant: v.motor_time_constant_s,
             yaw_torque_per_thrust: v.yaw_torque_per_thrust_m,
             gravity: v.gravity_mps2,
