@@ -1,1 +1,19 @@
-//! MAVLink and motion-capture wire formats and connections.
+//! The wire: MAVLink and motion-capture formats and the connections that carry them. Shared by
+//! the daemon (`fly`) and the flight-controller emulator (`sitl`), so both speak exactly the
+//! same bytes.
+//!
+//! - [`codec`]: MAVLink 2 frames <-> bytes, every bad frame classified (no I/O).
+//! - [`mavlink_map`]: messages <-> domain types (modes, setpoints, state), pure functions.
+//! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
+//! - [`connection`]: connection strings and the tokio transports (UDP, TCP, serial).
+//! - [`vicon`]: the Vicon Tracker UDP Object Stream codec.
+//! - [`LinkConfig`]: the `[link]` section of `config/quadpilot.toml`.
+
+pub mod codec;
+pub mod connection;
+pub mod mavlink_map;
+pub mod thrust_curve;
+pub mod vicon;
+
+mod settings;
+pub use settings::{LinkConfig, ViconInputConfig};
