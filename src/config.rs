@@ -169,6 +169,33 @@ fn key_from_message(message: &str) -> String {
     parts.next().unwrap_or_default().to_string()
 }
 
+/// The program file `config/quadpilot.toml`. Each section's struct lives with the code that
+/// uses it; later sections (`[fly]`, `[safety]`, `[operator]`) are added here by their modules.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProgramFile {
+    pub link: crate::link::LinkConfig,
+    pub sitl: crate::sitl::SitlConfig,
+}
+
+impl Validate for ProgramFile {
+    fn validate(&self, c: &mut Checker, prefix: &str) {
+        self.link.validate(c, &join_key(prefix, "link"));
+        self.sitl.validate(c, &join_key(prefix, "sitl"));
+    }
+}
+
+impl ProgramFile {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        load(path)
+    }
+
+    /// `config/quadpilot.toml` from the default config directory.
+    pub fn load_default() -> Result<Self, ConfigError> {
+        Self::load(&default_config_dir().join("quadpilot.toml"))
+    }
+}
+
 /// Directory that holds `config/`: the working directory, or the crate root in tests.
 pub fn default_config_dir() -> PathBuf {
     let here = PathBuf::from("config");

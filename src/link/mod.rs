@@ -16,4 +16,5 @@ pub mod thrust_curve;
 pub mod vicon;
 
 mod settings;
+pub(crate) use settings::validate_object_name;
 pub use settings::{LinkConfig, ViconInputConfig};

@@ -1,13 +1,280 @@
-//! The MAVLink flight-controller emulator: `quadpilot sitl`.
+//! `quadpilot sitl`: an emulated flight controller on MAVLink, so every flight path can be
+//! tested without a drone. It acts as PX4 (or, with `--profile ardupilot`, ArduCopter) does for
+//! the offboard subset, flying the shared `physics::Quadrotor` of `config/quadrotor.toml`.
+//!
+//! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
+//!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs).
+//! - [`fc_control`]: the autopilot's own hold / land / attitude loops.
+//! - [`vehicle`]: physics plus ground contact, crash detection and airframe faults.
+//! - [`core`]: one deterministic step: setpoints in, physics, telemetry and truth log out.
+//! - [`server`]: sockets and the clock.
+//!
+//! Clock. `lockstep`: simulated time advances exactly one control period (`action.
+//! control_rate_hz` of `quadrotor.toml`, 20 ms) per SET_ATTITUDE_TARGET received — a lost one
+//! (fault injection) still ticks — and each step answers at once with a burst: what the
+//! autopilot announced, the telemetry due at the new simulated time (rates are in simulated
+//! time; ODOMETRY every step), then SYSTEM_TIME as the step's end marker (never lost or
+//! delayed). Commands are answered on arrival without advancing time. Before the first
+//! setpoint time stands still while HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE flow on the
+//! wall clock, so a client can connect, arm and switch modes. When setpoints stop for
+//! `lockstep_idle_timeout_s` of wall time, simulated time runs on at real-time pace (offboard
+//! loss, failsafe landing and disarm happen as they would), until setpoints resume. A client
+//! that answers every burst with one setpoint gets a deterministic flight: same seed and same
+//! inputs, byte-identical truth log. `realtime`: simulated time follows the wall clock in
+//! control periods; the latest setpoint is held.
+
+pub mod autopilot;
+pub mod core;
+pub mod fc_control;
+pub mod server;
+mod settings;
+pub mod vehicle;
+
+pub use settings::{
+    ArduPilotParams, ClockMode, FaultConfig, GroundConfig, LossAction, Px4Params, RatesConfig,
+    SitlConfig, ViconOutputConfig,
+};
+
+use crate::config::{Checker, ProgramFile, Validate};
+use crate::link::mavlink_map::AutopilotKind;
+use crate::physics::QuadrotorFile;
+use anyhow::Context;
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 
 /// Command-line arguments of `quadpilot sitl`.
-#[derive(Debug, clap::Args)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// (not built yet)
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// Program file ([sitl] section).
+    #[arg(long, default_value = "config/quadpilot.toml")]
+    pub config: PathBuf,
+    /// Vehicle file (the emulated vehicle before faults).
+    #[arg(long, default_value = "config/quadrotor.toml")]
+    pub vehicle: PathBuf,
+    /// Flight stack to emulate: px4 or ardupilot.
+    #[arg(long, value_parser = parse_profile)]
+    pub profile: Option<AutopilotKind>,
+    /// Simulated time advances one control period per setpoint received.
+    #[arg(long, conflicts_with = "realtime")]
+    pub lockstep: bool,
+    /// Simulated time follows the wall clock.
+    #[arg(long)]
+    pub realtime: bool,
+    /// UDP address to listen on (overrides sitl.bind); port 0 picks a free one.
+    #[arg(long)]
+    pub bind: Option<String>,
+    /// Send telemetry to this address from the start (repeatable; replaces sitl.peers).
+    #[arg(long = "peer")]
+    pub peers: Vec<String>,
+    /// Send only to addresses that contact the emulator (ignore sitl.peers).
+    #[arg(long, conflicts_with = "peers")]
+    pub no_peers: bool,
+    /// Seed of every random draw (overrides sitl.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Write the true state at every step to this CSV file (overrides sitl.log_path).
+    #[arg(long, value_name = "PATH")]
+    pub truth_log: Option<PathBuf>,
+    /// Vicon Object Stream target IP:PORT, or `off`.
+    #[arg(long)]
+    pub vicon: Option<String>,
+    /// Offboard-loss failsafe: land or hold (overrides sitl.px4.offboard_loss_action).
+    #[arg(long, value_parser = parse_loss_action)]
+    pub offboard_loss: Option<LossAction>,
+    /// Fault injection, KEY=VALUE of [sitl.faults] (repeatable), e.g. loss_uplink=0.1,
+    /// motor_failure=2, mass_scale=1.2, wind_n=[1.0,0.0,0.0].
+    #[arg(long = "fault", value_name = "KEY=VALUE")]
+    pub faults: Vec<String>,
+    /// Stop after this many simulated seconds (the truth log is flushed).
+    #[arg(long)]
+    pub duration_s: Option<f64>,
 }
 
-pub fn run(_args: Args) -> crate::Result<()> {
-    crate::not_built("sitl", "6")
+fn parse_profile(s: &str) -> Result<AutopilotKind, String> {
+    s.parse()
+}
+
+fn parse_loss_action(s: &str) -> Result<LossAction, String> {
+    match s {
+        "land" => Ok(LossAction::Land),
+        "hold" => Ok(LossAction::Hold),
+        _ => Err(format!("{s:?}: allowed land, hold")),
+    }
+}
+
+/// The [sitl] configuration after the command line's overrides, validated.
+pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)> {
+    let program = ProgramFile::load(&args.config)?;
+    let vehicle = QuadrotorFile::load(&args.vehicle)?;
+    let mut cfg = program.sitl;
+    if let Some(p) = args.profile {
+        cfg.profile = p;
+    }
+    if args.lockstep {
+        cfg.clock = ClockMode::Lockstep;
+    }
+    if args.realtime {
+        cfg.clock = ClockMode::Realtime;
+    }
+    if let Some(b) = &args.bind {
+        cfg.bind = b.clone();
+    }
+    if !args.peers.is_empty() {
+        cfg.peers = args.peers.clone();
+    }
+    if args.no_peers {
+        cfg.peers.clear();
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(l) = &args.truth_log {
+        cfg.log_path = Some(l.clone());
+    }
+    match args.vicon.as_deref() {
+        Some("off") => cfg.vicon.rate_hz = 0.0,
+        Some(t) => cfg.vicon.target = t.to_string(),
+        None => {}
+    }
+    if let Some(a) = args.offboard_loss {
+        cfg.px4.offboard_loss_action = a;
+    }
+    for f in &args.faults {
+        cfg.apply_fault_override(f).map_err(anyhow::Error::msg)?;
+    }
+    if let Some(d) = args.duration_s {
+        if !(d > 0.0 && d.is_finite()) {
+            anyhow::bail!("--duration-s {d}: allowed a positive number of seconds");
+        }
+    }
+    let mut c = Checker::new();
+    cfg.validate(&mut c, "sitl");
+    c.into_result(Path::new("quadpilot sitl (config and command line)"))?;
+    Ok((cfg, vehicle))
+}
+
+fn describe_faults(f: &FaultConfig) -> String {
+    let mut parts = Vec::new();
+    if f.loss_uplink > 0.0 || f.loss_downlink > 0.0 {
+        parts.push(format!(
+            "loss up {} down {}",
+            f.loss_uplink, f.loss_downlink
+        ));
+    }
+    if f.delay_uplink_s > 0.0 || f.delay_downlink_s > 0.0 {
+        parts.push(format!(
+            "delay up {} s down {} s",
+            f.delay_uplink_s, f.delay_downlink_s
+        ));
+    }
+    if f.sensor_noise {
+        parts.push("sensor noise".into());
+    }
+    if f.mass_scale != 1.0 || f.thrust_scale != 1.0 || f.inertia_scale != 1.0 {
+        parts.push(format!(
+            "mass x{} thrust x{} inertia x{}",
+            f.mass_scale, f.thrust_scale, f.inertia_scale
+        ));
+    }
+    if f.motor_failure > 0 {
+        parts.push(format!(
+            "motor {} x{} from {} s",
+            f.motor_failure, f.motor_failure_scale, f.motor_failure_at_s
+        ));
+    }
+    if f.wind_n.iter().any(|x| *x != 0.0) || f.gust_n > 0.0 {
+        parts.push(format!("wind {:?} N, gusts {} N", f.wind_n, f.gust_n));
+    }
+    if parts.is_empty() {
+        "none".into()
+    } else {
+        parts.join(", ")
+    }
+}
+
+pub fn run(args: Args) -> crate::Result<()> {
+    let (cfg, vehicle_file) = resolve_config(&args)?;
+    let bind: SocketAddr = cfg.bind.parse().context("sitl.bind")?;
+    let peers: Vec<SocketAddr> = cfg
+        .peers
+        .iter()
+        .map(|p| p.parse())
+        .collect::<Result<_, _>>()
+        .context("sitl.peers")?;
+    let vicon_target: Option<SocketAddr> = if cfg.vicon.rate_hz > 0.0 {
+        Some(cfg.vicon.target.parse().context("sitl.vicon.target")?)
+    } else {
+        None
+    };
+    let mut core = core::SitlCore::new(cfg.clone(), &vehicle_file);
+    if let Some(path) = &cfg.log_path {
+        let f = std::fs::File::create(path)
+            .with_context(|| format!("creating truth log {}", path.display()))?;
+        core.set_log(Box::new(std::io::BufWriter::new(f)))?;
+    }
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let server = server::Server::bind(core, bind, peers, vicon_target, args.duration_s).await?;
+        let addr = server.local_addr()?;
+        let mut o = std::io::stdout().lock();
+        let c = &server.core;
+        writeln!(
+            o,
+            "quadpilot sitl: profile {}, clock {}, control period {:.3} s, seed {}",
+            cfg.profile.name(),
+            cfg.clock.name(),
+            c.dt,
+            cfg.seed
+        )?;
+        let peers: Vec<String> = server.peers().iter().map(|p| p.to_string()).collect();
+        writeln!(
+            o,
+            "mavlink udp {addr} -> {} (and every address that sends to it)",
+            if peers.is_empty() {
+                "-".to_string()
+            } else {
+                peers.join(" ")
+            }
+        )?;
+        match vicon_target {
+            Some(t) => writeln!(
+                o,
+                "vicon udp -> {t} (object {:?}, {} Hz, world {})",
+                cfg.vicon.object,
+                cfg.vicon.rate_hz,
+                cfg.vicon.world.name()
+            )?,
+            None => writeln!(o, "vicon off")?,
+        }
+        writeln!(
+            o,
+            "emulated vehicle: mass {:.3} kg, max thrust {:.2} N, faults: {}",
+            c.vehicle.params().mass,
+            c.vehicle.thrust_max(),
+            describe_faults(&cfg.faults)
+        )?;
+        if cfg.profile == AutopilotKind::Ardupilot && !cfg.ardupilot.thrust_is_thrust() {
+            writeln!(
+                o,
+                "GUID_OPTIONS bit 3 unset: thrust is a climb rate, 0.5 holds altitude"
+            )?;
+        }
+        writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
+        o.flush()?;
+        drop(o);
+        let core = server.run().await?;
+        tracing::info!(
+            t = core.t,
+            steps = core.steps,
+            frames_in = core.stats.frames_in,
+            bad_frames = core.stats.bad_frames,
+            dropped_up = core.stats.dropped_uplink,
+            dropped_down = core.stats.dropped_downlink,
+            "sitl stopped"
+        );
+        Ok::<(), anyhow::Error>(())
+    })
 }

@@ -1,0 +1,623 @@
+//! The emulated flight controller's state machine, as PX4 (or ArduCopter) behaves for the
+//! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life"
+//! (a setpoint stream faster than 2 Hz for 1 s before OFFBOARD or arming in it), offboard loss
+//! after COM_OF_LOSS_T leading to the configured failsafe, the land detector and auto-disarm,
+//! COMMAND_ACK for every command and STATUSTEXT for refusals and failsafes.
+//!
+//! Pure and synchronous: messages and simulated time in, messages and a motor [`Command`] out.
+//! The server does all I/O and decides when time moves.
+
+use super::fc_control::{FcControl, Horizontal, Vertical};
+use super::settings::{ArduPilotParams, LossAction, Px4Params};
+use super::vehicle::VehicleEvent;
+use crate::link::mavlink_map::{
+    self, AttitudeTarget, AutopilotKind, CopterMode, FlightMode, Px4Mode, FORCE_DISARM_MAGIC,
+};
+use crate::link::thrust_curve::ThrustCurve;
+use crate::physics::{Command, QuadState};
+use mavlink::dialects::common::{
+    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState,
+};
+
+/// Fixed facts of the emulated flight controller.
+#[derive(Debug, Clone)]
+pub struct AutopilotConfig {
+    pub kind: AutopilotKind,
+    pub system_id: u8,
+    pub component_id: u8,
+    pub px4: Px4Params,
+    pub ardupilot: ArduPilotParams,
+    pub land_detect_s: f64,
+    /// The emulated vehicle's normalised thrust -> N.
+    pub thrust_curve: ThrustCurve,
+    pub mass: f64,
+    pub gravity: f64,
+    pub thrust_max: f64,
+}
+
+/// Parameters of one command, whichever message carried it.
+#[derive(Debug, Clone, Copy)]
+struct CommandParams {
+    command: MavCmd,
+    p: [f32; 4],
+}
+
+#[derive(Debug, Clone)]
+pub struct Autopilot {
+    cfg: AutopilotConfig,
+    pub mode: FlightMode,
+    pub armed: bool,
+    pub crashed: bool,
+    /// Why the autopilot took over, while it still has.
+    pub failsafe: Option<&'static str>,
+    last_setpoint_t: Option<f64>,
+    stream_start_t: Option<f64>,
+    target: Option<AttitudeTarget>,
+    guided_timed_out: bool,
+    contact_since: Option<f64>,
+    pub landed: bool,
+    landed_since: f64,
+    armed_at: f64,
+    took_off: bool,
+    hold_xy: [f64; 2],
+    hold_z: f64,
+    hold_yaw: f64,
+    fc: FcControl,
+    text_id: u16,
+    /// Messages to send (responses and announcements), drained by the server.
+    pub out: Vec<MavMessage>,
+    /// Human-readable events for the emulator's log.
+    pub events: Vec<String>,
+    /// Setpoints that could not be used (non-finite, broken quaternion).
+    pub bad_setpoints: u64,
+}
+
+impl Autopilot {
+    pub fn new(cfg: AutopilotConfig) -> Self {
+        let mode = match cfg.kind {
+            AutopilotKind::Px4 => FlightMode::Px4(Px4Mode::AutoLoiter),
+            AutopilotKind::Ardupilot => FlightMode::Copter(CopterMode::Stabilize),
+        };
+        let fc = FcControl::new(cfg.mass, cfg.gravity, cfg.thrust_max);
+        Self {
+            cfg,
+            mode,
+            armed: false,
+            crashed: false,
+            failsafe: None,
+            last_setpoint_t: None,
+            stream_start_t: None,
+            target: None,
+            guided_timed_out: false,
+            contact_since: Some(0.0),
+            landed: true,
+            landed_since: 0.0,
+            armed_at: 0.0,
+            took_off: false,
+            hold_xy: [0.0; 2],
+            hold_z: 0.0,
+            hold_yaw: 0.0,
+            fc,
+            text_id: 0,
+            out: Vec::with_capacity(16),
+            events: Vec::new(),
+            bad_setpoints: 0,
+        }
+    }
+
+    pub fn kind(&self) -> AutopilotKind {
+        self.cfg.kind
+    }
+
+    fn px4(&self) -> bool {
+        self.cfg.kind == AutopilotKind::Px4
+    }
+
+    fn text(&mut self, severity: MavSeverity, text: &str) {
+        self.text_id = self.text_id.wrapping_add(1).max(1);
+        self.out
+            .extend(mavlink_map::statustext(severity, text, self.text_id));
+        self.events.push(format!("STATUSTEXT {severity:?}: {text}"));
+    }
+
+    pub fn heartbeat(&self) -> MavMessage {
+        mavlink_map::heartbeat(self.mode, self.armed, self.system_status())
+    }
+
+    pub fn system_status(&self) -> MavState {
+        if self.crashed {
+            MavState::MAV_STATE_EMERGENCY
+        } else if self.failsafe.is_some() {
+            MavState::MAV_STATE_CRITICAL
+        } else if self.armed {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        }
+    }
+
+    pub fn landed_state(&self) -> MavLandedState {
+        if self.landed {
+            MavLandedState::MAV_LANDED_STATE_ON_GROUND
+        } else if self.is_land_mode() {
+            MavLandedState::MAV_LANDED_STATE_LANDING
+        } else {
+            MavLandedState::MAV_LANDED_STATE_IN_AIR
+        }
+    }
+
+    fn is_land_mode(&self) -> bool {
+        matches!(
+            self.mode,
+            FlightMode::Px4(Px4Mode::AutoLand) | FlightMode::Copter(CopterMode::Land)
+        )
+    }
+
+    /// Is the offboard stream alive and old enough for OFFBOARD (PX4's proof of life)?
+    pub fn offboard_available(&self, t: f64) -> bool {
+        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
+        match (self.last_setpoint_t, self.stream_start_t) {
+            (Some(last), Some(start)) => {
+                t - last <= gap + 1e-9 && t - start >= self.cfg.px4.offboard_min_duration_s - 1e-9
+            }
+            _ => false,
+        }
+    }
+
+    /// A SET_ATTITUDE_TARGET reaching the autopilot at `t` (after any injected delay).
+    pub fn on_setpoint(&mut self, t: f64, m: &mavlink::dialects::common::SET_ATTITUDE_TARGET_DATA) {
+        if m.target_system != self.cfg.system_id && m.target_system != 0 {
+            return;
+        }
+        let parsed = match mavlink_map::parse_set_attitude_target(m) {
+            Ok(p) => p,
+            Err(e) => {
+                self.bad_setpoints += 1;
+                if self.bad_setpoints == 1 || self.bad_setpoints.is_multiple_of(100) {
+                    self.events.push(format!("setpoint refused: {e}"));
+                }
+                return;
+            }
+        };
+        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
+        match self.last_setpoint_t {
+            Some(last) if t - last <= gap + 1e-9 => {}
+            _ => self.stream_start_t = Some(t),
+        }
+        self.last_setpoint_t = Some(t);
+        let mut target = parsed;
+        if target.throttle.is_none() {
+            // THROTTLE_IGNORE keeps the thrust the last setpoint asked for.
+            target.throttle = self.target.and_then(|p| p.throttle);
+        }
+        self.target = Some(target);
+        if self.guided_timed_out {
+            self.guided_timed_out = false;
+            self.events.push("GUIDED setpoints resumed".into());
+        }
+    }
+
+    /// Any message other than a setpoint, from system `src_sys`.
+    pub fn handle(&mut self, t: f64, msg: &MavMessage, src_sys: u8, src_comp: u8, est: &QuadState) {
+        let ours = |ts: u8| ts == self.cfg.system_id || ts == 0;
+        match msg {
+            MavMessage::COMMAND_LONG(c) if ours(c.target_system) => {
+                let cp = CommandParams {
+                    command: c.command,
+                    p: [c.param1, c.param2, c.param3, c.param4],
+                };
+                self.command(t, cp, src_sys, src_comp, est);
+            }
+            MavMessage::COMMAND_INT(c) if ours(c.target_system) => {
+                let cp = CommandParams {
+                    command: c.command,
+                    p: [c.param1, c.param2, c.param3, c.param4],
+                };
+                self.command(t, cp, src_sys, src_comp, est);
+            }
+            #[allow(deprecated)]
+            MavMessage::SET_MODE(m) if ours(m.target_system) => {
+                let result = match mavlink_map::parse_set_mode_message(self.cfg.kind, m) {
+                    Ok(mode) => self.request_mode(t, mode, est),
+                    Err(e) => {
+                        self.events.push(format!("SET_MODE refused: {e}"));
+                        MavResult::MAV_RESULT_DENIED
+                    }
+                };
+                self.ack(MavCmd::MAV_CMD_DO_SET_MODE, result, src_sys, src_comp);
+            }
+            _ => {}
+        }
+    }
+
+    fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
+        self.out
+            .push(mavlink_map::command_ack(command, result, sys, comp));
+        self.events
+            .push(format!("COMMAND_ACK {command:?} -> {result:?}"));
+    }
+
+    fn command(&mut self, t: f64, c: CommandParams, sys: u8, comp: u8, est: &QuadState) {
+        let result = match c.command {
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => self.arm_disarm(t, c.p, est),
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                let long = mavlink::dialects::common::COMMAND_LONG_DATA {
+                    command: c.command,
+                    param1: c.p[0],
+                    param2: c.p[1],
+                    param3: c.p[2],
+                    param4: c.p[3],
+                    ..Default::default()
+                };
+                match mavlink_map::parse_set_mode_command(self.cfg.kind, &long) {
+                    Ok(mode) => self.request_mode(t, mode, est),
+                    Err(e) => {
+                        self.events.push(format!("DO_SET_MODE refused: {e}"));
+                        MavResult::MAV_RESULT_DENIED
+                    }
+                }
+            }
+            MavCmd::MAV_CMD_NAV_LAND => {
+                let land = match self.cfg.kind {
+                    AutopilotKind::Px4 => FlightMode::Px4(Px4Mode::AutoLand),
+                    AutopilotKind::Ardupilot => FlightMode::Copter(CopterMode::Land),
+                };
+                self.request_mode(t, land, est)
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        };
+        self.ack(c.command, result, sys, comp);
+    }
+
+    fn rejected(&self) -> MavResult {
+        // PX4 answers a refused arming or mode change "temporarily rejected", ArduPilot "failed".
+        if self.px4() {
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        } else {
+            MavResult::MAV_RESULT_FAILED
+        }
+    }
+
+    fn arm_disarm(&mut self, t: f64, p: [f32; 4], est: &QuadState) -> MavResult {
+        if p[0] == 1.0 {
+            if self.armed {
+                return MavResult::MAV_RESULT_ACCEPTED;
+            }
+            if let Some(reason) = self.arming_refusal(t) {
+                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, &reason);
+                return self.rejected();
+            }
+            self.armed = true;
+            self.armed_at = t;
+            self.took_off = false;
+            self.failsafe = None;
+            self.fc.reset();
+            self.set_hold(est);
+            let msg = if self.px4() {
+                "Armed by external command"
+            } else {
+                "Arming motors"
+            };
+            self.text(MavSeverity::MAV_SEVERITY_INFO, msg);
+            MavResult::MAV_RESULT_ACCEPTED
+        } else if p[0] == 0.0 {
+            if !self.armed {
+                return MavResult::MAV_RESULT_ACCEPTED;
+            }
+            let force = p[1] == FORCE_DISARM_MAGIC;
+            if !force && !self.landed {
+                let msg = if self.px4() {
+                    "Disarming denied: not landed"
+                } else {
+                    "Disarm: not landed"
+                };
+                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, msg);
+                return self.rejected();
+            }
+            let msg = if force {
+                "Disarmed by external command (forced)"
+            } else if self.px4() {
+                "Disarmed by external command"
+            } else {
+                "Disarming motors"
+            };
+            self.disarm(msg);
+            MavResult::MAV_RESULT_ACCEPTED
+        } else {
+            MavResult::MAV_RESULT_DENIED
+        }
+    }
+
+    fn arming_refusal(&self, t: f64) -> Option<String> {
+        let px4 = self.px4();
+        if self.crashed {
+            return Some(if px4 {
+                "Arming denied: crash detected, reboot required".into()
+            } else {
+                "PreArm: Crash detected".into()
+            });
+        }
+        if !self.landed {
+            return Some(if px4 {
+                "Arming denied: not landed".into()
+            } else {
+                "Arm: Not landed".into()
+            });
+        }
+        match self.mode {
+            FlightMode::Px4(Px4Mode::Offboard) if !self.offboard_available(t) => {
+                Some("Arming denied: No offboard signal".into())
+            }
+            FlightMode::Px4(
+                Px4Mode::AutoLand | Px4Mode::AutoRtl | Px4Mode::AutoTakeoff | Px4Mode::Other { .. },
+            ) => Some("Arming denied: Mode not suitable for arming".into()),
+            FlightMode::Copter(CopterMode::Land | CopterMode::Rtl | CopterMode::Other(_)) => {
+                Some("Arm: Mode not armable".into())
+            }
+            _ => None,
+        }
+    }
+
+    fn disarm(&mut self, why: &str) {
+        self.armed = false;
+        self.failsafe = None;
+        self.text(MavSeverity::MAV_SEVERITY_INFO, why);
+    }
+
+    fn supported(&self, mode: FlightMode) -> bool {
+        matches!(
+            mode,
+            FlightMode::Px4(
+                Px4Mode::Manual
+                    | Px4Mode::Stabilized
+                    | Px4Mode::Altctl
+                    | Px4Mode::Posctl
+                    | Px4Mode::AutoLoiter
+                    | Px4Mode::AutoLand
+                    | Px4Mode::Offboard
+            ) | FlightMode::Copter(
+                CopterMode::Stabilize
+                    | CopterMode::AltHold
+                    | CopterMode::Loiter
+                    | CopterMode::PosHold
+                    | CopterMode::Brake
+                    | CopterMode::Land
+                    | CopterMode::Guided
+                    | CopterMode::GuidedNoGps
+            )
+        ) && mode.autopilot() == self.cfg.kind
+    }
+
+    fn request_mode(&mut self, t: f64, mode: FlightMode, est: &QuadState) -> MavResult {
+        if !self.supported(mode) {
+            let msg = if self.px4() {
+                format!("Switching to mode '{}' is not supported", mode.name())
+            } else {
+                "Flight mode change failed".to_string()
+            };
+            self.text(MavSeverity::MAV_SEVERITY_CRITICAL, &msg);
+            return self.rejected();
+        }
+        if mode == FlightMode::Px4(Px4Mode::Offboard) && !self.offboard_available(t) {
+            self.text(
+                MavSeverity::MAV_SEVERITY_CRITICAL,
+                "Switching to Offboard denied: No offboard signal",
+            );
+            return self.rejected();
+        }
+        if mode != self.mode {
+            self.events
+                .push(format!("mode {} -> {}", self.mode.name(), mode.name()));
+            self.mode = mode;
+            self.fc.reset();
+            self.set_hold(est);
+        }
+        self.failsafe = None;
+        MavResult::MAV_RESULT_ACCEPTED
+    }
+
+    fn set_hold(&mut self, est: &QuadState) {
+        self.hold_xy = [est.p.x, est.p.y];
+        self.hold_z = est.p.z;
+        let (_, _, yaw) = est.q.euler_angles();
+        self.hold_yaw = yaw;
+    }
+
+    /// The motor command for the next `dt`, from the estimator's view `est` at time `t`.
+    /// Runs the offboard-loss failsafe and ArduPilot's guided timeout first.
+    pub fn control(&mut self, t: f64, dt: f64, est: &QuadState) -> Command<f64> {
+        let idle = Command {
+            thrust: 0.0,
+            rates: [0.0; 3],
+        };
+        if !self.armed || self.crashed {
+            return idle;
+        }
+        let age = self.last_setpoint_t.map(|l| t - l).unwrap_or(f64::INFINITY);
+        if self.mode.is_offboard() {
+            if self.px4() && age > self.cfg.px4.com_of_loss_t_s {
+                self.offboard_lost(est);
+            } else if !self.px4()
+                && age > self.cfg.ardupilot.guid_timeout_s
+                && !self.guided_timed_out
+            {
+                // ArduCopter: no mode change and no message; it levels and holds altitude.
+                self.guided_timed_out = true;
+                self.fc.reset();
+                self.set_hold(est);
+                self.events
+                    .push("GUIDED timeout: levelling, holding altitude".into());
+            }
+        }
+        if self.mode.is_offboard() {
+            if self.guided_timed_out {
+                return self.fc.command(
+                    est,
+                    Horizontal::Level,
+                    Vertical::ClimbRate(0.0),
+                    self.hold_yaw,
+                    dt,
+                );
+            }
+            return match self.target {
+                Some(tg) => self.offboard_command(&tg, est, dt),
+                None => idle,
+            };
+        }
+        if self.landed && !matches!(self.mode, FlightMode::Px4(Px4Mode::Offboard)) {
+            // Armed on the ground in an autopilot mode: spin at idle, do not take off.
+            return idle;
+        }
+        let land_speed = if self.px4() {
+            self.cfg.px4.land_speed_mps
+        } else {
+            self.cfg.ardupilot.land_speed_mps
+        };
+        let (h, v) = match self.mode {
+            FlightMode::Px4(Px4Mode::AutoLand) | FlightMode::Copter(CopterMode::Land) => (
+                Horizontal::HoldPosition(self.hold_xy),
+                Vertical::ClimbRate(-land_speed),
+            ),
+            FlightMode::Px4(Px4Mode::Altctl | Px4Mode::Stabilized | Px4Mode::Manual)
+            | FlightMode::Copter(CopterMode::AltHold | CopterMode::Stabilize) => {
+                (Horizontal::Level, Vertical::HoldAltitude(self.hold_z))
+            }
+            _ => (
+                Horizontal::HoldPosition(self.hold_xy),
+                Vertical::HoldAltitude(self.hold_z),
+            ),
+        };
+        self.fc.command(est, h, v, self.hold_yaw, dt)
+    }
+
+    fn offboard_command(&mut self, tg: &AttitudeTarget, est: &QuadState, dt: f64) -> Command<f64> {
+        let rates = match tg.attitude {
+            Some(q_d) => FcControl::attitude_rates(&est.q, &q_d),
+            None => tg.rates_flu.map(|r| r.unwrap_or(0.0)),
+        };
+        let u = tg.throttle.unwrap_or(0.0);
+        let thrust = if self.px4() || self.cfg.ardupilot.thrust_is_thrust() {
+            self.cfg.thrust_curve.thrust(u)
+        } else {
+            // ArduCopter without GUID_OPTIONS bit 3: thrust is a climb rate around 0.5.
+            let a = &self.cfg.ardupilot;
+            let u = u.clamp(0.0, 1.0);
+            let vz = if u >= 0.5 {
+                (u - 0.5) * 2.0 * a.wpnav_speed_up_mps
+            } else {
+                (u - 0.5) * 2.0 * a.wpnav_speed_dn_mps
+            };
+            self.fc.climb_rate_thrust(est, vz, dt)
+        };
+        Command { thrust, rates }
+    }
+
+    fn offboard_lost(&mut self, est: &QuadState) {
+        let (mode, text, why) = match self.cfg.px4.offboard_loss_action {
+            LossAction::Land => (
+                Px4Mode::AutoLand,
+                "No offboard signal, failsafe: Land",
+                "offboard signal lost: land",
+            ),
+            LossAction::Hold => (
+                Px4Mode::AutoLoiter,
+                "No offboard signal, failsafe: Hold",
+                "offboard signal lost: hold",
+            ),
+        };
+        self.events.push(format!(
+            "failsafe: {why} (mode {} -> {})",
+            self.mode.name(),
+            mode.name()
+        ));
+        self.mode = FlightMode::Px4(mode);
+        self.fc.reset();
+        self.set_hold(est);
+        self.failsafe = Some(why);
+        self.text(MavSeverity::MAV_SEVERITY_CRITICAL, text);
+    }
+
+    /// After the physics step ending at `t`: land detector, auto-disarm, crash handling.
+    pub fn after_step(&mut self, t: f64, on_ground: bool, events: &[VehicleEvent]) {
+        for e in events {
+            match e {
+                VehicleEvent::Crash {
+                    vertical_speed,
+                    tilt_deg,
+                } => {
+                    self.crashed = true;
+                    self.events.push(format!(
+                        "CRASH: ground contact at {vertical_speed:.2} m/s down, tilt {tilt_deg:.0} deg"
+                    ));
+                    if self.armed {
+                        self.armed = false;
+                    }
+                    self.text(
+                        MavSeverity::MAV_SEVERITY_EMERGENCY,
+                        "Crash detected, motors stopped",
+                    );
+                }
+                VehicleEvent::Touchdown { vertical_speed } => {
+                    self.events
+                        .push(format!("touchdown at {vertical_speed:.2} m/s"));
+                }
+                VehicleEvent::Takeoff => self.events.push("lift-off".into()),
+                VehicleEvent::MotorFailed { motor, scale } => self
+                    .events
+                    .push(format!("fault: motor {motor} maximum thrust x{scale}")),
+                VehicleEvent::GustStart { force_n } => self.events.push(format!(
+                    "fault: gust [{:.2}, {:.2}, {:.2}] N",
+                    force_n[0], force_n[1], force_n[2]
+                )),
+            }
+        }
+        if on_ground {
+            let since = *self.contact_since.get_or_insert(t);
+            if !self.landed && t - since >= self.cfg.land_detect_s - 1e-9 {
+                self.landed = true;
+                self.landed_since = t;
+                if self.px4() {
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, "Landing detected");
+                } else {
+                    self.events.push("land complete".into());
+                }
+            }
+        } else {
+            self.contact_since = None;
+            if self.landed {
+                self.landed = false;
+                if self.armed {
+                    self.took_off = true;
+                }
+                if self.px4() {
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, "Takeoff detected");
+                }
+            }
+        }
+        if self.armed && self.landed {
+            self.auto_disarm(t);
+        }
+    }
+
+    fn auto_disarm(&mut self, t: f64) {
+        let since_landing = t - self.landed_since.max(self.armed_at);
+        if self.px4() {
+            let p = &self.cfg.px4;
+            if self.took_off && p.com_disarm_land_s > 0.0 && since_landing >= p.com_disarm_land_s {
+                self.disarm("Disarmed by landing");
+            } else if !self.took_off
+                && p.com_disarm_prflt_s > 0.0
+                && t - self.armed_at >= p.com_disarm_prflt_s
+            {
+                self.disarm("Disarmed by auto preflight disarming");
+            }
+        } else {
+            let a = &self.cfg.ardupilot;
+            if self.is_land_mode() && self.took_off {
+                self.disarm("Disarming motors");
+            } else if a.disarm_delay_s > 0.0 && since_landing >= a.disarm_delay_s {
+                self.disarm("Disarming motors");
+            }
+        }
+    }
+}

@@ -1,0 +1,445 @@
+//! The emulator's deterministic part: one simulated flight controller and vehicle, advanced in
+//! control periods, taking decoded frames in and putting messages to send out. No sockets and
+//! no clocks here — the server decides when a step happens — so a seed and the sequence of
+//! incoming frames fix every byte of the truth log.
+//!
+//! Random draws come from separate seeded streams (uplink loss, downlink loss, wall-clock
+//! status messages, sensor noise, gusts), so heartbeats sent on the wall clock while lockstep
+//! waits can never shift the draws that shape the flight.
+
+use super::autopilot::{Autopilot, AutopilotConfig};
+use super::settings::{ClockMode, SitlConfig};
+use super::vehicle::{EmulatedVehicle, VehicleEvent};
+use crate::link::codec::Frame;
+use crate::link::mavlink_map;
+use crate::link::thrust_curve::ThrustCurve;
+use crate::link::vicon::{self, ViconObject};
+use crate::physics::sensors::SensorModel;
+use crate::physics::{Command, QuadrotorFile};
+use mavlink::dialects::common::{MavEstimatorType, MavMessage, SET_ATTITUDE_TARGET_DATA};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::collections::VecDeque;
+use std::io::Write;
+
+/// Telemetry streams scheduled in simulated time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StreamKind {
+    Heartbeat,
+    SysStatus,
+    ExtendedSysState,
+    Attitude,
+    AttitudeQuaternion,
+    LocalPositionNed,
+    Odometry,
+    HighresImu,
+}
+
+impl StreamKind {
+    /// State telemetry is what the downlink delay applies to.
+    fn is_state(self) -> bool {
+        !matches!(
+            self,
+            StreamKind::Heartbeat | StreamKind::SysStatus | StreamKind::ExtendedSysState
+        )
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Stream {
+    kind: StreamKind,
+    period: f64,
+    next_t: f64,
+}
+
+/// Counters the server reports and SYS_STATUS carries.
+#[derive(Debug, Clone, Default)]
+pub struct CoreStats {
+    pub frames_in: u64,
+    pub setpoints: u64,
+    pub dropped_uplink: u64,
+    pub dropped_downlink: u64,
+    pub sent_downlink: u64,
+    pub bad_frames: u64,
+}
+
+/// What the server must do after a frame was taken in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Intake {
+    /// A SET_ATTITUDE_TARGET (kept or lost): in lockstep, advance one step.
+    Setpoint,
+    Other,
+}
+
+pub struct SitlCore {
+    pub cfg: SitlConfig,
+    pub dt: f64,
+    pub t: f64,
+    pub steps: u64,
+    pub vehicle: EmulatedVehicle,
+    pub autopilot: Autopilot,
+    sensors: SensorModel,
+    gravity: f64,
+    streams: Vec<Stream>,
+    rng_up: StdRng,
+    rng_down: StdRng,
+    rng_wall: StdRng,
+    uplink: VecDeque<(f64, SET_ATTITUDE_TARGET_DATA)>,
+    downlink: VecDeque<(f64, MavMessage)>,
+    vehicle_events: Vec<VehicleEvent>,
+    log: Option<Box<dyn Write + Send>>,
+    vicon_next_t: f64,
+    vicon_frame: u32,
+    last_cmd: Command<f64>,
+    /// What the autopilot's estimator believes now (noise and latency of `[sensors]`).
+    est: crate::physics::QuadState,
+    pub stats: CoreStats,
+    /// Hover throttle of the emulated vehicle on its own thrust curve.
+    pub hover_throttle: f64,
+}
+
+/// Messages and datagrams produced by one call.
+#[derive(Debug, Default)]
+pub struct Outbox {
+    pub mavlink: Vec<MavMessage>,
+    pub vicon: Option<Vec<u8>>,
+}
+
+impl SitlCore {
+    pub fn new(cfg: SitlConfig, vehicle_file: &QuadrotorFile) -> Self {
+        let nominal = vehicle_file.params();
+        let dt = vehicle_file.control_dt();
+        let vehicle = EmulatedVehicle::new(
+            &nominal,
+            &cfg.faults,
+            &cfg.ground,
+            cfg.start_xy_m,
+            cfg.start_yaw_deg.to_radians(),
+            cfg.seed,
+        );
+        let factor = match cfg.profile {
+            crate::link::mavlink_map::AutopilotKind::Px4 => cfg.thrust_model_factor,
+            // ArduCopter linearises thrust itself (MOT_THST_EXPO).
+            crate::link::mavlink_map::AutopilotKind::Ardupilot => 0.0,
+        };
+        let curve = ThrustCurve::new(vehicle.thrust_max(), factor);
+        let hover_throttle = curve.throttle(vehicle.hover_thrust());
+        let autopilot = Autopilot::new(AutopilotConfig {
+            kind: cfg.profile,
+            system_id: cfg.system_id,
+            component_id: cfg.component_id,
+            px4: cfg.px4.clone(),
+            ardupilot: cfg.ardupilot.clone(),
+            land_detect_s: cfg.ground.land_detect_s,
+            thrust_curve: curve,
+            mass: vehicle.params().mass,
+            gravity: vehicle.params().gravity,
+            thrust_max: vehicle.thrust_max(),
+        });
+        let mut sensor_cfg = vehicle_file.sensors.clone();
+        sensor_cfg.noise = cfg.faults.sensor_noise;
+        let r = &cfg.rates;
+        let streams = [
+            (StreamKind::Heartbeat, r.heartbeat_hz),
+            (StreamKind::SysStatus, r.sys_status_hz),
+            (StreamKind::ExtendedSysState, r.extended_sys_state_hz),
+            (StreamKind::Attitude, r.attitude_hz),
+            (StreamKind::AttitudeQuaternion, r.attitude_quaternion_hz),
+            (StreamKind::LocalPositionNed, r.local_position_ned_hz),
+            (StreamKind::HighresImu, r.highres_imu_hz),
+            (StreamKind::Odometry, r.odometry_hz),
+        ]
+        .into_iter()
+        .filter(|(_, hz)| *hz > 0.0)
+        .map(|(kind, hz)| Stream {
+            kind,
+            period: 1.0 / hz,
+            next_t: 0.0,
+        })
+        .collect();
+        let seed = cfg.seed;
+        Self {
+            dt,
+            t: 0.0,
+            steps: 0,
+            gravity: nominal.gravity,
+            sensors: SensorModel::new(sensor_cfg, seed ^ 0x5345_4e53),
+            streams,
+            rng_up: StdRng::seed_from_u64(seed ^ 0x5550),
+            rng_down: StdRng::seed_from_u64(seed ^ 0x444f_574e),
+            rng_wall: StdRng::seed_from_u64(seed ^ 0x5741_4c4c),
+            uplink: VecDeque::with_capacity(64),
+            downlink: VecDeque::with_capacity(256),
+            vehicle_events: Vec::with_capacity(8),
+            log: None,
+            vicon_next_t: 0.0,
+            vicon_frame: 0,
+            last_cmd: Command {
+                thrust: 0.0,
+                rates: [0.0; 3],
+            },
+            stats: CoreStats::default(),
+            est: vehicle.state(),
+            hover_throttle,
+            vehicle,
+            autopilot,
+            cfg,
+        }
+    }
+
+    /// Write the truth log (CSV, one row per step) to `w`.
+    pub fn set_log(&mut self, mut w: Box<dyn Write + Send>) -> std::io::Result<()> {
+        writeln!(
+            w,
+            "step,t,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,m0,m1,m2,m3,\
+             cmd_thrust,cmd_wx,cmd_wy,cmd_wz,mode,armed,on_ground,crashed"
+        )?;
+        self.log = Some(w);
+        Ok(())
+    }
+
+    pub fn flush_log(&mut self) -> std::io::Result<()> {
+        match &mut self.log {
+            Some(w) => w.flush(),
+            None => Ok(()),
+        }
+    }
+
+    fn lose(rng: &mut StdRng, p: f64) -> bool {
+        p > 0.0 && rng.random::<f64>() < p
+    }
+
+    /// Take in one decoded frame at the current simulated time.
+    pub fn intake(&mut self, frame: &Frame) -> Intake {
+        self.stats.frames_in += 1;
+        let lost = Self::lose(&mut self.rng_up, self.cfg.faults.loss_uplink);
+        if let MavMessage::SET_ATTITUDE_TARGET(sp) = &frame.msg {
+            self.stats.setpoints += 1;
+            if lost {
+                self.stats.dropped_uplink += 1;
+            } else {
+                self.uplink
+                    .push_back((self.t + self.cfg.faults.delay_uplink_s, sp.clone()));
+            }
+            return Intake::Setpoint;
+        }
+        if lost {
+            self.stats.dropped_uplink += 1;
+            return Intake::Other;
+        }
+        let est = self.est;
+        self.autopilot.handle(
+            self.t,
+            &frame.msg,
+            frame.header.system_id as u8,
+            frame.header.component_id,
+            &est,
+        );
+        Intake::Other
+    }
+
+    /// Messages the autopilot produced outside a step (command answers), through downlink loss.
+    pub fn drain_responses(&mut self, out: &mut Outbox) {
+        for m in self.autopilot.out.drain(..) {
+            if Self::lose(&mut self.rng_down, self.cfg.faults.loss_downlink) {
+                self.stats.dropped_downlink += 1;
+            } else {
+                out.mavlink.push(m);
+            }
+        }
+    }
+
+    /// Log lines the autopilot produced, for the server's logger.
+    pub fn drain_events(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.autopilot.events)
+    }
+
+    /// Advance one control period and produce this step's telemetry.
+    pub fn step(&mut self, out: &mut Outbox) {
+        while let Some((release, _)) = self.uplink.front() {
+            if *release > self.t + 1e-9 {
+                break;
+            }
+            let (_, sp) = self.uplink.pop_front().expect("checked non-empty");
+            self.autopilot.on_setpoint(self.t, &sp);
+        }
+        let est = self.est;
+        let cmd = self.autopilot.control(self.t, self.dt, &est);
+        self.last_cmd = cmd;
+        self.vehicle_events.clear();
+        self.vehicle.step(&cmd, self.dt, &mut self.vehicle_events);
+        self.steps += 1;
+        self.t = self.steps as f64 * self.dt;
+        self.vehicle.quad.t = self.t;
+        let truth = self.vehicle.state();
+        self.est = self.sensors.observe(&truth);
+        let events = std::mem::take(&mut self.vehicle_events);
+        self.autopilot
+            .after_step(self.t, self.vehicle.on_ground, &events);
+        self.vehicle_events = events;
+        self.write_log_row();
+        self.telemetry(out);
+    }
+
+    fn write_log_row(&mut self) {
+        let Some(w) = &mut self.log else { return };
+        let b = &self.vehicle.quad.body;
+        let c = &self.last_cmd;
+        let ap = &self.autopilot;
+        let r = writeln!(
+            w,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            self.steps,
+            self.t,
+            b.p[0],
+            b.p[1],
+            b.p[2],
+            b.q[0],
+            b.q[1],
+            b.q[2],
+            b.q[3],
+            b.v[0],
+            b.v[1],
+            b.v[2],
+            b.w[0],
+            b.w[1],
+            b.w[2],
+            b.motors[0],
+            b.motors[1],
+            b.motors[2],
+            b.motors[3],
+            c.thrust,
+            c.rates[0],
+            c.rates[1],
+            c.rates[2],
+            ap.mode.name(),
+            ap.armed as u8,
+            self.vehicle.on_ground as u8,
+            self.vehicle.crashed as u8
+        );
+        if let Err(e) = r {
+            tracing::error!("truth log write failed, log stopped: {e}");
+            self.log = None;
+        }
+    }
+
+    fn build(&self, kind: StreamKind, est: &crate::physics::QuadState) -> MavMessage {
+        let ms = (self.t * 1000.0).round() as u32;
+        let us = (self.t * 1e6).round() as u64;
+        match kind {
+            StreamKind::Heartbeat => self.autopilot.heartbeat(),
+            StreamKind::SysStatus => self.sys_status(),
+            StreamKind::ExtendedSysState => {
+                mavlink_map::extended_sys_state(self.autopilot.landed_state())
+            }
+            StreamKind::Attitude => mavlink_map::attitude(est, ms),
+            StreamKind::AttitudeQuaternion => mavlink_map::attitude_quaternion(est, ms),
+            StreamKind::LocalPositionNed => mavlink_map::local_position_ned(est, ms),
+            StreamKind::HighresImu => mavlink_map::highres_imu(est, self.gravity, us),
+            StreamKind::Odometry => {
+                mavlink_map::odometry(est, us, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT)
+            }
+        }
+    }
+
+    fn sys_status(&self) -> MavMessage {
+        let total = self.stats.sent_downlink + self.stats.dropped_downlink;
+        let drop = if total == 0 {
+            0
+        } else {
+            (10_000 * self.stats.dropped_downlink / total).min(10_000) as u16
+        };
+        mavlink_map::sys_status(
+            16_200,
+            100,
+            drop,
+            self.stats.bad_frames.min(u16::MAX as u64) as u16,
+        )
+    }
+
+    fn telemetry(&mut self, out: &mut Outbox) {
+        let t = self.t;
+        let est = crate::physics::QuadState { t, ..self.est };
+        let delay = self.cfg.faults.delay_downlink_s;
+        // Everything the autopilot announced during the step goes first.
+        let announced: Vec<MavMessage> = self.autopilot.out.drain(..).collect();
+        for m in announced {
+            self.send_down(m, out);
+        }
+        let lockstep = self.cfg.clock == ClockMode::Lockstep;
+        for i in 0..self.streams.len() {
+            let s = self.streams[i];
+            if t + 1e-9 < s.next_t && !(lockstep && s.kind == StreamKind::Odometry) {
+                continue;
+            }
+            let mut next = s.next_t + s.period;
+            if next <= t + 1e-9 {
+                next = t + s.period;
+            }
+            if t + 1e-9 >= s.next_t {
+                self.streams[i].next_t = next;
+            }
+            let msg = self.build(s.kind, &est);
+            if s.kind.is_state() && delay > 0.0 {
+                self.downlink.push_back((t + delay, msg));
+            } else {
+                self.send_down(msg, out);
+            }
+        }
+        while let Some((release, _)) = self.downlink.front() {
+            if *release > t + 1e-9 {
+                break;
+            }
+            let (_, m) = self.downlink.pop_front().expect("checked non-empty");
+            self.send_down(m, out);
+        }
+        if lockstep {
+            // The step's clock: never lost or delayed, so a lockstep client can always count.
+            out.mavlink
+                .push(mavlink_map::system_time((t * 1000.0).round() as u32));
+        }
+        self.vicon(out);
+    }
+
+    fn send_down(&mut self, m: MavMessage, out: &mut Outbox) {
+        if Self::lose(&mut self.rng_down, self.cfg.faults.loss_downlink) {
+            self.stats.dropped_downlink += 1;
+        } else {
+            self.stats.sent_downlink += 1;
+            out.mavlink.push(m);
+        }
+    }
+
+    fn vicon(&mut self, out: &mut Outbox) {
+        let v = &self.cfg.vicon;
+        if v.rate_hz <= 0.0 || self.t + 1e-9 < self.vicon_next_t {
+            return;
+        }
+        self.vicon_next_t += 1.0 / v.rate_hz;
+        if self.vicon_next_t <= self.t {
+            self.vicon_next_t = self.t + 1.0 / v.rate_hz;
+        }
+        let s = self.vehicle.state();
+        let obj = ViconObject::from_pose_enu_flu(&v.object, &s.p, &s.q, v.world);
+        let mut buf = Vec::with_capacity(80);
+        self.vicon_frame = self.vicon_frame.wrapping_add(1);
+        if vicon::encode(self.vicon_frame, &[obj], &mut buf).is_ok() {
+            out.vicon = Some(buf);
+        }
+    }
+
+    /// Status messages sent on the wall clock while simulated time stands still (lockstep),
+    /// so a client's handshake works before it streams. Uses its own random stream.
+    pub fn wall_status(&mut self, out: &mut Outbox) {
+        let msgs = [
+            self.autopilot.heartbeat(),
+            self.sys_status(),
+            mavlink_map::extended_sys_state(self.autopilot.landed_state()),
+        ];
+        for m in msgs {
+            if !Self::lose(&mut self.rng_wall, self.cfg.faults.loss_downlink) {
+                out.mavlink.push(m);
+            }
+        }
+    }
+}

@@ -1,0 +1,245 @@
+//! The emulator's I/O and clock: one UDP socket for MAVLink (to the configured peers and to
+//! every address that sends a valid frame), one for the Vicon stream, and the loop that decides
+//! when [`SitlCore`] steps — per setpoint in lockstep, on the wall clock in real time. A
+//! graceful stop (SIGINT, SIGTERM, `--duration-s`) flushes the truth log.
+
+use super::core::{Intake, Outbox, SitlCore};
+use super::settings::ClockMode;
+use crate::link::codec::{decode_datagram, Encoder};
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+use tokio::net::UdpSocket;
+
+/// At most this many peers learned from incoming traffic (a GCS, a daemon, a test client).
+const MAX_LEARNED_PEERS: usize = 8;
+/// Frames are packed into datagrams up to this size.
+const DATAGRAM_MAX: usize = 1200;
+
+pub struct Server {
+    pub core: SitlCore,
+    socket: UdpSocket,
+    vicon_socket: Option<(UdpSocket, SocketAddr)>,
+    peers: Vec<SocketAddr>,
+    static_peers: usize,
+    encoder: Encoder,
+    rx: Vec<u8>,
+    tx: Vec<u8>,
+    duration_s: Option<f64>,
+}
+
+impl Server {
+    pub async fn bind(
+        core: SitlCore,
+        bind: SocketAddr,
+        peers: Vec<SocketAddr>,
+        vicon_target: Option<SocketAddr>,
+        duration_s: Option<f64>,
+    ) -> std::io::Result<Self> {
+        let socket = UdpSocket::bind(bind)
+            .await
+            .map_err(|e| std::io::Error::new(e.kind(), format!("binding {bind}: {e}")))?;
+        let vicon_socket = match vicon_target {
+            Some(t) => {
+                let any: SocketAddr = if t.is_ipv4() {
+                    "0.0.0.0:0".parse().expect("literal")
+                } else {
+                    "[::]:0".parse().expect("literal")
+                };
+                Some((UdpSocket::bind(any).await?, t))
+            }
+            None => None,
+        };
+        let encoder = Encoder::new(core.cfg.system_id, core.cfg.component_id);
+        Ok(Self {
+            core,
+            socket,
+            vicon_socket,
+            static_peers: peers.len(),
+            peers,
+            encoder,
+            rx: vec![0u8; 65536],
+            tx: Vec::with_capacity(2 * DATAGRAM_MAX),
+            duration_s,
+        })
+    }
+
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.socket.local_addr()
+    }
+
+    pub fn peers(&self) -> &[SocketAddr] {
+        &self.peers
+    }
+
+    fn learn(&mut self, from: SocketAddr) {
+        if self.peers.contains(&from) {
+            return;
+        }
+        if self.peers.len() >= self.static_peers + MAX_LEARNED_PEERS {
+            self.peers.remove(self.static_peers);
+        }
+        tracing::info!("new MAVLink peer {from}");
+        self.peers.push(from);
+    }
+
+    async fn flush(&mut self, out: &mut Outbox) {
+        if let (Some(bytes), Some((sock, target))) = (out.vicon.take(), &self.vicon_socket) {
+            if let Err(e) = sock.send_to(&bytes, *target).await {
+                tracing::debug!("vicon send to {target}: {e}");
+            }
+        }
+        if out.mavlink.is_empty() {
+            return;
+        }
+        let mut start = 0;
+        self.tx.clear();
+        let msgs = std::mem::take(&mut out.mavlink);
+        for m in &msgs {
+            self.encoder.encode_into(m, &mut self.tx);
+            if self.tx.len() - start >= DATAGRAM_MAX {
+                self.send_datagram(start, self.tx.len()).await;
+                start = self.tx.len();
+            }
+        }
+        if self.tx.len() > start {
+            self.send_datagram(start, self.tx.len()).await;
+        }
+        out.mavlink = msgs;
+        out.mavlink.clear();
+    }
+
+    async fn send_datagram(&self, a: usize, b: usize) {
+        for p in &self.peers {
+            // A peer that is not listening (yet) is normal for UDP; never fatal.
+            if let Err(e) = self.socket.send_to(&self.tx[a..b], p).await {
+                tracing::debug!("send to {p}: {e}");
+            }
+        }
+    }
+
+    fn log_events(&mut self) {
+        for e in self.core.drain_events() {
+            tracing::info!(t = format!("{:.3}", self.core.t), "{e}");
+        }
+    }
+
+    fn done(&self) -> bool {
+        self.duration_s
+            .map(|d| self.core.t >= d - 1e-9)
+            .unwrap_or(false)
+    }
+
+    /// Run until a stop signal or the duration limit.
+    pub async fn run(mut self) -> std::io::Result<SitlCore> {
+        let dt = self.core.dt;
+        let lockstep = self.core.cfg.clock == ClockMode::Lockstep;
+        let idle_timeout = Duration::from_secs_f64(self.core.cfg.lockstep_idle_timeout_s);
+        let hb_period = Duration::from_secs_f64(1.0 / self.core.cfg.rates.heartbeat_hz);
+        let mut tick = tokio::time::interval(Duration::from_secs_f64(dt));
+        tick.set_missed_tick_behavior(if lockstep {
+            tokio::time::MissedTickBehavior::Delay
+        } else {
+            tokio::time::MissedTickBehavior::Burst
+        });
+        let mut out = Outbox::default();
+        let mut last_setpoint_wall: Option<Instant> = None;
+        let mut last_status_wall = Instant::now() - hb_period;
+        let mut last_hb_steps = u64::MAX;
+        let mut stop = Box::pin(shutdown_signal());
+        loop {
+            if self.done() {
+                break;
+            }
+            tokio::select! {
+                r = self.socket.recv_from(&mut self.rx) => {
+                    let (n, from) = match r {
+                        Ok(x) => x,
+                        Err(e) => {
+                            // ICMP "port unreachable" from a peer that went away, on some
+                            // systems; not a reason to stop.
+                            tracing::debug!("recv: {e}");
+                            continue;
+                        }
+                    };
+                    let mut frames = Vec::new();
+                    let mut bad = 0u64;
+                    decode_datagram(&self.rx[..n], |f| frames.push(f), |e| {
+                        bad += 1;
+                        tracing::debug!("bad frame from {from}: {e}");
+                    });
+                    if bad > 0 {
+                        self.core.stats.bad_frames += bad;
+                        if self.core.stats.bad_frames == bad || self.core.stats.bad_frames.is_multiple_of(100) {
+                            tracing::warn!(total = self.core.stats.bad_frames, "bad MAVLink frames from {from}");
+                        }
+                    }
+                    if !frames.is_empty() {
+                        self.learn(from);
+                    }
+                    for f in &frames {
+                        let intake = self.core.intake(f);
+                        self.core.drain_responses(&mut out);
+                        if intake == Intake::Setpoint {
+                            last_setpoint_wall = Some(Instant::now());
+                            if lockstep && !self.done() {
+                                self.core.step(&mut out);
+                            }
+                        }
+                    }
+                    self.flush(&mut out).await;
+                    self.log_events();
+                }
+                _ = tick.tick() => {
+                    let idle = last_setpoint_wall
+                        .map(|w| w.elapsed() >= idle_timeout)
+                        .unwrap_or(false);
+                    if !lockstep || idle {
+                        self.core.step(&mut out);
+                    }
+                    // Heartbeats on the wall clock when simulated time did not send one.
+                    if lockstep && last_status_wall.elapsed() >= hb_period {
+                        if self.core.steps == last_hb_steps || last_setpoint_wall.is_none() || idle {
+                            self.core.wall_status(&mut out);
+                        }
+                        last_hb_steps = self.core.steps;
+                        last_status_wall = Instant::now();
+                    }
+                    self.flush(&mut out).await;
+                    self.log_events();
+                    if self.core.steps.is_multiple_of(50) {
+                        let _ = self.core.flush_log();
+                    }
+                }
+                _ = &mut stop => {
+                    tracing::info!("stop signal");
+                    break;
+                }
+            }
+        }
+        self.log_events();
+        self.core.flush_log()?;
+        Ok(self.core)
+    }
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
