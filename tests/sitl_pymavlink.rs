@@ -1,0 +1,70 @@
+//! Issue 6 acceptance with an independent MAVLink implementation: pymavlink (the library behind
+//! MAVProxy) drives the real `quadpilot sitl` process over loopback UDP, while a second
+//! pymavlink connection watches as a ground station. The checks live in
+//! `tests/py/sitl_offboard.py`; this test starts the emulator, runs the script with a bounded
+//! time, and fails on any failed check. Without python3 or pymavlink it says so and passes
+//! (pymavlink is installed by the CI setup: `pip install pymavlink`).
+
+#[path = "common/sitl_harness.rs"]
+mod harness;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn pymavlink_available() -> bool {
+    Command::new("python3")
+        .args(["-c", "import pymavlink"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false)
+}
+
+#[test]
+fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
+    if !pymavlink_available() {
+        eprintln!("SKIPPED: python3 with pymavlink not found (pip install pymavlink)");
+        return;
+    }
+    let sitl = harness::Sitl::start("pymavlink", &[]);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/sitl_offboard.py");
+    let mut child = Command::new("python3")
+        .args([
+            script,
+            "--sitl",
+            &sitl.addr,
+            "--hover",
+            &format!("{}", sitl.hover),
+        ])
+        .env("MAVLINK20", "1")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run python3");
+    let end = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            break st;
+        }
+        if Instant::now() > end {
+            let _ = child.kill();
+            panic!("pymavlink script did not finish in 120 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().expect("output");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if status.code() == Some(77) {
+        eprintln!("SKIPPED: {stdout}");
+        return;
+    }
+    assert!(
+        status.success(),
+        "pymavlink checks failed:\n{stdout}\n{stderr}\n--- sitl ---\n{}",
+        sitl.stderr()
+    );
+    assert!(stdout.contains("PASS: all pymavlink checks"), "{stdout}");
+    println!("{stdout}");
+}
