@@ -621,3 +621,176 @@ impl Autopilot {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ProgramFile;
+    use mavlink::dialects::common::{AttitudeTargetTypemask, SET_ATTITUDE_TARGET_DATA};
+
+    fn autopilot(kind: AutopilotKind) -> Autopilot {
+        let sitl = ProgramFile::load_default().unwrap().sitl;
+        let p = crate::physics::VehicleParams::paper();
+        Autopilot::new(AutopilotConfig {
+            kind,
+            system_id: 1,
+            component_id: 1,
+            px4: sitl.px4,
+            ardupilot: sitl.ardupilot,
+            land_detect_s: 0.5,
+            thrust_curve: ThrustCurve::new(p.thrust_max(), 0.0),
+            mass: p.mass,
+            gravity: p.gravity,
+            thrust_max: p.thrust_max(),
+        })
+    }
+
+    fn sp(throttle: f32, mask: AttitudeTargetTypemask) -> SET_ATTITUDE_TARGET_DATA {
+        SET_ATTITUDE_TARGET_DATA {
+            q: [1.0, 0.0, 0.0, 0.0],
+            thrust: throttle,
+            target_system: 1,
+            target_component: 1,
+            type_mask: mask,
+            ..Default::default()
+        }
+    }
+
+    fn rates() -> AttitudeTargetTypemask {
+        AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+    }
+
+    fn rest() -> QuadState {
+        QuadState::at_rest(nalgebra::Vector3::zeros())
+    }
+
+    #[test]
+    fn proof_of_life_needs_more_than_2hz_for_1s() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        // 1.67 Hz for 3 s: never enough.
+        for k in 0..6 {
+            a.on_setpoint(k as f64 * 0.6, &sp(0.0, rates()));
+            assert!(!a.offboard_available(k as f64 * 0.6));
+        }
+        // 10 Hz: available once the unbroken stream is 1 s old.
+        let t0 = 4.0;
+        for k in 0..=10 {
+            let t = t0 + k as f64 * 0.1;
+            a.on_setpoint(t, &sp(0.0, rates()));
+            assert_eq!(a.offboard_available(t), k == 10, "k {k}");
+        }
+        // and stale 0.5 s after the last setpoint.
+        assert!(!a.offboard_available(t0 + 1.0 + 0.6));
+    }
+
+    #[test]
+    fn other_systems_setpoints_and_commands_are_ignored() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let mut s = sp(0.5, rates());
+        s.target_system = 7;
+        a.on_setpoint(0.0, &s);
+        assert!(a.last_setpoint_t.is_none());
+        let m = mavlink_map::arm_disarm(true, false, 7, 1);
+        a.handle(0.0, &m, 1, 191, &rest());
+        assert!(a.out.is_empty() && !a.armed);
+    }
+
+    #[test]
+    fn throttle_ignore_keeps_the_last_thrust() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        a.on_setpoint(0.0, &sp(0.4, rates()));
+        let mut s = sp(f32::NAN, rates());
+        s.type_mask |= AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE;
+        s.body_roll_rate = 1.0;
+        a.on_setpoint(0.02, &s);
+        let t = a.target.unwrap();
+        assert_eq!(t.throttle, Some(0.4f32 as f64));
+        assert_eq!(t.rates_flu[0], Some(1.0));
+    }
+
+    #[test]
+    #[allow(deprecated)]
+    fn set_mode_message_and_arming_in_ardupilot_guided() {
+        let mut a = autopilot(AutopilotKind::Ardupilot);
+        let m = MavMessage::SET_MODE(mavlink::dialects::common::SET_MODE_DATA {
+            custom_mode: 20,
+            target_system: 1,
+            base_mode: mavlink::dialects::common::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        });
+        a.handle(0.0, &m, 255, 190, &rest());
+        assert_eq!(a.mode, FlightMode::Copter(CopterMode::GuidedNoGps));
+        a.handle(
+            0.0,
+            &mavlink_map::arm_disarm(true, false, 1, 1),
+            255,
+            190,
+            &rest(),
+        );
+        assert!(a.armed);
+        assert!(matches!(
+            a.out.last(),
+            Some(MavMessage::COMMAND_ACK(ack)) if ack.result == MavResult::MAV_RESULT_ACCEPTED
+        ));
+    }
+
+    #[test]
+    fn ardupilot_guided_timeout_levels_without_a_mode_change() {
+        let mut a = autopilot(AutopilotKind::Ardupilot);
+        let est = rest();
+        a.handle(
+            0.0,
+            &mavlink_map::set_mode_command(FlightMode::Copter(CopterMode::Guided), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        a.handle(
+            0.0,
+            &mavlink_map::arm_disarm(true, false, 1, 1),
+            1,
+            191,
+            &est,
+        );
+        let mut s = sp(0.6, rates());
+        s.body_roll_rate = 2.0;
+        a.on_setpoint(0.0, &s);
+        let c = a.control(1.0, 0.02, &est);
+        assert_eq!(c.rates[0], 2.0, "setpoint flown");
+        let c = a.control(3.1, 0.02, &est);
+        assert!(c.rates[0].abs() < 1e-9, "levelled: {c:?}");
+        assert_eq!(a.mode, FlightMode::Copter(CopterMode::Guided));
+        assert!(a.events.iter().any(|e| e.contains("GUIDED timeout")));
+        assert!(a.failsafe.is_none());
+    }
+
+    #[test]
+    fn px4_offboard_loss_switches_mode_and_announces() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let est = rest();
+        for k in 0..=60 {
+            a.on_setpoint(k as f64 * 0.02, &sp(0.3, rates()));
+        }
+        a.handle(
+            1.2,
+            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        a.handle(
+            1.2,
+            &mavlink_map::arm_disarm(true, false, 1, 1),
+            1,
+            191,
+            &est,
+        );
+        assert!(a.armed && a.mode == FlightMode::Px4(Px4Mode::Offboard));
+        a.out.clear();
+        a.control(2.1, 0.02, &est);
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard), "0.9 s: not yet");
+        a.control(2.25, 0.02, &est);
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::AutoLand));
+        assert_eq!(a.system_status(), MavState::MAV_STATE_CRITICAL);
+        assert!(a.out.iter().any(|m| matches!(m, MavMessage::STATUSTEXT(_))));
+    }
+}

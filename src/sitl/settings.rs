@@ -318,3 +318,61 @@ mod tests {
         assert!(c.apply_fault_override("loss_uplink").is_err());
     }
 }
+
+#[cfg(test)]
+mod program_file_tests {
+    use crate::config::{parse, ProgramFile};
+    use std::path::Path;
+
+    fn text() -> String {
+        std::fs::read_to_string(crate::config::default_config_dir().join("quadpilot.toml")).unwrap()
+    }
+
+    fn err(from: &str, to: &str) -> crate::config::ConfigError {
+        let t = text();
+        assert!(t.contains(from), "{from}");
+        parse::<ProgramFile>(Path::new("quadpilot.toml"), &t.replacen(from, to, 1)).unwrap_err()
+    }
+
+    #[test]
+    fn the_shipped_file_loads() {
+        let p = ProgramFile::load_default().unwrap();
+        assert_eq!(
+            p.link.endpoint().unwrap().to_string(),
+            "udpin:0.0.0.0:14540"
+        );
+        assert_eq!(p.sitl.px4.com_of_loss_t_s, 1.0);
+    }
+
+    #[test]
+    fn errors_name_the_key_and_what_is_allowed() {
+        let e = err(
+            "connection = \"udpin:0.0.0.0:14540\"",
+            "connection = \"udp:14540\"",
+        );
+        assert_eq!(e.key, "link.connection");
+        assert!(e.message.contains("allowed forms"), "{e}");
+        let e = err("com_of_loss_t_s = 1.0", "com_of_loss_t_s = -1.0");
+        assert_eq!(e.key, "sitl.px4.com_of_loss_t_s");
+        let e = err(
+            "loss_uplink = 0.0",
+            "loss_uplink = 0.0\nloss_sideways = 1.0",
+        );
+        assert_eq!(e.key, "loss_sideways");
+        let e = err(
+            "offboard_loss_action = \"land\"",
+            "offboard_loss_action = \"panic\"",
+        );
+        assert!(
+            e.message.contains("land") && e.message.contains("hold"),
+            "{e}"
+        );
+        let e = err("bind = \"127.0.0.1:14580\"", "bind = \"localhost\"");
+        assert_eq!(e.key, "sitl.bind");
+        let e = err(
+            "object = \"quadpilot\"",
+            "object = \"a-name-that-is-far-too-long-for-vicon\"",
+        );
+        assert_eq!(e.key, "link.vicon.object");
+    }
+}
