@@ -1,13 +1,180 @@
 //! Evaluation with the paper's metrics (SPEC section 6): `quadpilot eval`.
+//!
+//! - [`protocol`]: the episodes and the metrics (one code path with training: `TaskEnv`).
+//! - [`report`]: the table and the JSON lines.
+//! - [`trace`]: a flight as CSV, for `quadpilot plot flight`.
+
+pub mod protocol;
+pub mod report;
+pub mod trace;
+
+pub use protocol::{
+    evaluate_hover, evaluate_land, evaluate_learned, EvalSetup, EvalTask, TaskMetrics,
+};
+pub use trace::FlightTrace;
+
+use crate::control::{ClassicalConfig, ClassicalController, Controller};
+use crate::physics::QuadrotorFile;
+use crate::tasks::TasksConfig;
+use anyhow::{bail, Context};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControllerChoice {
+    /// The built-in classical controller (the daemon's failsafe).
+    Classical,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    Table,
+    /// One JSON object per task per line.
+    Json,
+}
 
 /// Command-line arguments of `quadpilot eval`.
 #[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("who").required(true).args(["controller", "policy"])))]
 pub struct Args {
-    /// (not built yet)
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+    /// Evaluate the built-in classical controller.
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerChoice>,
+    /// Evaluate a policy file (ONNX).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Tasks to evaluate, comma separated. Default: racing, stabilize, track, plus hover and land
+    /// for the classical controller.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub task: Vec<EvalTask>,
+    /// Episodes per task (the paper: 64 racing starts).
+    #[arg(long, default_value_t = 64)]
+    pub episodes: usize,
+    /// Seed of the start states (the same seed gives every controller the same starts).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "table")]
+    pub format: Format,
+    /// Write the first episode of each task as CSV to DIR/<task>.csv.
+    #[arg(long, value_name = "DIR")]
+    pub csv: Option<PathBuf>,
+    /// Plot the first episode of each task to DIR/<task>.png.
+    #[arg(long, value_name = "DIR")]
+    pub plot: Option<PathBuf>,
+    /// Directory holding quadrotor.toml, tasks.toml and classical.toml.
+    #[arg(long, value_name = "DIR")]
+    pub config: Option<PathBuf>,
+    /// Race this track file instead of the one tasks.toml names.
+    #[arg(long, value_name = "FILE")]
+    pub track: Option<PathBuf>,
 }
 
-pub fn run(_args: Args) -> crate::Result<()> {
-    crate::not_built("eval", "3")
+/// THE place where `--policy FILE` becomes a controller.
+// TODO(lead): wire the ONNX policy loader (issue: training/export) here; everything else in
+// eval already drives any `Controller`.
+pub fn load_policy_controller(path: &Path) -> crate::Result<Box<dyn Controller>> {
+    bail!(
+        "--policy {}: ONNX policies arrive with the training issue; until then evaluate \
+         `--controller classical`",
+        path.display()
+    )
+}
+
+/// Load the configs eval needs from `dir` (default: the config directory).
+pub fn load_setup(
+    dir: Option<&Path>,
+    track: Option<&Path>,
+) -> crate::Result<(EvalSetup, ClassicalConfig)> {
+    let dir = dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(crate::config::default_config_dir);
+    let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
+    let tasks_path = dir.join("tasks.toml");
+    let tasks = match track {
+        None => TasksConfig::load(&tasks_path)?,
+        Some(t) => {
+            let file = crate::config::load(&tasks_path)?;
+            TasksConfig::with_track(file, t)?
+        }
+    };
+    let classical = ClassicalConfig::load(&dir.join("classical.toml"))?;
+    Ok((
+        EvalSetup {
+            vehicle,
+            tasks: Arc::new(tasks),
+        },
+        classical,
+    ))
+}
+
+pub fn run(args: Args) -> crate::Result<()> {
+    if args.episodes == 0 || args.episodes > 100_000 {
+        bail!("--episodes {}: allowed 1 ..= 100000", args.episodes);
+    }
+    let (setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
+    let mut classical = ClassicalController::new(classical_cfg, &setup.vehicle);
+    let mut policy = match &args.policy {
+        Some(p) => Some(load_policy_controller(p)?),
+        None => None,
+    };
+    let tasks: Vec<EvalTask> = if !args.task.is_empty() {
+        args.task.clone()
+    } else if policy.is_some() {
+        vec![EvalTask::Racing, EvalTask::Stabilize, EvalTask::Track]
+    } else {
+        EvalTask::ALL.to_vec()
+    };
+    if policy.is_some() {
+        if let Some(t) = tasks.iter().find(|t| t.learned().is_none()) {
+            bail!(
+                "--task {}: a scenario of the classical controller; a policy is evaluated on \
+                 racing, stabilize and track",
+                t.name()
+            );
+        }
+    }
+    for dir in [&args.csv, &args.plot].into_iter().flatten() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let want_trace = args.csv.is_some() || args.plot.is_some();
+    let mut all = Vec::new();
+    for task in tasks {
+        let track = (task == EvalTask::Racing).then(|| setup.tasks.track_path.clone());
+        let mut trace = FlightTrace::new(task.name(), track);
+        let tr = want_trace.then_some(&mut trace);
+        let m = match (task.learned(), policy.as_mut()) {
+            (Some(kind), Some(p)) => {
+                evaluate_learned(&setup, p.as_mut(), kind, args.episodes, args.seed, tr)
+            }
+            (Some(kind), None) => {
+                classical.set_mode(crate::control::ClassicalMode::FollowTask);
+                evaluate_learned(&setup, &mut classical, kind, args.episodes, args.seed, tr)
+            }
+            (None, _) if task == EvalTask::Hover => {
+                evaluate_hover(&setup, &mut classical, args.episodes, args.seed, tr)
+            }
+            (None, _) => evaluate_land(&setup, &mut classical, args.episodes, args.seed, tr),
+        };
+        if let Some(dir) = &args.csv {
+            trace.write_csv(&dir.join(format!("{}.csv", task.name())))?;
+        }
+        if let Some(dir) = &args.plot {
+            let out = dir.join(format!("{}.png", task.name()));
+            let track = (task == EvalTask::Racing).then(|| setup.tasks.track.as_ref());
+            crate::plot::flight::plot_trace(
+                &trace,
+                track,
+                &out,
+                &crate::plot::PlotStyle::detect(),
+            )?;
+        }
+        if args.format == Format::Json {
+            println!("{}", report::to_json(&m));
+        }
+        all.push(m);
+    }
+    if args.format == Format::Table {
+        print!("{}", report::table(&all));
+    }
+    Ok(())
 }

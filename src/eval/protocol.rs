@@ -1,0 +1,462 @@
+//! The paper's evaluation protocol (SPEC 6) in simulation, for any [`Controller`]: episodes of
+//! a learned task through [`TaskEnv`] (the code path training uses) on the single-vehicle
+//! simulator, with the configured sensor model between the true state and the controller, and
+//! the metrics computed on the true state. Plus the classical controller's two scenarios,
+//! hover and land.
+//!
+//! Metrics:
+//! - racing: success rate = episodes that complete a lap without a crash; mean gate error =
+//!   mean distance of the crossing point from the gate centre over every pass; lap time = mean
+//!   time from the start to the pass that completes the lap, over successful episodes.
+//! - stabilize: t_half = first time ‖v‖ ≤ ‖v0‖ / 2; t_full = the time from which ‖v‖ stays
+//!   below `hover_speed_mps` (0.5 m/s) to the end of the episode (means over episodes that
+//!   reach them); success = hovering (‖v‖ < 0.5 m/s and within the height tolerance of z_d) at
+//!   the end.
+//! - track: e_v = mean over the episode of ‖v − v_d‖ (mean over episodes); success = no crash.
+//! - hover: the largest position error over the hold; success = within the tolerance.
+//! - land: vertical speed at touchdown (first step at z ≤ ground); success = below the limit.
+
+use super::trace::{FlightTrace, TraceRow};
+use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
+use crate::physics::sensors::SensorModel;
+use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile};
+use crate::tasks::episode::initial_body;
+use crate::tasks::{derive_seed, Protocol, TaskContext, TaskEnv, TaskKind, TasksConfig};
+use nalgebra::Vector3;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::sync::Arc;
+
+/// What `quadpilot eval` can evaluate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalTask {
+    Racing,
+    Stabilize,
+    #[value(alias = "tracking")]
+    Track,
+    /// Classical controller only: hold a point for `hover.duration_s`.
+    Hover,
+    /// Classical controller only: land from a hover.
+    Land,
+}
+
+impl EvalTask {
+    pub const ALL: [EvalTask; 5] = [
+        EvalTask::Racing,
+        EvalTask::Stabilize,
+        EvalTask::Track,
+        EvalTask::Hover,
+        EvalTask::Land,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EvalTask::Racing => "racing",
+            EvalTask::Stabilize => "stabilize",
+            EvalTask::Track => "track",
+            EvalTask::Hover => "hover",
+            EvalTask::Land => "land",
+        }
+    }
+
+    /// The learned task, for racing, stabilize and track.
+    pub fn learned(self) -> Option<TaskKind> {
+        match self {
+            EvalTask::Racing => Some(TaskKind::Racing),
+            EvalTask::Stabilize => Some(TaskKind::Stabilize),
+            EvalTask::Track => Some(TaskKind::Track),
+            EvalTask::Hover | EvalTask::Land => None,
+        }
+    }
+
+    fn stream(self) -> u64 {
+        self as u64
+    }
+}
+
+/// The metrics of one task (fields that do not apply to the task are `None`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskMetrics {
+    pub task: EvalTask,
+    pub controller: String,
+    pub seed: u64,
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub crash_rate: f64,
+    pub mean_gate_error_m: Option<f64>,
+    pub lap_time_s: Option<f64>,
+    /// Racing: mean gates passed per episode.
+    pub gates_passed: Option<f64>,
+    pub t_half_s: Option<f64>,
+    pub t_full_s: Option<f64>,
+    pub velocity_error_mps: Option<f64>,
+    /// Hover: the largest position error of any episode.
+    pub max_position_error_m: Option<f64>,
+    /// Land: mean and largest vertical speed at touchdown.
+    pub touchdown_speed_mps: Option<f64>,
+    pub max_touchdown_speed_mps: Option<f64>,
+}
+
+impl TaskMetrics {
+    fn empty(task: EvalTask, controller: String, seed: u64, episodes: usize) -> Self {
+        Self {
+            task,
+            controller,
+            seed,
+            episodes,
+            success_rate: 0.0,
+            crash_rate: 0.0,
+            mean_gate_error_m: None,
+            lap_time_s: None,
+            gates_passed: None,
+            t_half_s: None,
+            t_full_s: None,
+            velocity_error_mps: None,
+            max_position_error_m: None,
+            touchdown_speed_mps: None,
+            max_touchdown_speed_mps: None,
+        }
+    }
+}
+
+fn mean(xs: &[f64]) -> Option<f64> {
+    (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+}
+
+/// Everything an evaluation reads from the config directory.
+#[derive(Debug, Clone)]
+pub struct EvalSetup {
+    pub vehicle: QuadrotorFile,
+    pub tasks: Arc<TasksConfig>,
+}
+
+/// One simulated vehicle with its sensor model.
+struct Sim {
+    quad: Quadrotor,
+    sensors: SensorModel,
+    map: ActionMap,
+    dt: f64,
+}
+
+impl Sim {
+    fn new(vehicle: &QuadrotorFile, s0: &QuadState, seed: u64) -> (Self, QuadState) {
+        let params = vehicle.params();
+        let mut quad = Quadrotor::hovering_at(params.clone(), [0.0; 3]);
+        quad.body = initial_body(s0, &params);
+        quad.t = 0.0;
+        let s = quad.state();
+        let sim = Self {
+            quad,
+            sensors: SensorModel::new(vehicle.sensors.clone(), seed),
+            map: vehicle.action_map(),
+            dt: vehicle.control_dt(),
+        };
+        (sim, s)
+    }
+
+    fn seen(&mut self, s: &QuadState) -> QuadState {
+        self.sensors.observe(s)
+    }
+
+    fn step(&mut self, a: &[f32; 4]) -> QuadState {
+        self.quad.step(&self.map.command(a), self.dt);
+        self.quad.state()
+    }
+}
+
+fn row(s: &QuadState, a: &[f32; 4], reward: f64, reference: [f64; 3], next_gate: i64) -> TraceRow {
+    let q = s.q.quaternion();
+    TraceRow {
+        t: s.t,
+        p: s.p.into(),
+        v: s.v.into(),
+        q: [q.w, q.i, q.j, q.k],
+        omega: s.omega.into(),
+        action: *a,
+        reward,
+        reference,
+        next_gate,
+    }
+}
+
+fn reference_of(ctx: &TaskContext) -> ([f64; 3], i64) {
+    match ctx {
+        TaskContext::Racing(rc) => {
+            let g = &rc.track.gates[rc.next % rc.track.len().max(1)];
+            (g.centre.into(), rc.next as i64)
+        }
+        TaskContext::Stabilize { z_d } => ([f64::NAN, f64::NAN, *z_d], -1),
+        TaskContext::Track { v_d } => ((*v_d).into(), -1),
+    }
+}
+
+/// Evaluate `controller` on learned task `kind`: `episodes` episodes from the protocol's start
+/// distribution, seeded from `seed` (the same starts for every controller). When `trace` is
+/// given, the first episode is recorded into it.
+pub fn evaluate_learned(
+    setup: &EvalSetup,
+    controller: &mut dyn Controller,
+    kind: TaskKind,
+    episodes: usize,
+    seed: u64,
+    mut trace: Option<&mut FlightTrace>,
+) -> TaskMetrics {
+    let task = match kind {
+        TaskKind::Racing => EvalTask::Racing,
+        TaskKind::Stabilize => EvalTask::Stabilize,
+        TaskKind::Track => EvalTask::Track,
+    };
+    let mut m = TaskMetrics::empty(task, controller.name(), seed, episodes);
+    let hover_speed = setup.tasks.file.stabilize.hover_speed_mps;
+    let (mut successes, mut crashes) = (0usize, 0usize);
+    let mut gate_errors = Vec::new();
+    let mut lap_times = Vec::new();
+    let mut gates_passed = Vec::new();
+    let mut t_halves = Vec::new();
+    let mut t_fulls = Vec::new();
+    let mut e_vs = Vec::new();
+    let task_seed = derive_seed(seed, task.stream());
+    for ep in 0..episodes {
+        let ep_seed = derive_seed(task_seed, ep as u64);
+        let mut env = TaskEnv::new(
+            setup.tasks.clone(),
+            kind,
+            &setup.vehicle,
+            ep_seed,
+            Protocol::Evaluation,
+        );
+        let s0 = env.reset();
+        let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
+        controller.reset();
+        let record = ep == 0 && trace.is_some();
+        if record {
+            if let Some(tr) = trace.as_deref_mut() {
+                let (r, g) = reference_of(env.context());
+                tr.rows.push(row(&s, env.a_prev(), 0.0, r, g));
+            }
+        }
+        let v0 = s.v.norm();
+        let mut t_half = (v0 <= 0.0).then_some(0.0);
+        let mut slow_since = (v0 < hover_speed).then_some(0.0);
+        let mut e_v_sum = 0.0;
+        let mut passes = 0u32;
+        let info = loop {
+            let seen = sim.seen(&s);
+            let a = controller.act(&ControlInput {
+                state: &seen,
+                task: env.context(),
+                a_prev: *env.a_prev(),
+            });
+            let next = sim.step(&a);
+            let info = env.step(&s, &next, &a);
+            let t = next.t;
+            let speed = next.v.norm();
+            if t_half.is_none() && speed <= 0.5 * v0 {
+                t_half = Some(t);
+            }
+            if speed < hover_speed {
+                slow_since.get_or_insert(t);
+            } else {
+                slow_since = None;
+            }
+            if let TaskContext::Track { v_d } = env.context() {
+                e_v_sum += (next.v - v_d).norm();
+            }
+            if let Some(p) = info.pass {
+                gate_errors.push(p.error);
+                passes += 1;
+            }
+            if record {
+                if let Some(tr) = trace.as_deref_mut() {
+                    let (r, g) = reference_of(env.context());
+                    tr.rows.push(row(&next, &a, info.reward, r, g));
+                }
+            }
+            s = next;
+            if info.done() {
+                break info;
+            }
+        };
+        if info.crash.is_some() {
+            crashes += 1;
+        }
+        match kind {
+            TaskKind::Racing => {
+                gates_passed.push(passes as f64);
+                if info.lap_completed && info.crash.is_none() {
+                    successes += 1;
+                    lap_times.push(env.time());
+                }
+            }
+            TaskKind::Stabilize => {
+                if let Some(t) = t_half {
+                    t_halves.push(t);
+                }
+                if info.crash.is_none() && info.hovering {
+                    successes += 1;
+                    if let Some(t) = slow_since {
+                        t_fulls.push(t);
+                    }
+                }
+            }
+            TaskKind::Track => {
+                if info.crash.is_none() {
+                    successes += 1;
+                }
+                e_vs.push(e_v_sum / env.steps().max(1) as f64);
+            }
+        }
+    }
+    let n = episodes.max(1) as f64;
+    m.success_rate = successes as f64 / n;
+    m.crash_rate = crashes as f64 / n;
+    match kind {
+        TaskKind::Racing => {
+            m.mean_gate_error_m = mean(&gate_errors);
+            m.lap_time_s = mean(&lap_times);
+            m.gates_passed = mean(&gates_passed);
+        }
+        TaskKind::Stabilize => {
+            m.t_half_s = mean(&t_halves);
+            m.t_full_s = mean(&t_fulls);
+        }
+        TaskKind::Track => m.velocity_error_mps = mean(&e_vs),
+    }
+    m
+}
+
+fn scenario_start(rng: &mut StdRng, xy: f64, z: [f64; 2]) -> Vector3<f64> {
+    let mut u = |lo: f64, hi: f64| lo + (hi - lo) * rng.random::<f64>();
+    Vector3::new(u(-xy, xy), u(-xy, xy), u(z[0], z[1]))
+}
+
+/// The hover scenario: from rest at a point, hold it.
+pub fn evaluate_hover(
+    setup: &EvalSetup,
+    ctrl: &mut ClassicalController,
+    episodes: usize,
+    seed: u64,
+    mut trace: Option<&mut FlightTrace>,
+) -> TaskMetrics {
+    let c = &setup.tasks.file.hover;
+    let ground = setup.tasks.file.termination.ground_z_m;
+    let mut m = TaskMetrics::empty(EvalTask::Hover, Controller::name(ctrl), seed, episodes);
+    let task_seed = derive_seed(seed, EvalTask::Hover.stream());
+    let steps = (c.duration_s / setup.vehicle.control_dt()).round() as usize;
+    let (mut successes, mut crashes) = (0usize, 0usize);
+    let mut worst: f64 = 0.0;
+    for ep in 0..episodes {
+        let ep_seed = derive_seed(task_seed, ep as u64);
+        let mut rng = StdRng::seed_from_u64(ep_seed);
+        let target = scenario_start(&mut rng, c.start_xy_m, c.start_z_range_m);
+        let ctx = TaskContext::Stabilize { z_d: target.z };
+        let (mut sim, mut s) = Sim::new(
+            &setup.vehicle,
+            &QuadState::at_rest(target),
+            derive_seed(ep_seed, 1),
+        );
+        ctrl.set_mode(ClassicalMode::Hover(Some(target)));
+        let mut a_prev = ctrl.hover_action();
+        let mut err: f64 = 0.0;
+        let mut crashed = false;
+        let record = ep == 0 && trace.is_some();
+        for _ in 0..steps {
+            let seen = sim.seen(&s);
+            let a = ctrl.act(&ControlInput {
+                state: &seen,
+                task: &ctx,
+                a_prev,
+            });
+            s = sim.step(&a);
+            a_prev = a;
+            err = err.max((s.p - target).norm());
+            if record {
+                if let Some(tr) = trace.as_deref_mut() {
+                    tr.rows.push(row(&s, &a, 0.0, target.into(), -1));
+                }
+            }
+            if !s.is_finite() || s.p.z <= ground {
+                crashed = true;
+                break;
+            }
+        }
+        if crashed {
+            crashes += 1;
+            err = f64::INFINITY;
+        } else if err <= c.tolerance_m {
+            successes += 1;
+        }
+        worst = worst.max(err);
+    }
+    let n = episodes.max(1) as f64;
+    m.success_rate = successes as f64 / n;
+    m.crash_rate = crashes as f64 / n;
+    m.max_position_error_m = (episodes > 0 && worst.is_finite()).then_some(worst);
+    m
+}
+
+/// The landing scenario: from a hover at rest, land; touchdown at the first step at or below
+/// the ground.
+pub fn evaluate_land(
+    setup: &EvalSetup,
+    ctrl: &mut ClassicalController,
+    episodes: usize,
+    seed: u64,
+    mut trace: Option<&mut FlightTrace>,
+) -> TaskMetrics {
+    let c = &setup.tasks.file.land;
+    let ground = setup.tasks.file.termination.ground_z_m;
+    let mut m = TaskMetrics::empty(EvalTask::Land, Controller::name(ctrl), seed, episodes);
+    let task_seed = derive_seed(seed, EvalTask::Land.stream());
+    let steps = (c.timeout_s / setup.vehicle.control_dt()).round() as usize;
+    let mut successes = 0usize;
+    let mut speeds = Vec::new();
+    for ep in 0..episodes {
+        let ep_seed = derive_seed(task_seed, ep as u64);
+        let mut rng = StdRng::seed_from_u64(ep_seed);
+        let start = scenario_start(&mut rng, c.start_xy_m, c.start_z_range_m);
+        let ctx = TaskContext::Stabilize { z_d: ground };
+        let (mut sim, mut s) = Sim::new(
+            &setup.vehicle,
+            &QuadState::at_rest(start),
+            derive_seed(ep_seed, 1),
+        );
+        ctrl.set_mode(ClassicalMode::Land);
+        let mut a_prev = ctrl.hover_action();
+        let record = ep == 0 && trace.is_some();
+        let mut touchdown = None;
+        for _ in 0..steps {
+            let seen = sim.seen(&s);
+            let a = ctrl.act(&ControlInput {
+                state: &seen,
+                task: &ctx,
+                a_prev,
+            });
+            s = sim.step(&a);
+            a_prev = a;
+            if record {
+                if let Some(tr) = trace.as_deref_mut() {
+                    tr.rows
+                        .push(row(&s, &a, 0.0, [start.x, start.y, ground], -1));
+                }
+            }
+            if !s.is_finite() {
+                break;
+            }
+            if s.p.z <= ground {
+                touchdown = Some(-s.v.z);
+                break;
+            }
+        }
+        if let Some(vz) = touchdown {
+            speeds.push(vz);
+            if vz.abs() < c.max_touchdown_speed_mps {
+                successes += 1;
+            }
+        }
+    }
+    m.success_rate = successes as f64 / episodes.max(1) as f64;
+    m.touchdown_speed_mps = mean(&speeds);
+    m.max_touchdown_speed_mps = speeds.iter().copied().reduce(f64::max);
+    m
+}

@@ -1,0 +1,354 @@
+//! `config/tasks.toml`: reward coefficients, episode lengths, terminations, reset
+//! distributions and curricula of the three learned tasks, plus the two evaluation-only
+//! scenarios of the classical controller (hover, land). Parsed and range-checked here; the
+//! race track file it names is loaded next to it into a [`TasksConfig`].
+
+use super::track::Track;
+use crate::config::{self, join_key, Checker, ConfigError, Validate};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The whole `tasks.toml`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TasksFile {
+    pub termination: TerminationConfig,
+    pub racing: RacingConfig,
+    pub stabilize: StabilizeConfig,
+    pub track: TrackTaskConfig,
+    pub hover: HoverScenarioConfig,
+    pub land: LandScenarioConfig,
+}
+
+/// Terminations shared by every task (each task has its own crash penalty).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TerminationConfig {
+    pub ground_z_m: f64,
+    pub max_body_rate_radps: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RacingConfig {
+    /// Track file, relative to the directory of `tasks.toml` (or absolute).
+    pub track_file: String,
+    pub episode_s: f64,
+    pub gate_opening_m: f64,
+    pub gate_outer_m: f64,
+    pub progress: f64,
+    pub perception: f64,
+    pub perception_exp: f64,
+    pub action_change: f64,
+    pub body_rate: f64,
+    pub gate_pass: f64,
+    pub crash: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct StabilizeConfig {
+    pub episode_s: f64,
+    pub height: f64,
+    pub attitude: f64,
+    pub velocity: f64,
+    pub body_rate: f64,
+    pub action_change: f64,
+    pub success: f64,
+    pub crash: f64,
+    pub hover_speed_mps: f64,
+    pub hover_height_tol_m: f64,
+    pub z_d_range_m: [f64; 2],
+    pub start_height_spread_m: f64,
+    pub start_xy_m: f64,
+    pub start_tilt_max_deg: f64,
+    pub start_rate_max_radps: f64,
+    pub fall_horizon_s: f64,
+    pub fall_margin_m: f64,
+    pub arena_min_m: [f64; 3],
+    pub arena_max_m: [f64; 3],
+    pub curriculum: GrowthCurriculum,
+}
+
+/// Initial-speed limits that grow by a factor every `every_samples` (stabilize).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct GrowthCurriculum {
+    pub start_xy_mps: f64,
+    pub start_z_mps: f64,
+    pub growth: f64,
+    pub every_samples: u64,
+    pub max_xy_mps: f64,
+    pub max_z_mps: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackTaskConfig {
+    pub episode_s: f64,
+    pub velocity: f64,
+    pub body_rate: f64,
+    pub action_change: f64,
+    pub crash: f64,
+    pub start_xy_m: f64,
+    pub start_z_range_m: [f64; 2],
+    pub accel_walk_mps2_per_sqrt_s: f64,
+    pub accel_max_xy_mps2: f64,
+    pub accel_max_z_mps2: f64,
+    pub reference_z_range_m: [f64; 2],
+    pub arena_min_m: [f64; 3],
+    pub arena_max_m: [f64; 3],
+    pub curriculum: StepCurriculum,
+}
+
+/// Reference-speed limits that grow by a fixed step every `every_samples` (track).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepCurriculum {
+    pub start_xy_mps: f64,
+    pub start_z_mps: f64,
+    pub step_mps: f64,
+    pub every_samples: u64,
+    pub max_xy_mps: f64,
+    pub max_z_mps: f64,
+}
+
+/// The classical controller's hover acceptance scenario (evaluation only).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct HoverScenarioConfig {
+    pub duration_s: f64,
+    pub tolerance_m: f64,
+    pub start_xy_m: f64,
+    pub start_z_range_m: [f64; 2],
+}
+
+/// The classical controller's landing acceptance scenario (evaluation only).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct LandScenarioConfig {
+    pub timeout_s: f64,
+    pub max_touchdown_speed_mps: f64,
+    pub start_xy_m: f64,
+    pub start_z_range_m: [f64; 2],
+}
+
+fn check_interval(c: &mut Checker, p: &str, key: &str, v: [f64; 2], lo: f64, hi: f64) {
+    c.range_all(p, key, &v, lo, hi);
+    if v[0] > v[1] {
+        c.fail(
+            p,
+            key,
+            format!(
+                "[{}, {}] is empty; allowed: [low, high] with low <= high",
+                v[0], v[1]
+            ),
+        );
+    }
+}
+
+fn check_box(c: &mut Checker, p: &str, min: [f64; 3], max: [f64; 3]) {
+    c.range_all(p, "arena_min_m", &min, -1e4, 1e4);
+    c.range_all(p, "arena_max_m", &max, -1e4, 1e4);
+    for k in 0..3 {
+        if min[k] >= max[k] {
+            c.fail(
+                p,
+                "arena_max_m",
+                format!(
+                    "axis {k}: max {} is not above min {}; allowed: max > min",
+                    max[k], min[k]
+                ),
+            );
+        }
+    }
+}
+
+impl Validate for TasksFile {
+    fn validate(&self, c: &mut Checker, prefix: &str) {
+        let p = join_key(prefix, "termination");
+        c.range(&p, "ground_z_m", self.termination.ground_z_m, -100.0, 100.0);
+        c.range(
+            &p,
+            "max_body_rate_radps",
+            self.termination.max_body_rate_radps,
+            1.0,
+            100.0,
+        );
+
+        let p = join_key(prefix, "racing");
+        let r = &self.racing;
+        if r.track_file.trim().is_empty() {
+            c.fail(&p, "track_file", "must name a track file");
+        }
+        c.range(&p, "episode_s", r.episode_s, 0.1, 600.0);
+        c.range(&p, "gate_opening_m", r.gate_opening_m, 0.1, 20.0);
+        c.range(&p, "gate_outer_m", r.gate_outer_m, 0.1, 30.0);
+        if r.gate_outer_m < r.gate_opening_m {
+            c.fail(
+                &p,
+                "gate_outer_m",
+                format!(
+                    "{} m is smaller than the opening {} m; allowed: >= gate_opening_m",
+                    r.gate_outer_m, r.gate_opening_m
+                ),
+            );
+        }
+        for (k, v) in [
+            ("progress", r.progress),
+            ("perception", r.perception),
+            ("perception_exp", r.perception_exp),
+            ("action_change", r.action_change),
+            ("body_rate", r.body_rate),
+            ("gate_pass", r.gate_pass),
+            ("crash", r.crash),
+        ] {
+            c.range(&p, k, v, -1e4, 1e4);
+        }
+
+        let p = join_key(prefix, "stabilize");
+        let s = &self.stabilize;
+        c.range(&p, "episode_s", s.episode_s, 0.1, 600.0);
+        for (k, v) in [
+            ("height", s.height),
+            ("attitude", s.attitude),
+            ("velocity", s.velocity),
+            ("body_rate", s.body_rate),
+            ("action_change", s.action_change),
+            ("success", s.success),
+            ("crash", s.crash),
+        ] {
+            c.range(&p, k, v, -1e4, 1e4);
+        }
+        c.range(&p, "hover_speed_mps", s.hover_speed_mps, 0.01, 10.0);
+        c.range(&p, "hover_height_tol_m", s.hover_height_tol_m, 0.01, 10.0);
+        check_interval(c, &p, "z_d_range_m", s.z_d_range_m, 0.1, 1000.0);
+        c.range(
+            &p,
+            "start_height_spread_m",
+            s.start_height_spread_m,
+            0.0,
+            100.0,
+        );
+        c.range(&p, "start_xy_m", s.start_xy_m, 0.0, 1000.0);
+        c.range(&p, "start_tilt_max_deg", s.start_tilt_max_deg, 0.0, 90.0);
+        c.range(
+            &p,
+            "start_rate_max_radps",
+            s.start_rate_max_radps,
+            0.0,
+            20.0,
+        );
+        c.range(&p, "fall_horizon_s", s.fall_horizon_s, 0.0, 10.0);
+        c.range(&p, "fall_margin_m", s.fall_margin_m, 0.0, 100.0);
+        check_box(c, &p, s.arena_min_m, s.arena_max_m);
+        let q = join_key(&p, "curriculum");
+        let g = &s.curriculum;
+        // A growth curriculum starting at zero would stay at zero.
+        c.range(&q, "start_xy_mps", g.start_xy_mps, 0.01, 100.0);
+        c.range(&q, "start_z_mps", g.start_z_mps, 0.01, 100.0);
+        c.range(&q, "growth", g.growth, 0.0, 10.0);
+        c.range_u(&q, "every_samples", g.every_samples, 1, u64::MAX);
+        c.range(&q, "max_xy_mps", g.max_xy_mps, g.start_xy_mps, 100.0);
+        c.range(&q, "max_z_mps", g.max_z_mps, g.start_z_mps, 100.0);
+
+        let p = join_key(prefix, "track");
+        let t = &self.track;
+        c.range(&p, "episode_s", t.episode_s, 0.1, 600.0);
+        for (k, v) in [
+            ("velocity", t.velocity),
+            ("body_rate", t.body_rate),
+            ("action_change", t.action_change),
+            ("crash", t.crash),
+        ] {
+            c.range(&p, k, v, -1e4, 1e4);
+        }
+        c.range(&p, "start_xy_m", t.start_xy_m, 0.0, 1000.0);
+        check_interval(c, &p, "start_z_range_m", t.start_z_range_m, 0.1, 1000.0);
+        c.range(
+            &p,
+            "accel_walk_mps2_per_sqrt_s",
+            t.accel_walk_mps2_per_sqrt_s,
+            0.0,
+            100.0,
+        );
+        c.range(&p, "accel_max_xy_mps2", t.accel_max_xy_mps2, 0.01, 100.0);
+        c.range(&p, "accel_max_z_mps2", t.accel_max_z_mps2, 0.01, 100.0);
+        check_interval(
+            c,
+            &p,
+            "reference_z_range_m",
+            t.reference_z_range_m,
+            0.1,
+            1000.0,
+        );
+        check_box(c, &p, t.arena_min_m, t.arena_max_m);
+        let q = join_key(&p, "curriculum");
+        let g = &t.curriculum;
+        c.range(&q, "start_xy_mps", g.start_xy_mps, 0.0, 100.0);
+        c.range(&q, "start_z_mps", g.start_z_mps, 0.0, 100.0);
+        c.range(&q, "step_mps", g.step_mps, 0.0, 100.0);
+        c.range_u(&q, "every_samples", g.every_samples, 1, u64::MAX);
+        c.range(&q, "max_xy_mps", g.max_xy_mps, g.start_xy_mps, 100.0);
+        c.range(&q, "max_z_mps", g.max_z_mps, g.start_z_mps, 100.0);
+
+        let p = join_key(prefix, "hover");
+        let h = &self.hover;
+        c.range(&p, "duration_s", h.duration_s, 0.1, 3600.0);
+        c.range(&p, "tolerance_m", h.tolerance_m, 0.001, 100.0);
+        c.range(&p, "start_xy_m", h.start_xy_m, 0.0, 1000.0);
+        check_interval(c, &p, "start_z_range_m", h.start_z_range_m, 0.1, 1000.0);
+
+        let p = join_key(prefix, "land");
+        let l = &self.land;
+        c.range(&p, "timeout_s", l.timeout_s, 0.1, 3600.0);
+        c.range(
+            &p,
+            "max_touchdown_speed_mps",
+            l.max_touchdown_speed_mps,
+            0.01,
+            10.0,
+        );
+        c.range(&p, "start_xy_m", l.start_xy_m, 0.0, 1000.0);
+        check_interval(c, &p, "start_z_range_m", l.start_z_range_m, 0.1, 1000.0);
+    }
+}
+
+/// `tasks.toml` with its race track loaded: what every task simulation needs.
+#[derive(Debug, Clone)]
+pub struct TasksConfig {
+    pub file: TasksFile,
+    pub track: Arc<Track>,
+    /// Where the track came from (for messages and plots).
+    pub track_path: PathBuf,
+}
+
+impl TasksConfig {
+    /// Load `tasks.toml` and the track it names (relative to the file's directory).
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let file: TasksFile = config::load(path)?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let track_path = dir.join(&file.racing.track_file);
+        Self::with_track(file, &track_path)
+    }
+
+    /// `config/tasks.toml` from the default config directory.
+    pub fn load_default() -> Result<Self, ConfigError> {
+        Self::load(&config::default_config_dir().join("tasks.toml"))
+    }
+
+    /// `file` flying the track in `track_path` instead of the one it names.
+    pub fn with_track(file: TasksFile, track_path: &Path) -> Result<Self, ConfigError> {
+        let track = Track::load(
+            track_path,
+            file.racing.gate_opening_m,
+            file.racing.gate_outer_m,
+        )?;
+        Ok(Self {
+            file,
+            track: Arc::new(track),
+            track_path: track_path.to_path_buf(),
+        })
+    }
+}

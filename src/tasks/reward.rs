@@ -1,0 +1,178 @@
+//! The reward terms of the three tasks (SPEC 4, the paper's Table "reward parameters"), one
+//! function per task returning every term separately so each can be tested and logged. The
+//! coefficients come from `tasks.toml`; norms are Euclidean; actions are in policy space.
+
+use super::config::{RacingConfig, StabilizeConfig, TrackTaskConfig};
+use crate::physics::QuadState;
+use nalgebra::Vector3;
+
+/// ‖a − b‖ of two actions.
+pub fn action_change(a: &[f32; 4], b: &[f32; 4]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            let d = *x as f64 - *y as f64;
+            d * d
+        })
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Angle between the camera axis (body x) and the direction from the vehicle to `target`,
+/// rad in [0, π]; zero when the vehicle sits on the target.
+pub fn camera_angle(state: &QuadState, target: &Vector3<f64>) -> f64 {
+    let cam = state.q * Vector3::x();
+    let d = target - state.p;
+    let n = d.norm();
+    if n < 1e-9 {
+        return 0.0;
+    }
+    (cam.dot(&d) / n).clamp(-1.0, 1.0).acos()
+}
+
+/// Racing terms of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RacingTerms {
+    /// alpha1 (d(t−1) − d(t)).
+    pub progress: f64,
+    /// alpha2 exp(alpha3 δcam⁴).
+    pub perception: f64,
+    /// alpha4 ‖u_t − u_{t−1}‖.
+    pub action_change: f64,
+    /// alpha5 ‖ω‖.
+    pub body_rate: f64,
+    /// alpha6 (+5) on a pass.
+    pub pass: f64,
+    /// alpha7 (−10) on a crash.
+    pub crash: f64,
+}
+
+impl RacingTerms {
+    pub fn total(&self) -> f64 {
+        self.progress
+            + self.perception
+            + self.action_change
+            + self.body_rate
+            + self.pass
+            + self.crash
+    }
+}
+
+/// Racing: `d_prev`, `d_now` are the distances to the centre of the gate that was next when the
+/// step began; `target` is the centre of the gate that is next now (the camera's goal).
+#[allow(clippy::too_many_arguments)]
+pub fn racing_terms(
+    c: &RacingConfig,
+    d_prev: f64,
+    d_now: f64,
+    state: &QuadState,
+    target: &Vector3<f64>,
+    action: &[f32; 4],
+    a_prev: &[f32; 4],
+    passed: bool,
+    crashed: bool,
+) -> RacingTerms {
+    let delta = camera_angle(state, target);
+    RacingTerms {
+        progress: c.progress * (d_prev - d_now),
+        perception: c.perception * (c.perception_exp * delta.powi(4)).exp(),
+        action_change: c.action_change * action_change(action, a_prev),
+        body_rate: c.body_rate * state.omega.norm(),
+        pass: if passed { c.gate_pass } else { 0.0 },
+        crash: if crashed { c.crash } else { 0.0 },
+    }
+}
+
+/// Stabilize terms of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StabilizeTerms {
+    /// beta1 |z − z_d|.
+    pub height: f64,
+    /// beta2 · tilt (angle between body z and world z, rad).
+    pub attitude: f64,
+    /// beta3 ‖v‖.
+    pub velocity: f64,
+    /// beta4 ‖ω‖.
+    pub body_rate: f64,
+    /// beta5 ‖u_t − u_{t−1}‖.
+    pub action_change: f64,
+    /// beta6 while hovering ([`is_hovering`]).
+    pub success: f64,
+    /// The crash penalty on a termination.
+    pub crash: f64,
+}
+
+impl StabilizeTerms {
+    pub fn total(&self) -> f64 {
+        self.height
+            + self.attitude
+            + self.velocity
+            + self.body_rate
+            + self.action_change
+            + self.success
+            + self.crash
+    }
+}
+
+/// Hovering: ‖v‖ below `hover_speed_mps` and within `hover_height_tol_m` of z_d.
+pub fn is_hovering(c: &StabilizeConfig, state: &QuadState, z_d: f64) -> bool {
+    state.v.norm() < c.hover_speed_mps && (state.p.z - z_d).abs() < c.hover_height_tol_m
+}
+
+pub fn stabilize_terms(
+    c: &StabilizeConfig,
+    state: &QuadState,
+    z_d: f64,
+    action: &[f32; 4],
+    a_prev: &[f32; 4],
+    crashed: bool,
+) -> StabilizeTerms {
+    StabilizeTerms {
+        height: c.height * (state.p.z - z_d).abs(),
+        attitude: c.attitude * state.tilt(),
+        velocity: c.velocity * state.v.norm(),
+        body_rate: c.body_rate * state.omega.norm(),
+        action_change: c.action_change * action_change(action, a_prev),
+        success: if !crashed && is_hovering(c, state, z_d) {
+            c.success
+        } else {
+            0.0
+        },
+        crash: if crashed { c.crash } else { 0.0 },
+    }
+}
+
+/// Track terms of one step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TrackTerms {
+    /// lambda1 ‖v − v_d‖.
+    pub velocity: f64,
+    /// lambda2 ‖ω‖.
+    pub body_rate: f64,
+    /// lambda3 ‖u_t − u_{t−1}‖.
+    pub action_change: f64,
+    /// The crash penalty on a termination.
+    pub crash: f64,
+}
+
+impl TrackTerms {
+    pub fn total(&self) -> f64 {
+        self.velocity + self.body_rate + self.action_change + self.crash
+    }
+}
+
+pub fn track_terms(
+    c: &TrackTaskConfig,
+    state: &QuadState,
+    v_d: &Vector3<f64>,
+    action: &[f32; 4],
+    a_prev: &[f32; 4],
+    crashed: bool,
+) -> TrackTerms {
+    TrackTerms {
+        velocity: c.velocity * (state.v - v_d).norm(),
+        body_rate: c.body_rate * state.omega.norm(),
+        action_change: c.action_change * action_change(action, a_prev),
+        crash: if crashed { c.crash } else { 0.0 },
+    }
+}

@@ -1,0 +1,292 @@
+//! The training environment of PPO: `n_envs` [`TaskEnv`]s over one [`BatchSim`], stepped
+//! together, each auto-resetting when its episode ends.
+//!
+//! Environment `i` runs task `tasks[i % tasks.len()]` for its whole life, so every batch holds
+//! the tasks in equal shares. Each environment has its own RNG seeded from (seed, i), so a run
+//! is reproducible for a seed whatever the thread count. Policy input rows are built only with
+//! [`super::observe`] and [`pack_input`], exactly as evaluation and flight build them.
+
+use super::config::TasksConfig;
+use super::episode::{initial_body, Protocol, TaskEnv};
+use super::{derive_seed, TaskKind, MAX_OBS_LEN};
+use crate::physics::batch::BatchSim;
+use crate::physics::{substeps_per, ActionMap, QuadState, QuadrotorFile};
+use crate::policy::network::{pack_input, INPUT_WIDTH, N_TASKS};
+use std::sync::Arc;
+
+/// An episode that ended during a step (for logging).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FinishedEpisode {
+    pub env: usize,
+    pub task: TaskKind,
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Control steps.
+    pub length: u32,
+    /// Ended by a crash (not by the clock or a completed evaluation lap).
+    pub crashed: bool,
+}
+
+/// What one [`VecEnv::step`] produced; allocate once with [`StepOut::new`] and reuse.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOut {
+    pub rewards: Vec<f32>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    /// `n_envs` rows of [`INPUT_WIDTH`]: the observation row of the state the step reached,
+    /// before the auto-reset. Valid where `terminated || truncated` (zeros elsewhere); PPO
+    /// bootstraps truncated episodes from it.
+    pub final_rows: Vec<f32>,
+    /// Episodes that ended in this step.
+    pub finished: Vec<FinishedEpisode>,
+}
+
+impl StepOut {
+    pub fn new(n_envs: usize) -> Self {
+        Self {
+            rewards: vec![0.0; n_envs],
+            terminated: vec![false; n_envs],
+            truncated: vec![false; n_envs],
+            final_rows: vec![0.0; n_envs * INPUT_WIDTH],
+            finished: Vec::with_capacity(n_envs),
+        }
+    }
+
+    /// The finished episodes of one task.
+    pub fn finished_of(&self, task: TaskKind) -> impl Iterator<Item = &FinishedEpisode> {
+        self.finished.iter().filter(move |e| e.task == task)
+    }
+}
+
+/// Build the policy input row of `state` in `env`.
+fn write_row(env: &TaskEnv, state: &QuadState, row: &mut [f32]) {
+    let mut obs = [0.0f32; MAX_OBS_LEN];
+    env.observe(state, &mut obs);
+    let row: &mut [f32; INPUT_WIDTH] = row.try_into().expect("row width is INPUT_WIDTH");
+    pack_input(env.kind().index(), &obs[..super::obs_len(env.kind())], row);
+}
+
+/// Many environments stepped as one batch.
+#[derive(Debug)]
+pub struct VecEnv {
+    envs: Vec<TaskEnv>,
+    states: Vec<QuadState>,
+    sim: BatchSim,
+    map: ActionMap,
+    substeps: usize,
+    dt: f64,
+    threads: usize,
+    total_samples: u64,
+    /// One environment per task, for curriculum queries.
+    task_probe: [Option<usize>; N_TASKS],
+    pending_reset: Vec<bool>,
+}
+
+impl VecEnv {
+    /// `n_envs` environments; env `i` runs `tasks[i % tasks.len()]`; `threads` workers for the
+    /// simulator and the task logic (0 = all cores). `tasks` must not be empty.
+    pub fn new(
+        tasks_cfg: &TasksConfig,
+        vehicle: &QuadrotorFile,
+        tasks: &[TaskKind],
+        n_envs: usize,
+        seed: u64,
+        threads: usize,
+    ) -> Self {
+        assert!(!tasks.is_empty(), "VecEnv needs at least one task");
+        let cfg = Arc::new(tasks_cfg.clone());
+        let params = vehicle.params();
+        let dt = vehicle.control_dt();
+        let threads = if threads == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            threads
+        };
+        let mut envs: Vec<TaskEnv> = (0..n_envs)
+            .map(|i| {
+                TaskEnv::new(
+                    cfg.clone(),
+                    tasks[i % tasks.len()],
+                    vehicle,
+                    derive_seed(seed, i as u64),
+                    Protocol::Training,
+                )
+            })
+            .collect();
+        let mut sim = BatchSim::new(params.clone(), n_envs, threads);
+        let mut states = Vec::with_capacity(n_envs);
+        for (i, env) in envs.iter_mut().enumerate() {
+            let s0 = env.reset();
+            sim.set(i, &initial_body(&s0, &params));
+            states.push(sim.quad_state(i, 0.0));
+        }
+        let mut task_probe = [None; N_TASKS];
+        for (i, env) in envs.iter().enumerate() {
+            task_probe[env.kind().index()].get_or_insert(i);
+        }
+        Self {
+            envs,
+            states,
+            sim,
+            map: vehicle.action_map(),
+            substeps: substeps_per(dt, params.substep),
+            dt,
+            threads,
+            total_samples: 0,
+            task_probe,
+            pending_reset: vec![false; n_envs],
+        }
+    }
+
+    pub fn n_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    pub fn task_of(&self, i: usize) -> TaskKind {
+        self.envs[i].kind()
+    }
+
+    /// Control period, s.
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// The state environment `i` is in now.
+    pub fn state(&self, i: usize) -> &QuadState {
+        &self.states[i]
+    }
+
+    /// Environment `i` (its task context, a_prev, episode counters).
+    pub fn env(&self, i: usize) -> &TaskEnv {
+        &self.envs[i]
+    }
+
+    /// Total training samples so far; drives the curricula of every later reset.
+    pub fn set_total_samples(&mut self, samples: u64) {
+        self.total_samples = samples;
+        for e in &mut self.envs {
+            e.set_total_samples(samples);
+        }
+    }
+
+    /// The curriculum level of `task` now: stabilize's initial-speed limit and track's
+    /// reference-speed limit per horizontal axis, m/s; racing (no curriculum) 0; NaN when no
+    /// environment runs `task`.
+    pub fn curriculum_level(&self, task: TaskKind) -> f64 {
+        match self.task_probe[task.index()] {
+            Some(i) => self.envs[i].speed_limits().xy,
+            None => f64::NAN,
+        }
+    }
+
+    /// Write the policy input row of every environment's current state into `rows`
+    /// (`n_envs * INPUT_WIDTH`).
+    pub fn observe(&self, rows: &mut [f32]) {
+        assert_eq!(rows.len(), self.envs.len() * INPUT_WIDTH, "rows length");
+        for ((env, s), row) in self
+            .envs
+            .iter()
+            .zip(&self.states)
+            .zip(rows.chunks_exact_mut(INPUT_WIDTH))
+        {
+            write_row(env, s, row);
+        }
+    }
+
+    /// Apply one action per environment for one control step, account rewards and ends, and
+    /// reset the environments whose episode ended.
+    pub fn step(&mut self, actions: &[[f32; 4]], out: &mut StepOut) {
+        let n = self.envs.len();
+        assert_eq!(actions.len(), n, "one action per environment");
+        assert_eq!(out.rewards.len(), n, "StepOut sized for this VecEnv");
+        for (i, a) in actions.iter().enumerate() {
+            self.sim.set_command(i, &self.map.command(a));
+        }
+        self.sim.advance(self.substeps);
+        out.finished.clear();
+
+        let sim = &self.sim;
+        let dt = self.dt;
+        let per = n.div_ceil(self.threads.max(1)).max(1);
+        let work = |base: usize,
+                    envs: &mut [TaskEnv],
+                    states: &mut [QuadState],
+                    acts: &[[f32; 4]],
+                    rewards: &mut [f32],
+                    term: &mut [bool],
+                    trunc: &mut [bool],
+                    rows: &mut [f32],
+                    pending: &mut [bool]| {
+            for j in 0..envs.len() {
+                let i = base + j;
+                let t = (envs[j].steps() + 1) as f64 * dt;
+                let next = sim.quad_state(i, t);
+                let info = envs[j].step(&states[j], &next, &acts[j]);
+                rewards[j] = info.reward as f32;
+                term[j] = info.terminated;
+                trunc[j] = info.truncated;
+                states[j] = next;
+                let row = &mut rows[j * INPUT_WIDTH..(j + 1) * INPUT_WIDTH];
+                if info.done() {
+                    write_row(&envs[j], &next, row);
+                } else {
+                    row.fill(0.0);
+                }
+                pending[j] = info.done();
+            }
+        };
+        if self.threads <= 1 || n <= per {
+            work(
+                0,
+                &mut self.envs,
+                &mut self.states,
+                actions,
+                &mut out.rewards,
+                &mut out.terminated,
+                &mut out.truncated,
+                &mut out.final_rows,
+                &mut self.pending_reset,
+            );
+        } else {
+            std::thread::scope(|s| {
+                let chunks = self
+                    .envs
+                    .chunks_mut(per)
+                    .zip(self.states.chunks_mut(per))
+                    .zip(actions.chunks(per))
+                    .zip(out.rewards.chunks_mut(per))
+                    .zip(out.terminated.chunks_mut(per))
+                    .zip(out.truncated.chunks_mut(per))
+                    .zip(out.final_rows.chunks_mut(per * INPUT_WIDTH))
+                    .zip(self.pending_reset.chunks_mut(per));
+                for (c, (((((((envs, states), acts), rw), te), tr), rows), pend)) in
+                    chunks.enumerate()
+                {
+                    let work = &work;
+                    s.spawn(move || work(c * per, envs, states, acts, rw, te, tr, rows, pend));
+                }
+            });
+        }
+
+        // Resets write into the simulator, so they run after the parallel section.
+        let params = self.sim.params.clone();
+        for i in 0..n {
+            if !self.pending_reset[i] {
+                continue;
+            }
+            let env = &mut self.envs[i];
+            out.finished.push(FinishedEpisode {
+                env: i,
+                task: env.kind(),
+                ret: env.episode_return(),
+                length: env.steps(),
+                // In training only a crash terminates.
+                crashed: out.terminated[i],
+            });
+            let s0 = env.reset();
+            self.sim.set(i, &initial_body(&s0, &params));
+            self.states[i] = self.sim.quad_state(i, 0.0);
+            self.pending_reset[i] = false;
+        }
+    }
+}
