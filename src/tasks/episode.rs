@@ -15,6 +15,7 @@ use super::reference::{ReferenceLimits, VelocityReference};
 use super::reward;
 use super::track::Crossing;
 use super::{observe, RacingContext, TaskContext, TaskKind};
+use crate::physics::model::{self, Actuation};
 use crate::physics::{Command, QuadState, QuadrotorFile, RigidBody, VehicleParams};
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
@@ -80,15 +81,24 @@ pub fn initial_body(s: &QuadState, params: &VehicleParams) -> RigidBody<f64> {
     RigidBody::from_quad_state(s, params.hover_thrust() / 4.0)
 }
 
-/// Lowest start height at which a vehicle starting with vertical velocity `vz` and tilt `tilt`
-/// stays `margin` above `ground` for `horizon` seconds with no control: its motors keep the
-/// hover thrust they start with, so it accelerates vertically by `g (cos tilt − 1)` (drag,
-/// which only slows a fall, is ignored). The height is concave in time, so checking both ends
-/// of the horizon suffices.
-pub fn min_start_height(vz: f64, tilt: f64, g: f64, horizon: f64, margin: f64, ground: f64) -> f64 {
-    let az = g * (tilt.cos() - 1.0);
-    let at_end = ground + margin - vz * horizon - 0.5 * az * horizon * horizon;
-    at_end.max(ground + margin)
+/// The lowest height a vehicle starting in `s` reaches within `horizon` seconds with no
+/// control input: the command stays at hover thrust and zero body rates (what the reset's motors
+/// spin at), simulated with the shared physics, drag and tilt included. Heights shift with the
+/// start height one to one (nothing in the model depends on z), so one run tells how far to
+/// raise a start.
+pub fn uncontrolled_lowest_height(params: &VehicleParams, s: &QuadState, horizon: f64) -> f64 {
+    let mut body = initial_body(s, params);
+    let act = Actuation::Rates(Command {
+        thrust: params.hover_thrust(),
+        rates: [0.0; 3],
+    });
+    let n = (horizon / params.substep).round() as usize;
+    let mut lowest = body.p[2];
+    for _ in 0..n {
+        model::substep(params, &mut body, &act);
+        lowest = lowest.min(body.p[2]);
+    }
+    lowest
 }
 
 /// One environment: one task, its RNG, its episode.
@@ -100,7 +110,7 @@ pub struct TaskEnv {
     ctx: TaskContext,
     rng: StdRng,
     reference: VelocityReference,
-    gravity: f64,
+    params: VehicleParams,
     dt: f64,
     max_steps: u32,
     steps: u32,
@@ -148,7 +158,7 @@ impl TaskEnv {
             ctx,
             rng: StdRng::seed_from_u64(seed),
             reference,
-            gravity: params.gravity,
+            params,
             dt,
             max_steps: ((episode_s / dt).round() as u32).max(1),
             steps: 0,
@@ -281,19 +291,15 @@ impl TaskEnv {
                 let y = uniform(rng, -c.start_xy_m, c.start_xy_m);
                 let spread = c.start_height_spread_m;
                 let z0 = z_d + uniform(rng, -spread, spread);
-                let mut s = QuadState::at_rest(Vector3::new(x, y, 0.0));
+                let mut s = QuadState::at_rest(Vector3::new(x, y, z0));
                 s.q = q;
-                let z_min = min_start_height(
-                    v.z,
-                    s.tilt(),
-                    self.gravity,
-                    c.fall_horizon_s,
-                    c.fall_margin_m,
-                    f.termination.ground_z_m,
-                );
-                s.p.z = z0.max(z_min);
                 s.v = v;
                 s.omega = omega;
+                // Raise the start until, uncontrolled, it stays fall_margin_m above the ground
+                // for fall_horizon_s (paper: "will not crash within one second").
+                let floor = f.termination.ground_z_m + c.fall_margin_m;
+                let lowest = uncontrolled_lowest_height(&self.params, &s, c.fall_horizon_s);
+                s.p.z += (floor - lowest).max(0.0);
                 self.ctx = TaskContext::Stabilize { z_d };
                 s
             }

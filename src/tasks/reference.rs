@@ -56,9 +56,9 @@ impl VelocityReference {
         let amax = [l.accel_xy, l.accel_xy, l.accel_z];
         let vmax = [l.speed_xy, l.speed_xy, l.speed_z];
         let sd = l.walk * dt.max(0.0).sqrt();
-        for k in 0..3 {
+        for (k, m) in amax.iter().enumerate() {
             let n: f64 = rng.sample(StandardNormal);
-            self.a[k] = (self.a[k] + sd * n).clamp(-amax[k], amax[k]);
+            self.a[k] = (self.a[k] + sd * n).clamp(-m, *m);
         }
         // Stopping height at full vertical acceleration must stay inside the band.
         let vz = self.v.z;
@@ -68,9 +68,9 @@ impl VelocityReference {
         } else if vz >= 0.0 && stop > l.z_range[1] {
             self.a.z = -l.accel_z;
         }
-        for k in 0..3 {
+        for (k, m) in vmax.iter().enumerate() {
             let v = self.v[k] + self.a[k] * dt;
-            self.v[k] = v.clamp(-vmax[k], vmax[k]);
+            self.v[k] = v.clamp(-m, *m);
             if self.v[k] != v && self.a[k] * v > 0.0 {
                 self.a[k] = 0.0;
             }

@@ -1,0 +1,400 @@
+//! Issue 3 acceptance, evaluation side: the classical controller's hover, stabilize and
+//! landing in the evaluation protocol, the failsafe properties of its `act`, and the
+//! `quadpilot eval` / `quadpilot plot` command lines (real processes).
+
+use nalgebra::{UnitQuaternion, Vector3};
+use proptest::prelude::*;
+use quadpilot::control::{
+    ClassicalConfig, ClassicalController, ClassicalMode, ControlInput, Controller,
+};
+use quadpilot::eval::{self, EvalSetup, EvalTask, FlightTrace};
+use quadpilot::physics::{QuadState, Quadrotor};
+use quadpilot::tasks::episode::initial_body;
+use quadpilot::tasks::{TaskContext, TaskKind, TasksConfig};
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Arc;
+
+fn setup() -> (EvalSetup, ClassicalConfig) {
+    eval::load_setup(None, None).expect("config directory")
+}
+
+fn classical() -> (EvalSetup, ClassicalController) {
+    let (s, c) = setup();
+    let ctrl = ClassicalController::new(c, &s.vehicle);
+    (s, ctrl)
+}
+
+#[test]
+fn hover_from_rest_holds_within_10cm_for_30s_with_sensor_noise() {
+    let (mut s, c) = setup();
+    // The configured sensor noise switched on: the controller sees a noisy state.
+    s.vehicle.sensors.noise = true;
+    let mut ctrl = ClassicalController::new(c, &s.vehicle);
+    assert_eq!(s.tasks.file.hover.duration_s, 30.0);
+    let m = eval::evaluate_hover(&s, &mut ctrl, 8, 3, None);
+    let err = m.max_position_error_m.expect("hover error");
+    assert_eq!(m.success_rate, 1.0, "{m:?}");
+    eprintln!("hover with sensor noise: largest error {err} m");
+    assert!(err < 0.1 && err > 0.0, "largest error {err} m");
+}
+
+#[test]
+fn stabilize_protocol_ends_hovering_in_every_episode() {
+    let (s, mut ctrl) = classical();
+    let m = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 64, 1, None);
+    assert_eq!(m.success_rate, 1.0, "{m:?}");
+    assert_eq!(m.crash_rate, 0.0);
+    let (h, f) = (m.t_half_s.unwrap(), m.t_full_s.unwrap());
+    assert!(
+        h > 0.05 && h < f && f < s.tasks.file.stabilize.episode_s,
+        "t_half {h}, t_full {f}"
+    );
+}
+
+#[test]
+fn landing_touches_down_below_half_a_metre_per_second() {
+    let (s, mut ctrl) = classical();
+    let m = eval::evaluate_land(&s, &mut ctrl, 16, 1, None);
+    assert_eq!(m.success_rate, 1.0, "{m:?}");
+    let vmax = m.max_touchdown_speed_mps.unwrap();
+    assert!(vmax < 0.5 && vmax > 0.05, "touchdown at {vmax} m/s");
+}
+
+#[test]
+fn land_mode_detects_touchdown_and_idles() {
+    let (s, mut ctrl) = classical();
+    let params = s.vehicle.params();
+    let map = s.vehicle.action_map();
+    let mut quad = Quadrotor::hovering_at(params.clone(), [1.0, -1.0, 2.0]);
+    let ctx = TaskContext::Stabilize { z_d: 0.0 };
+    ctrl.set_mode(ClassicalMode::Land);
+    let mut a_prev = ctrl.hover_action();
+    for _ in 0..1500 {
+        let st = quad.state();
+        if st.p.z <= 0.0 {
+            break;
+        }
+        assert!(!ctrl.landed(), "touchdown declared at z = {}", st.p.z);
+        let a = ctrl.act(&ControlInput {
+            state: &st,
+            task: &ctx,
+            a_prev,
+        });
+        quad.step(&map.command(&a), 0.02);
+        a_prev = a;
+    }
+    let st = quad.state();
+    assert!(st.p.z <= 0.0, "never reached the ground");
+    assert!(
+        (st.p.xy() - nalgebra::Vector2::new(1.0, -1.0)).norm() < 0.05,
+        "drifted"
+    );
+    let a = ctrl.act(&ControlInput {
+        state: &st,
+        task: &ctx,
+        a_prev,
+    });
+    assert!(ctrl.landed());
+    assert_eq!(a, [-1.0, 0.0, 0.0, 0.0], "idle after touchdown");
+
+    // On real ground the height may never read zero: a stalled descent is touchdown too.
+    ctrl.set_mode(ClassicalMode::Land);
+    let mut rest = QuadState::at_rest(Vector3::new(0.0, 0.0, 0.05));
+    for k in 0..200 {
+        rest.t = k as f64 * 0.02;
+        ctrl.act(&ControlInput {
+            state: &rest,
+            task: &ctx,
+            a_prev,
+        });
+        if ctrl.landed() {
+            assert!(rest.t >= 1.9, "stall declared after {} s", rest.t);
+            return;
+        }
+    }
+    panic!("a stalled descent was never detected");
+}
+
+#[test]
+fn classical_controller_tracks_and_races() {
+    let (s, mut ctrl) = classical();
+    let m = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Track, 8, 1, None);
+    assert_eq!(m.success_rate, 1.0, "{m:?}");
+    assert!(m.velocity_error_mps.unwrap() < 1.0, "{m:?}");
+    let m = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Racing, 8, 1, None);
+    assert!(m.gates_passed.unwrap() > 3.0, "{m:?}");
+}
+
+#[test]
+fn non_finite_state_gives_the_hover_action() {
+    let (_, mut ctrl) = classical();
+    let mut st = QuadState::at_rest(Vector3::new(0.0, 0.0, 1.0));
+    st.v.x = f64::NAN;
+    let ctx = TaskContext::Track {
+        v_d: Vector3::new(f64::INFINITY, 0.0, 0.0),
+    };
+    for mode in [
+        ClassicalMode::FollowTask,
+        ClassicalMode::Land,
+        ClassicalMode::Hover(None),
+    ] {
+        ctrl.set_mode(mode);
+        let a = ctrl.act(&ControlInput {
+            state: &st,
+            task: &ctx,
+            a_prev: [0.0; 4],
+        });
+        assert_eq!(a, ctrl.hover_action(), "{mode:?}");
+    }
+}
+
+fn finite_state() -> impl Strategy<Value = QuadState> {
+    let big = -1e4f64..1e4;
+    (
+        prop::array::uniform3(big.clone()),
+        prop::array::uniform3(-3.2f64..3.2),
+        prop::array::uniform3(-200.0f64..200.0),
+        prop::array::uniform3(-50.0f64..50.0),
+        prop::array::uniform3(big),
+        0.0f64..1e5,
+    )
+        .prop_map(|(p, e, v, w, acc, t)| QuadState {
+            t,
+            p: p.into(),
+            q: UnitQuaternion::from_euler_angles(e[0], e[1], e[2]),
+            v: v.into(),
+            omega: w.into(),
+            acc: acc.into(),
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(512))]
+    #[test]
+    fn classical_output_is_finite_and_in_range_for_any_finite_input(
+        s in finite_state(),
+        mode in 0usize..5,
+        task in 0usize..3,
+        target in prop::array::uniform3(-1e3f64..1e3),
+    ) {
+        let (cfg, mut ctrl) = classical();
+        let t = Vector3::from(target);
+        let ctx = match task {
+            0 => TaskContext::racing(cfg.tasks.track.clone()),
+            1 => TaskContext::Stabilize { z_d: t.z },
+            _ => TaskContext::Track { v_d: t },
+        };
+        ctrl.set_mode(match mode {
+            0 => ClassicalMode::FollowTask,
+            1 => ClassicalMode::Hover(None),
+            2 => ClassicalMode::Hover(Some(t)),
+            3 => ClassicalMode::Velocity(t),
+            _ => ClassicalMode::Land,
+        });
+        for _ in 0..3 {
+            let a = ctrl.act(&ControlInput { state: &s, task: &ctx, a_prev: [0.0; 4] });
+            prop_assert!(a.iter().all(|x| x.is_finite() && (-1.0..=1.0).contains(x)), "{a:?}");
+        }
+    }
+}
+
+#[test]
+fn stabilize_from_an_upside_down_start_recovers() {
+    let (s, mut ctrl) = classical();
+    let params = s.vehicle.params();
+    let map = s.vehicle.action_map();
+    let mut st = QuadState::at_rest(Vector3::new(0.0, 0.0, 20.0));
+    st.q = UnitQuaternion::from_euler_angles(3.0, 0.2, 0.0);
+    st.v = Vector3::new(5.0, -3.0, 0.0);
+    let mut quad = Quadrotor::hovering_at(params.clone(), [0.0; 3]);
+    quad.body = initial_body(&st, &params);
+    let ctx = TaskContext::Stabilize { z_d: 15.0 };
+    let mut a_prev = ctrl.hover_action();
+    for _ in 0..400 {
+        let now = quad.state();
+        let a = ctrl.act(&ControlInput {
+            state: &now,
+            task: &ctx,
+            a_prev,
+        });
+        quad.step(&map.command(&a), 0.02);
+        a_prev = a;
+    }
+    let end = quad.state();
+    assert!(
+        end.v.norm() < 0.5 && (end.p.z - 15.0).abs() < 0.3 && end.tilt() < 0.1,
+        "{end:?}"
+    );
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_quadpilot"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("quadpilot-eval-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn eval_json_has_the_spec_keys_per_task() {
+    let out = bin()
+        .args([
+            "eval",
+            "--controller",
+            "classical",
+            "--episodes",
+            "3",
+            "--seed",
+            "2",
+            "--format",
+            "json",
+        ])
+        .output()
+        .expect("run quadpilot eval");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    let names: Vec<&str> = lines.iter().map(|v| v["task"].as_str().unwrap()).collect();
+    assert_eq!(names, ["racing", "stabilize", "track", "hover", "land"]);
+    let keys = |task: &str| -> &[&str] {
+        match task {
+            "racing" => &["mean_gate_error_m", "lap_time_s"],
+            "stabilize" => &["t_half_s", "t_full_s"],
+            "track" => &["velocity_error_mps"],
+            _ => &[],
+        }
+    };
+    for v in &lines {
+        let task = v["task"].as_str().unwrap();
+        assert_eq!(v["episodes"], 3, "{v}");
+        let sr = v["success_rate"].as_f64().expect("success_rate");
+        assert!((0.0..=1.0).contains(&sr));
+        for k in keys(task) {
+            assert!(v.get(*k).is_some(), "{task} lacks {k}: {v}");
+        }
+        for k in ["t_half_s", "velocity_error_mps", "mean_gate_error_m"] {
+            if !keys(task).contains(&k) {
+                assert!(
+                    v.get(k).is_none(),
+                    "{task} has {k}, which does not apply: {v}"
+                );
+            }
+        }
+    }
+    assert!(lines[1]["t_half_s"].as_f64().unwrap() < lines[1]["t_full_s"].as_f64().unwrap());
+}
+
+#[test]
+fn eval_table_csv_and_plots_then_plot_flight_from_csv() {
+    let dir = temp_dir("files");
+    let out = bin()
+        .args([
+            "eval",
+            "--controller",
+            "classical",
+            "--task",
+            "racing,stabilize,track",
+            "--episodes",
+            "2",
+        ])
+        .arg("--csv")
+        .arg(&dir)
+        .arg("--plot")
+        .arg(&dir)
+        .output()
+        .expect("run quadpilot eval");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        table.contains("t_half[s]") && table.lines().any(|l| l.starts_with("stabilize")),
+        "{table}"
+    );
+    for task in ["racing", "stabilize", "track"] {
+        let png = std::fs::read(dir.join(format!("{task}.png"))).expect("png");
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let trace = FlightTrace::read_csv(&dir.join(format!("{task}.csv"))).expect("csv");
+        assert_eq!(trace.task, task);
+        assert!(trace.rows.len() > 50);
+    }
+    let tr = FlightTrace::read_csv(&dir.join("track.csv")).unwrap();
+    // The reference column of a track trace is v_d, which moves.
+    assert!(tr.rows.iter().any(|r| r.reference[0].abs() > 0.1));
+    let again = dir.join("again.png");
+    let out = bin()
+        .args(["plot", "flight"])
+        .arg(dir.join("racing.csv"))
+        .arg("--out")
+        .arg(&again)
+        .output()
+        .expect("run quadpilot plot");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::metadata(&again).unwrap().len() > 1000);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn eval_refuses_bad_input_with_clear_errors() {
+    let run = |args: &[&str]| {
+        let o = bin().args(args).output().unwrap();
+        assert!(!o.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let e = run(&["eval", "--policy", "nope.onnx", "--episodes", "1"]);
+    assert!(e.contains("nope.onnx") && e.contains("ONNX"), "{e}");
+    let e = run(&["eval", "--controller", "classical", "--task", "flip"]);
+    assert!(e.contains("flip") && e.contains("stabilize"), "{e}");
+    let e = run(&["eval", "--episodes", "2"]);
+    assert!(e.contains("--controller") || e.contains("--policy"), "{e}");
+    let e = run(&["eval", "--controller", "classical", "--episodes", "0"]);
+    assert!(e.contains("--episodes"), "{e}");
+    let e = run(&[
+        "eval",
+        "--controller",
+        "classical",
+        "--config",
+        "/nonexistent",
+    ]);
+    assert!(e.contains("/nonexistent"), "{e}");
+}
+
+#[test]
+fn another_track_file_flies() {
+    let (s, c) = setup();
+    let tasks = TasksConfig::with_track(
+        s.tasks.file.clone(),
+        std::path::Path::new("config/tracks/splits.toml"),
+    )
+    .expect("splits track");
+    let s = EvalSetup {
+        vehicle: s.vehicle,
+        tasks: Arc::new(tasks),
+    };
+    let mut ctrl = ClassicalController::new(c, &s.vehicle);
+    let mut trace = FlightTrace::new("racing", None);
+    let m = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Racing, 4, 1, Some(&mut trace));
+    assert_eq!(m.task, EvalTask::Racing);
+    assert!(m.gates_passed.unwrap() >= 1.0, "{m:?}");
+    assert!(
+        trace.rows.iter().any(|r| r.next_gate == 3),
+        "reached the split-S"
+    );
+    assert_eq!(Controller::name(&ctrl), "classical");
+}
