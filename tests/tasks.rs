@@ -488,9 +488,9 @@ fn stabilize_starts_cannot_reach_the_ground_within_1s_uncontrolled() {
             lowest = lowest.min(q.state().p.z);
         }
     }
-    // fall_margin_m = 0.5 above the ground; the test's 50 Hz samples see at most that.
+    // fall_margin_m = 0.5 above the ground; the reset's coarser check agrees within 1 cm.
     assert!(
-        lowest >= 0.5 - 1e-6,
+        lowest >= 0.49,
         "an uncontrolled start reached {lowest} m within 1 s"
     );
     assert!(

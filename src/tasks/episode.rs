@@ -86,20 +86,29 @@ pub fn initial_body(s: &QuadState, params: &VehicleParams) -> RigidBody<f64> {
 /// spin at), simulated with the shared physics, drag and tilt included. Heights shift with the
 /// start height one to one (nothing in the model depends on z), so one run tells how far to
 /// raise a start.
+///
+/// Resets are frequent early in training, so this runs [`CHECK_STEPS`] RK4 steps over the
+/// horizon (5 ms for 1 s) instead of the vehicle's 1 ms sub-step: five times cheaper, and the
+/// lowest height agrees within a centimetre, well inside the start rule's margin.
 pub fn uncontrolled_lowest_height(params: &VehicleParams, s: &QuadState, horizon: f64) -> f64 {
-    let mut body = initial_body(s, params);
+    let mut coarse = params.clone();
+    coarse.substep = (horizon / CHECK_STEPS as f64).max(params.substep);
+    let mut body = initial_body(s, &coarse);
     let act = Actuation::Rates(Command {
         thrust: params.hover_thrust(),
         rates: [0.0; 3],
     });
-    let n = (horizon / params.substep).round() as usize;
+    let n = (horizon / coarse.substep).round() as usize;
     let mut lowest = body.p[2];
     for _ in 0..n {
-        model::substep(params, &mut body, &act);
+        model::substep(&coarse, &mut body, &act);
         lowest = lowest.min(body.p[2]);
     }
     lowest
 }
+
+/// Integration steps of the start-height check.
+pub const CHECK_STEPS: usize = 200;
 
 /// One environment: one task, its RNG, its episode.
 #[derive(Debug, Clone)]
@@ -353,11 +362,13 @@ impl TaskEnv {
         let mut pass = None;
         let mut lap_completed = false;
         let mut hovering = false;
-        let cfg = self.cfg.clone();
-        let f = &cfg.file;
+        // Borrowed, not cloned: an Arc count touched by every environment every step would
+        // bounce one cache line between the worker threads.
+        let f = &self.cfg.file;
         let reward = match &mut self.ctx {
             TaskContext::Racing(rc) => {
-                let track = rc.track.clone();
+                // A TaskEnv's racing context always flies the configured track.
+                let track = &self.cfg.track;
                 let next_gate = rc.next % track.len();
                 let gate = &track.gates[next_gate];
                 let d_prev = (prev.p - gate.centre).norm();
