@@ -398,3 +398,46 @@ fn another_track_file_flies() {
     );
     assert_eq!(Controller::name(&ctrl), "classical");
 }
+
+#[test]
+fn eval_runs_an_onnx_policy_through_the_production_loader() {
+    use quadpilot::physics::QuadrotorFile;
+    use quadpilot::policy::{export, network::ActorNetwork, PolicyMetadata, Provenance};
+    let dir = temp_dir("policy");
+    std::fs::create_dir_all(&dir).unwrap();
+    let vehicle = QuadrotorFile::load_default().unwrap();
+    let net = ActorNetwork::random("mtrl", 5).unwrap();
+    let meta = PolicyMetadata::new(&net, &vehicle, Provenance::now("mtrl", 0, 5, "test"));
+    let path = dir.join("random.onnx");
+    export::write(&path, &net, &meta).unwrap();
+    let out = bin()
+        .args(["eval", "--policy"])
+        .arg(&path)
+        .args(["--task", "stabilize", "--episodes", "2", "--format", "json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(String::from_utf8(out.stdout).unwrap().trim()).unwrap();
+    assert_eq!(v["task"], "stabilize");
+    assert_eq!(v["episodes"], 2);
+    // A policy trained for another vehicle is refused before anything flies.
+    let mut heavy = vehicle.clone();
+    heavy.vehicle.mass_kg = 0.72;
+    let meta = PolicyMetadata::new(&net, &heavy, Provenance::now("mtrl", 0, 5, "test"));
+    let other = dir.join("heavy.onnx");
+    export::write(&other, &net, &meta).unwrap();
+    let out = bin()
+        .args(["eval", "--policy"])
+        .arg(&other)
+        .args(["--task", "stabilize"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("mass"), "{err}");
+}

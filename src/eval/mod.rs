@@ -15,6 +15,7 @@ pub use trace::FlightTrace;
 
 use crate::control::{ClassicalConfig, ClassicalController, Controller};
 use crate::physics::QuadrotorFile;
+use crate::policy::{Expectations, OnnxPolicy, PolicyController};
 use crate::tasks::TasksConfig;
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
@@ -69,15 +70,14 @@ pub struct Args {
     pub track: Option<PathBuf>,
 }
 
-/// THE place where `--policy FILE` becomes a controller.
-// TODO(lead): wire the ONNX policy loader (issue: training/export) here; everything else in
-// eval already drives any `Controller`.
-pub fn load_policy_controller(path: &Path) -> crate::Result<Box<dyn Controller>> {
-    bail!(
-        "--policy {}: ONNX policies arrive with the training issue; until then evaluate \
-         `--controller classical`",
-        path.display()
-    )
+/// THE place where `--policy FILE` becomes a controller: the production loader checks the
+/// file's metadata against this build's layouts and `vehicle` before anything runs.
+pub fn load_policy_controller(
+    path: &Path,
+    vehicle: &QuadrotorFile,
+) -> crate::Result<Box<dyn Controller>> {
+    let policy = OnnxPolicy::load(path, &Expectations::for_vehicle(vehicle))?;
+    Ok(Box::new(PolicyController::new(policy)))
 }
 
 /// Load the configs eval needs from `dir` (default: the config directory).
@@ -114,7 +114,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     let (setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
     let mut classical = ClassicalController::new(classical_cfg, &setup.vehicle);
     let mut policy = match &args.policy {
-        Some(p) => Some(load_policy_controller(p)?),
+        Some(p) => Some(load_policy_controller(p, &setup.vehicle)?),
         None => None,
     };
     let tasks: Vec<EvalTask> = if !args.task.is_empty() {

@@ -8,12 +8,14 @@
 //!
 //! The file format is documented key by key in `docs/POLICY_FILE.md`.
 
+pub mod controller;
 mod error;
 pub mod export;
 mod loader;
 pub mod metadata;
 pub mod network;
 
+pub use controller::PolicyController;
 pub use error::{PolicyFileError, Problem};
 pub use loader::OnnxPolicy;
 pub use metadata::{Expectations, PolicyMetadata, Provenance};
