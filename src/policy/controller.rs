@@ -39,7 +39,11 @@ impl Controller for PolicyController {
     fn act(&mut self, input: &ControlInput<'_>) -> [f32; 4] {
         let kind = input.task.kind();
         tasks::observe(input.task, input.state, &input.a_prev, &mut self.obs);
-        pack_input(kind.index(), &self.obs[..tasks::obs_len(kind)], &mut self.row);
+        pack_input(
+            kind.index(),
+            &self.obs[..tasks::obs_len(kind)],
+            &mut self.row,
+        );
         match self.policy.act(&self.row) {
             Ok(a) => a,
             Err(_) => {

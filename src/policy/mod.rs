@@ -8,6 +8,7 @@
 //!
 //! The file format is documented key by key in `docs/POLICY_FILE.md`.
 
+pub mod controller;
 mod error;
 pub mod controller;
 pub mod export;
@@ -15,6 +16,7 @@ mod loader;
 pub mod metadata;
 pub mod network;
 
+pub use controller::PolicyController;
 pub use error::{PolicyFileError, Problem};
 pub use controller::PolicyController;
 pub use loader::OnnxPolicy;
