@@ -200,12 +200,16 @@ fn key_from_message(message: &str) -> String {
 pub struct ProgramFile {
     pub link: crate::link::LinkConfig,
     pub sitl: crate::sitl::SitlConfig,
+    pub fly: crate::fly::config::FlyConfig,
+    pub safety: crate::fly::safety::SafetyConfig,
 }
 
 impl Validate for ProgramFile {
     fn validate(&self, c: &mut Checker, prefix: &str) {
         self.link.validate(c, &join_key(prefix, "link"));
         self.sitl.validate(c, &join_key(prefix, "sitl"));
+        self.fly.validate(c, &join_key(prefix, "fly"));
+        self.safety.validate(c, &join_key(prefix, "safety"));
     }
 }
 

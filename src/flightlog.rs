@@ -26,6 +26,8 @@ pub struct TickRecord {
     /// Flight time of the tick, s: wall time since the daemon started, or ticks x period when
     /// the loop runs in lockstep with a simulator.
     pub t: f64,
+    /// Wall time of the tick start, s since the daemon started.
+    pub wall_t: f64,
     pub tick: u64,
     pub task: &'static str,
     pub phase: &'static str,
@@ -67,6 +69,7 @@ impl TickRecord {
     /// An all-zero record to fill in (the loop keeps one and overwrites it every tick).
     pub const EMPTY: TickRecord = TickRecord {
         t: 0.0,
+        wall_t: 0.0,
         tick: 0,
         task: "",
         phase: "",
@@ -147,7 +150,13 @@ impl std::fmt::Debug for EventText {
 #[derive(Debug, Clone, Copy)]
 pub enum Record {
     Tick(TickRecord),
-    Event { t: f64, text: EventText },
+    /// `t` is flight time (NaN when the sender does not know it: the I/O side), `wall` wall
+    /// time, both s since the daemon started.
+    Event {
+        t: f64,
+        wall: f64,
+        text: EventText,
+    },
 }
 
 /// The sending side: cheap to clone, never blocks.
@@ -179,18 +188,20 @@ impl LogSender {
         }
     }
 
-    /// Log an event at `t` (s since start). Allocates one small box: not for the hot path's
-    /// every tick, only for things that happen (mode changes, failsafes, messages).
-    pub fn event_at(&self, t: f64, text: &str) {
+    /// Log an event at flight time `t` (NaN if unknown) and wall time `wall`. Allocates one
+    /// small box: not for the hot path's every tick, only for things that happen (messages
+    /// from the autopilot, command outcomes).
+    pub fn event_at(&self, t: f64, wall: f64, text: &str) {
         self.send(Box::new(Record::Event {
             t,
+            wall,
             text: EventText::new(text),
         }));
     }
 
-    /// Log an event now.
+    /// Log an event now (wall time; flight time unknown to the sender).
     pub fn event(&self, text: &str) {
-        self.event_at(self.epoch.elapsed().as_secs_f64(), text);
+        self.event_at(f64::NAN, self.epoch.elapsed().as_secs_f64(), text);
     }
 
     /// Records dropped so far.
@@ -205,6 +216,8 @@ pub struct TickSender {
     tx: Option<SyncSender<Box<Record>>>,
     pool: Option<Receiver<Box<Record>>>,
     dropped: Arc<AtomicU64>,
+    /// Wall time stamped on events (the loop sets it every tick).
+    wall: f64,
 }
 
 impl TickSender {
@@ -213,7 +226,13 @@ impl TickSender {
             tx: None,
             pool: None,
             dropped: Arc::new(AtomicU64::new(0)),
+            wall: 0.0,
         }
+    }
+
+    /// The wall time events of this tick are stamped with.
+    pub fn set_wall(&mut self, wall: f64) {
+        self.wall = wall;
     }
 
     /// Send one tick record; drops (and counts) it if no recycled box or no channel slot is free.
@@ -243,6 +262,7 @@ impl TickSender {
         };
         *b = Record::Event {
             t,
+            wall: self.wall,
             text: EventText::format(text),
         };
         if tx.try_send(b).is_err() {
@@ -305,6 +325,7 @@ impl FlightLog {
                 tx: Some(tx),
                 pool: Some(pool_rx),
                 dropped,
+                wall: 0.0,
             },
         ))
     }
@@ -324,7 +345,7 @@ impl FlightLog {
 /// The CSV header, in column order.
 pub fn header() -> String {
     let mut h = String::from(
-        "kind,t,tick,task,phase,authority,controller,armed,autopilot_mode,state_t,state_age_s,\
+        "kind,t,wall_t,tick,task,phase,authority,controller,armed,autopilot_mode,state_t,state_age_s,\
          px,py,pz,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,ax,ay,az,obs_len",
     );
     for i in 0..MAX_OBS {
@@ -358,9 +379,11 @@ fn write_loop(
                         last_t = t.t;
                         format_tick(&mut line, t);
                     }
-                    Record::Event { t, text } => {
-                        last_t = *t;
-                        format_event(&mut line, *t, text.as_str());
+                    Record::Event { t, wall, text } => {
+                        if t.is_finite() {
+                            last_t = *t;
+                        }
+                        format_event(&mut line, *t, *wall, text.as_str());
                     }
                 }
                 out.write_all(line.as_bytes())?;
@@ -381,6 +404,7 @@ fn write_loop(
     format_event(
         &mut line,
         last_t,
+        f64::NAN,
         &format!("flight log closed: {rows} rows written, {n} records dropped"),
     );
     out.write_all(line.as_bytes())?;
@@ -391,8 +415,9 @@ fn write_loop(
 fn format_tick(s: &mut String, r: &TickRecord) {
     let _ = write!(
         s,
-        "tick,{:.6},{},{},{},{},{},{},{},{:.6},{:.6}",
+        "tick,{:.6},{:.6},{},{},{},{},{},{},{},{:.6},{:.6}",
         r.t,
+        r.wall_t,
         r.tick,
         r.task,
         r.phase,
@@ -434,9 +459,16 @@ fn format_tick(s: &mut String, r: &TickRecord) {
     );
 }
 
-fn format_event(s: &mut String, t: f64, text: &str) {
-    let empties = header().matches(',').count() - 2;
-    let _ = write!(s, "event,{t:.6}");
+fn format_event(s: &mut String, t: f64, wall: f64, text: &str) {
+    let empties = header().matches(',').count() - 3;
+    let num = |x: f64| {
+        if x.is_finite() {
+            format!("{x:.6}")
+        } else {
+            String::new()
+        }
+    };
+    let _ = write!(s, "event,{},{}", num(t), num(wall));
     for _ in 0..empties {
         s.push(',');
     }
@@ -458,7 +490,8 @@ pub struct Table {
     pub columns: Vec<String>,
     /// Tick rows, each as its fields (strings; see [`Table::f64s`]).
     pub ticks: Vec<Vec<String>>,
-    /// `(t, text)` of every event row.
+    /// `(t, text)` of every event row (`t` flight time, or wall time when the sender did not
+    /// know the flight time).
     pub events: Vec<(f64, String)>,
 }
 
@@ -574,7 +607,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("qp-flightlog-{}", std::process::id()));
         let path = dir.join("flight.csv");
         let (log, mut ticks) = FlightLog::create(&path, 64, Instant::now()).unwrap();
-        log.events.event_at(0.5, "mode OFFBOARD, \"accepted\"");
+        log.events.event_at(0.5, 0.1, "mode OFFBOARD, \"accepted\"");
         ticks.event(0.75, format_args!("failsafe: {}", 42));
         let mut r = TickRecord::EMPTY;
         r.t = 1.25;

@@ -29,17 +29,25 @@ impl Flight {
         let daemon_port = free_port();
         let sitl_port = free_port();
         let vicon_port = free_port();
-        cfg.set("quadpilot.toml", "link.connection", &format!("\"udpin:127.0.0.1:{daemon_port}\""))
-            .set("quadpilot.toml", "link.vicon.listen", &format!("\"127.0.0.1:{vicon_port}\""))
-            .set("quadpilot.toml", "fly.trigger", "\"lockstep\"")
-            .set("quadpilot.toml", "fly.controller", "\"classical\"")
-            .set("quadpilot.toml", "fly.task", "\"stabilize\"")
-            .set("quadpilot.toml", "fly.stabilize_entry_s", "0.0")
-            .set("quadpilot.toml", "fly.task_duration_s", "3.0")
-            .set("quadpilot.toml", "fly.stream_before_mode_s", "0.5")
-            .set("quadpilot.toml", "fly.takeoff_settle_s", "0.5")
-            .set("quadpilot.toml", "fly.hover_timeout_s", "1.0")
-            .set("quadpilot.toml", "fly.handover_wait_s", "20.0");
+        cfg.set(
+            "quadpilot.toml",
+            "link.connection",
+            &format!("\"udpin:127.0.0.1:{daemon_port}\""),
+        )
+        .set(
+            "quadpilot.toml",
+            "link.vicon.listen",
+            &format!("\"127.0.0.1:{vicon_port}\""),
+        )
+        .set("quadpilot.toml", "fly.trigger", "\"lockstep\"")
+        .set("quadpilot.toml", "fly.controller", "\"classical\"")
+        .set("quadpilot.toml", "fly.task", "\"stabilize\"")
+        .set("quadpilot.toml", "fly.stabilize_entry_s", "0.0")
+        .set("quadpilot.toml", "fly.task_duration_s", "3.0")
+        .set("quadpilot.toml", "fly.stream_before_mode_s", "1.2")
+        .set("quadpilot.toml", "fly.takeoff_settle_s", "0.5")
+        .set("quadpilot.toml", "fly.hover_timeout_s", "1.0")
+        .set("quadpilot.toml", "fly.handover_wait_s", "20.0");
         Flight {
             cfg,
             daemon_port,
@@ -80,7 +88,7 @@ impl Flight {
             "fly".into(),
             "--config".into(),
             self.cfg.program().display().to_string(),
-            "--log".into(),
+            "--flight-log".into(),
             self.log_path().display().to_string(),
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
@@ -140,7 +148,11 @@ impl Outcome {
     }
 
     fn assert_event(&self, needle: &str) {
-        assert!(self.event(needle), "no event containing {needle:?}\n{}", self.context());
+        assert!(
+            self.event(needle),
+            "no event containing {needle:?}\n{}",
+            self.context()
+        );
     }
 }
 
@@ -155,8 +167,16 @@ fn assert_clean_hover(o: &Outcome) {
     o.assert_event("takeoff complete");
     o.assert_event("landed and disarmed");
     let z = mean_in_phase(&o.log, "pz", "task");
-    assert!((z - 2.0).abs() < 0.15, "hover height {z:.3}\n{}", o.context());
-    assert!(o.landed_and_disarmed(), "SITL truth does not end landed and disarmed\n{}", o.context());
+    assert!(
+        (z - 2.0).abs() < 0.15,
+        "hover height {z:.3}\n{}",
+        o.context()
+    );
+    assert!(
+        o.landed_and_disarmed(),
+        "SITL truth does not end landed and disarmed\n{}",
+        o.context()
+    );
     assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
 }
 
@@ -188,14 +208,23 @@ fn realtime_flight_reaches_the_same_hover_as_lockstep() {
     let b = real.run(&["--realtime"], &[], LIMIT);
     assert_clean_hover(&b);
     for c in ["px", "py", "pz"] {
-        let (x, y) = (mean_in_phase(&a.log, c, "task"), mean_in_phase(&b.log, c, "task"));
-        assert!((x - y).abs() < 0.05, "{c}: lockstep {x:.3} vs realtime {y:.3}");
+        let (x, y) = (
+            mean_in_phase(&a.log, c, "task"),
+            mean_in_phase(&b.log, c, "task"),
+        );
+        assert!(
+            (x - y).abs() < 0.05,
+            "{c}: lockstep {x:.3} vs realtime {y:.3}"
+        );
     }
     // Real time really ran on the wall clock: ticks at the control rate.
     let t = b.log.f64s("t").unwrap();
     let span = t.last().unwrap() - t.first().unwrap();
     let rate = t.len() as f64 / span;
-    assert!((rate - 50.0).abs() < 5.0, "real-time tick rate {rate:.1} Hz");
+    assert!(
+        (rate - 50.0).abs() < 5.0,
+        "real-time tick rate {rate:.1} Hz"
+    );
 }
 
 #[test]
@@ -235,11 +264,15 @@ fn wrong_autopilot_kind_is_refused_by_name() {
     let log = flight_log(&f.log_path());
     assert!(status.success(), "{}", fly.output());
     assert!(
-        !log.events_containing("is ardupilot but [link] autopilot = px4").is_empty(),
+        !log.events_containing("is ardupilot but [link] autopilot = px4")
+            .is_empty(),
         "{}",
         events(&log)
     );
-    assert!(log.events_containing("arm").iter().all(|(_, e)| !e.contains("arm: accepted")));
+    assert!(log
+        .events_containing("arm")
+        .iter()
+        .all(|(_, e)| !e.contains("arm: accepted")));
 }
 
 // ---- failsafes ---------------------------------------------------------------------------------
@@ -253,14 +286,18 @@ fn assert_failsafe(o: &Outcome, reason: &str) {
         "the daemon's exit message names the reason {reason:?}\n{}",
         o.context()
     );
-    assert!(o.landed_and_disarmed(), "not landed and disarmed\n{}", o.context());
+    assert!(
+        o.landed_and_disarmed(),
+        "not landed and disarmed\n{}",
+        o.context()
+    );
     assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
 }
 
-fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool) -> Outcome {
+fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool, sitl_args: &[&str]) -> Outcome {
     let proxy = Proxy::start(f.sitl_port, f.daemon_port);
     proxy.when_above(1.5, mode);
-    let mut sitl = f.sitl(&["--lockstep"], proxy.sitl_side);
+    let mut sitl = f.sitl(sitl_args, proxy.sitl_side);
     let mut fly = f.fly(&[]);
     let status = fly.wait(LIMIT);
     if wait_disarm {
@@ -281,7 +318,7 @@ fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool) -> Outcome {
 fn failsafe_state_stale_hands_over_and_the_autopilot_lands() {
     let f = Flight::new("fs-stale");
     f.set("fly.task_duration_s", "30.0");
-    let o = run_with_proxy(&f, ProxyMode::DropState, false);
+    let o = run_with_proxy(&f, ProxyMode::DropState, false, &["--lockstep"]);
     assert_failsafe(&o, "state stale");
     o.assert_event("requesting AUTO.LAND");
     o.assert_event("the autopilot landed and disarmed");
@@ -289,9 +326,17 @@ fn failsafe_state_stale_hands_over_and_the_autopilot_lands() {
 
 #[test]
 fn failsafe_link_lost_hands_over_and_the_autopilot_lands() {
+    // State from Vicon keeps arriving when the MAVLink link dies, so the gate sees the link
+    // loss itself (with the autopilot's estimator the state goes stale first: also a
+    // handover). Real time: a lockstep SITL would stop its clock, and its Vicon stream, with
+    // the setpoints.
     let f = Flight::new("fs-link");
-    f.set("fly.task_duration_s", "30.0").set("fly.handover_wait_s", "2.0");
-    let o = run_with_proxy(&f, ProxyMode::Cut, true);
+    f.set("fly.task_duration_s", "30.0")
+        .set("fly.handover_wait_s", "2.0")
+        .set("fly.trigger", "\"clock\"")
+        .set("fly.state_source", "\"vicon\"");
+    let vicon = format!("--vicon=127.0.0.1:{}", f.vicon_port);
+    let o = run_with_proxy(&f, ProxyMode::Cut, true, &["--realtime", &vicon]);
     assert_failsafe(&o, "autopilot link lost");
 }
 
@@ -349,10 +394,12 @@ fn failsafe_deadline_overrun_hovers_then_lands() {
 
 #[test]
 fn sigint_hovers_lands_and_disarms() {
+    // Real time, so the signal arrives mid-flight.
     let f = Flight::new("sigint");
-    f.set("fly.task_duration_s", "60.0");
+    f.set("fly.task_duration_s", "60.0")
+        .set("fly.trigger", "\"clock\"");
     let proxy = Proxy::start(f.sitl_port, f.daemon_port);
-    let mut sitl = f.sitl(&["--lockstep"], proxy.sitl_side);
+    let mut sitl = f.sitl(&["--realtime"], proxy.sitl_side);
     let mut fly = f.fly(&[]);
     let end = std::time::Instant::now() + Duration::from_secs(30);
     while proxy.seen().z < 1.9 && std::time::Instant::now() < end {
@@ -371,28 +418,73 @@ fn sigint_hovers_lands_and_disarms() {
     assert!(o.landed_and_disarmed(), "{}", o.context());
 }
 
-/// A policy file whose stabilize branch turns NaN in flight (inf - inf once the height and
-/// z_d are about 2 m) but gives a finite action at the loader's trial observation (all zero).
+/// A policy file that outputs NaN in flight but passes the loader's trial run (an all-zero
+/// observation). tract's tanh turns a NaN input into a finite, saturated value (its clamp
+/// drops NaN), so the NaN must be made after the last tanh: the stabilize branch passes z_d
+/// (zero at the trial, about 2 m in flight) through to the actor, whose last two layers are
+/// made linear here; the second-to-last overflows to +inf in one unit and -inf in another, and
+/// the action layer adds them: inf - inf = NaN.
 fn write_nan_policy(path: &std::path::Path) {
     use quadpilot::physics::QuadrotorFile;
-    use quadpilot::policy::network::{ActorArch, ActorNetwork, SHARED_OBS};
-    use quadpilot::policy::{export, PolicyMetadata, Provenance};
-    let mut net = ActorNetwork::random("single", 3).unwrap();
-    let ActorArch::Single { actors } = &mut net.arch else {
-        unreachable!()
+    use quadpilot::policy::network::{
+        Activation, ActorArch, ActorNetwork, INPUT_WIDTH, SHARED_OBS,
     };
-    let l = &mut actors[quadpilot::tasks::TaskKind::Stabilize.index()].layers[0];
-    let n = l.inputs;
-    l.weight[2] = 3e38; // p_z
-    l.weight[SHARED_OBS + 3] = -3e38; // z_d
-    assert_eq!(n, SHARED_OBS + 4);
+    use quadpilot::policy::{export, Expectations, OnnxPolicy, PolicyMetadata, Provenance};
+    use quadpilot::tasks::TaskKind;
+    let mut net = ActorNetwork::random("mtrl", 3).unwrap();
     for norm in std::iter::once(&mut net.shared_norm).chain(net.task_norm.iter_mut()) {
         norm.mean.iter_mut().for_each(|m| *m = 0.0);
         norm.inv_std.iter_mut().for_each(|s| *s = 1.0);
     }
+    let ActorArch::Mtrl { task, actor, .. } = &mut net.arch else {
+        unreachable!()
+    };
+    // Only unit 0 of each row set is rewired: `only(layer, unit, [(input, weight)])`.
+    fn only(l: &mut quadpilot::policy::network::Dense, unit: usize, w: &[(usize, f32)]) {
+        let n = l.inputs;
+        l.weight[unit * n..(unit + 1) * n].fill(0.0);
+        for &(i, x) in w {
+            l.weight[unit * n + i] = x;
+        }
+        l.bias[unit] = 0.0;
+    }
+    let enc = &mut task[TaskKind::Stabilize.index()];
+    let emb = enc.layers[0].inputs - TaskKind::Stabilize.obs_dim();
+    only(&mut enc.layers[0], 0, &[(emb + 3, 1.0)]); // z_d
+    only(&mut enc.layers[1], 0, &[(0, 1.0)]);
+    only(&mut enc.layers[2], 0, &[(0, 1.0)]); // task embedding[0] = tanh(tanh(z_d))
+    let se = actor.layers[0].inputs - enc.layers[2].outputs;
+    only(&mut actor.layers[0], 0, &[(se, 1.0)]);
+    only(&mut actor.layers[0], 1, &[(se, 1.0)]);
+    let n = actor.layers.len();
+    actor.layers[n - 2].activation = Activation::Identity;
+    only(&mut actor.layers[n - 2], 0, &[(0, 3e38), (1, 3e38)]);
+    only(&mut actor.layers[n - 2], 1, &[(0, -3e38), (1, -3e38)]);
+    let last = &mut actor.layers[n - 1];
+    last.activation = Activation::Identity;
+    for o in 0..last.outputs {
+        let k = last.inputs;
+        last.weight[o * k] = 1.0;
+        last.weight[o * k + 1] = 1.0;
+    }
     let q = QuadrotorFile::load_default().unwrap();
-    let meta = PolicyMetadata::new(&net, &q, Provenance::now("single", 0, 3, "test: NaN policy"));
+    let meta = PolicyMetadata::new(&net, &q, Provenance::now("mtrl", 0, 3, "test: NaN policy"));
     export::write(path, &net, &meta).unwrap();
+    // tract carries it: finite at rest, NaN with z_d = 2.
+    let mut p = OnnxPolicy::load(path, &Expectations::for_vehicle(&q)).unwrap();
+    let mut row = [0.0f32; INPUT_WIDTH];
+    row[3] = 1.0;
+    row[7] = 1.0;
+    row[INPUT_WIDTH - 3 + TaskKind::Stabilize.index()] = 1.0;
+    assert!(p.act(&row).is_ok());
+    row[2] = 2.0;
+    row[SHARED_OBS + 3] = 2.0;
+    assert!(
+        net.forward(&row).iter().all(|x| x.is_nan()),
+        "reference pass"
+    );
+    let e = p.act(&row).unwrap_err().to_string();
+    assert!(e.contains("NaN"), "{e}");
 }
 
 // ---- the learned policy ------------------------------------------------------------------------
@@ -430,7 +522,9 @@ fn metric(o: &Outcome, key: &str) -> f64 {
 
 #[test]
 fn learned_policy_races_a_lap() {
-    let Some(o) = fly_task_with_policy("racing") else { return };
+    let Some(o) = fly_task_with_policy("racing") else {
+        return;
+    };
     assert!(o.ok, "{}", o.context());
     assert!(metric(&o, "laps") >= 1.0, "{}", o.context());
     assert!(metric(&o, "mean_gate_error_m") < 0.5, "{}", o.context());
@@ -438,14 +532,18 @@ fn learned_policy_races_a_lap() {
 
 #[test]
 fn learned_policy_stabilizes() {
-    let Some(o) = fly_task_with_policy("stabilize") else { return };
+    let Some(o) = fly_task_with_policy("stabilize") else {
+        return;
+    };
     assert!(o.ok, "{}", o.context());
     assert!(metric(&o, "t_full_s") < 4.0, "{}", o.context());
 }
 
 #[test]
 fn learned_policy_tracks_velocity() {
-    let Some(o) = fly_task_with_policy("track") else { return };
+    let Some(o) = fly_task_with_policy("track") else {
+        return;
+    };
     assert!(o.ok, "{}", o.context());
     assert!(metric(&o, "velocity_error_mps") < 1.5, "{}", o.context());
 }

@@ -237,7 +237,13 @@ impl Validate for FlyConfig {
         );
         let v = join_key(prefix, "mocap");
         c.range(&v, "rate_hz", self.mocap.rate_hz, 1.0, 2000.0);
-        c.range(&v, "cutoff_hz", self.mocap.cutoff_hz, 0.1, self.mocap.rate_hz.max(0.2) / 2.0);
+        c.range(
+            &v,
+            "cutoff_hz",
+            self.mocap.cutoff_hz,
+            0.1,
+            self.mocap.rate_hz.max(0.2) / 2.0,
+        );
         let f = join_key(prefix, "fault_injection");
         c.range(
             &f,

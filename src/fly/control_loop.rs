@@ -58,7 +58,11 @@ pub fn run(
         if let Some(prev) = last_start {
             let dt = (tick.started - prev).as_secs_f64();
             if dt > 0.0 {
-                rate_hz = if rate_hz == 0.0 { 1.0 / dt } else { 0.95 * rate_hz + 0.05 / dt };
+                rate_hz = if rate_hz == 0.0 {
+                    1.0 / dt
+                } else {
+                    0.95 * rate_hz + 0.05 / dt
+                };
             }
         }
         last_start = Some(tick.started);
@@ -70,13 +74,18 @@ pub fn run(
         let (report, _) = io.report.latest();
         let inputs = Inputs {
             t,
-            flight_t: if lockstep { tick.index as f64 * period } else { t },
+            flight_t: if lockstep {
+                tick.index as f64 * period
+            } else {
+                t
+            },
             state,
             autopilot,
             report,
             consecutive_overruns: consecutive,
             lateness_us: (tick.lateness() * 1e6) as f32,
         };
+        io.log.set_wall(t);
         let out = pilot.tick(&inputs, &io.commands, &mut io.log);
         if let Some(sp) = out.setpoint {
             if io.setpoints.try_send(sp).is_err() {

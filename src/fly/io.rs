@@ -110,8 +110,8 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 let t = now(s.epoch);
                 match &f.msg {
                     MavMessage::HEARTBEAT(hb) => {
-                        match s.profile.status(hb, t, f.header.system_id, f.header.component_id) {
-                            Ok(st) if f.header.system_id == target.0 => {
+                        match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
+                            Ok(st) if f.header.system_id == target.0 as u32 => {
                                 e.autopilot.publish(st);
                             }
                             Ok(_) => {}
@@ -216,7 +216,10 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     Ok(stats)
 }
 
-async fn recv_vicon(v: &Option<(UdpSocket, String, frames::MocapWorld)>, buf: &mut [u8]) -> Option<usize> {
+async fn recv_vicon(
+    v: &Option<(UdpSocket, String, frames::MocapWorld)>,
+    buf: &mut [u8],
+) -> Option<usize> {
     match v {
         Some((sock, _, _)) => sock.recv(buf).await.ok(),
         None => std::future::pending().await,
@@ -261,7 +264,8 @@ fn request(
                     log.event(&format!("setpoints stopped; requesting {}", m.name()));
                     commander.preempt(profile.set_mode(m, target), "handover");
                 }
-                None => log.event("setpoints stopped; the autopilot's offboard-loss failsafe takes over"),
+                None => log
+                    .event("setpoints stopped; the autopilot's offboard-loss failsafe takes over"),
             }
         }
     }
@@ -282,17 +286,19 @@ fn forward(how: MocapForward, s: &QuadState, epoch: Instant) -> Option<MavMessag
             let [roll, pitch, yaw] = frames::euler_ned_frd(&n.q);
             let mut covariance = [0.0f32; 21];
             covariance[0] = f32::NAN; // unknown
-            Some(MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
-                usec,
-                x: n.p.x as f32,
-                y: n.p.y as f32,
-                z: n.p.z as f32,
-                roll: roll as f32,
-                pitch: pitch as f32,
-                yaw: yaw as f32,
-                covariance,
-                reset_counter: 0,
-            }))
+            Some(MavMessage::VISION_POSITION_ESTIMATE(
+                VISION_POSITION_ESTIMATE_DATA {
+                    usec,
+                    x: n.p.x as f32,
+                    y: n.p.y as f32,
+                    z: n.p.z as f32,
+                    roll: roll as f32,
+                    pitch: pitch as f32,
+                    yaw: yaw as f32,
+                    covariance,
+                    reset_counter: 0,
+                },
+            ))
         }
     }
 }

@@ -195,7 +195,11 @@ mod tests {
         assert_eq!(m.laps(), 2);
         assert_eq!(m.lap_times, vec![3.5, 3.0]);
         assert!((m.mean_gate_error().unwrap() - 0.35).abs() < 1e-12);
-        assert!(m.to_json().contains("\"lap_time_s\":3.5000"), "{}", m.to_json());
+        assert!(
+            m.to_json().contains("\"lap_time_s\":3.5000"),
+            "{}",
+            m.to_json()
+        );
     }
 
     #[test]

@@ -73,7 +73,7 @@ pub struct Args {
     pub state_source: Option<SourceKind>,
     /// Flight log path (default: `[fly] log_dir`/flight-<unix time>.csv).
     #[arg(long, value_name = "FILE")]
-    pub log: Option<PathBuf>,
+    pub flight_log: Option<PathBuf>,
     /// Also draw the flight log to PNG (next to it) when the flight ends.
     #[arg(long)]
     pub plot: bool,
@@ -88,7 +88,9 @@ fn parse_trigger(s: &str) -> Result<Trigger, String> {
         "clock" => Ok(Trigger::Clock),
         "state" => Ok(Trigger::State),
         "lockstep" => Ok(Trigger::Lockstep),
-        _ => Err(format!("unknown trigger {s:?}; allowed: clock, state, lockstep")),
+        _ => Err(format!(
+            "unknown trigger {s:?}; allowed: clock, state, lockstep"
+        )),
     }
 }
 
@@ -96,7 +98,9 @@ fn parse_source(s: &str) -> Result<SourceKind, String> {
     match s {
         "autopilot" => Ok(SourceKind::Autopilot),
         "vicon" => Ok(SourceKind::Vicon),
-        _ => Err(format!("unknown state source {s:?}; allowed: autopilot, vicon")),
+        _ => Err(format!(
+            "unknown state source {s:?}; allowed: autopilot, vicon"
+        )),
     }
 }
 
@@ -295,9 +299,8 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let publish_on_system_time =
         f.trigger == Trigger::Lockstep && f.state_source == SourceKind::Autopilot;
     let events = log.events.clone();
-    let io = std::thread::Builder::new()
-        .name("fly-io".into())
-        .spawn(move || -> crate::Result<io::IoStats> {
+    let io = std::thread::Builder::new().name("fly-io".into()).spawn(
+        move || -> crate::Result<io::IoStats> {
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()?;
@@ -329,7 +332,8 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                 )
                 .await
             })
-        })?;
+        },
+    )?;
 
     let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
     fallback.set_mode(ClassicalMode::Hover(None));
@@ -433,7 +437,7 @@ pub fn median_p99(v: &mut [f32]) -> Option<(f32, f32)> {
 pub fn run(args: Args) -> crate::Result<()> {
     let l = load(&args)?;
     let log_path = args
-        .log
+        .flight_log
         .clone()
         .unwrap_or_else(|| default_log_path(&l.program.fly.log_dir));
     let sitl = if args.sitl {

@@ -16,17 +16,18 @@
 use super::command::{Command, CommandReceiver, Status};
 use super::config::{ControllerKind, FlyConfig};
 use super::metrics::FlightMetrics;
-use super::profile::{AutopilotStatus, Mode, Profile};
-use super::safety::{Authority, Evidence, SafetyGate, Verdict};
+use super::profile::{AutopilotStatus, Profile};
+use super::safety::{Authority, Evidence, Reason, SafetyGate, Verdict};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::flightlog::{TickRecord, TickSender};
 use crate::frames;
 use crate::link::mavlink_map::set_attitude_target_rates;
+use crate::link::mavlink_map::FlightMode;
 use crate::link::thrust_curve::ThrustCurve;
-use crate::physics::{ActionMap, Command, QuadState};
-use mavlink::dialects::common::MavMessage;
+use crate::physics::{ActionMap, Command as FcCommand, QuadState};
 use crate::tasks::reference::{ReferenceLimits, VelocityReference};
 use crate::tasks::{self, Crossing, TaskContext, TaskKind, Track};
+use mavlink::dialects::common::MavMessage;
 use nalgebra::Vector3;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -37,7 +38,7 @@ use std::sync::Arc;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Setpoint {
     /// Collective thrust (N) and body rates (FLU, rad/s).
-    pub cmd: Command<f64>,
+    pub cmd: FcCommand<f64>,
     /// Normalised throttle through the thrust curve, 0..1.
     pub thrust: f32,
     /// Body rates, FRD, rad/s.
@@ -51,7 +52,7 @@ pub struct Setpoint {
 /// A command for the I/O side to carry out with the autopilot (acknowledged, with retries).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Request {
-    SetMode(Mode, &'static str),
+    SetMode(FlightMode, &'static str),
     Arm,
     Disarm,
     /// Disarm even in flight (operator kill).
@@ -119,17 +120,38 @@ pub struct Outputs {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Phase {
     Connecting,
-    Streaming { since: f64 },
-    Offboard { since: f64 },
-    Arming { since: f64 },
-    Takeoff { target: [f64; 3], settled_since: Option<f64> },
+    Streaming {
+        since: f64,
+    },
+    /// Handshake and hand-back phases count wall seconds from `since` (the autopilot answers
+    /// on the wall clock; in lockstep flight time runs far faster).
+    Offboard {
+        since: f64,
+    },
+    Arming {
+        since: f64,
+    },
+    Takeoff {
+        target: [f64; 3],
+        settled_since: Option<f64>,
+    },
     /// Stabilize only: the classical controller builds up the entry velocity.
-    Entry { since: f64 },
-    Task { since: f64 },
+    Entry {
+        since: f64,
+    },
+    Task {
+        since: f64,
+    },
     Landing,
-    Disarming { since: f64 },
-    HandedOver { since: f64 },
-    Killed { since: f64 },
+    Disarming {
+        since: f64,
+    },
+    HandedOver {
+        since: f64,
+    },
+    Killed {
+        since: f64,
+    },
     Done,
 }
 
@@ -213,6 +235,9 @@ pub struct Pilot {
     /// Wall clock of this tick and of the last phase change (compared with receive times).
     wall: f64,
     phase_wall: f64,
+    /// The label of the last command the autopilot refused (or that timed out).
+    refused: Option<&'static str>,
+    disarm_retry_at: Option<f64>,
 }
 
 impl Pilot {
@@ -241,6 +266,8 @@ impl Pilot {
             tick: 0,
             wall: 0.0,
             phase_wall: 0.0,
+            refused: None,
+            disarm_retry_at: None,
         }
     }
 
@@ -279,7 +306,10 @@ impl Pilot {
 
     fn set_phase(&mut self, p: Phase, t: f64, log: &mut TickSender) {
         if std::mem::discriminant(&p) != std::mem::discriminant(&self.phase) {
-            log.event(t, format_args!("phase {} -> {}", self.phase.name(), p.name()));
+            log.event(
+                t,
+                format_args!("phase {} -> {}", self.phase.name(), p.name()),
+            );
         }
         self.phase = p;
         self.phase_wall = self.wall;
@@ -287,7 +317,7 @@ impl Pilot {
 
     fn idle(t: f64, state_t: f64) -> Setpoint {
         Setpoint {
-            cmd: Command {
+            cmd: FcCommand {
                 thrust: 0.0,
                 rates: [0.0; 3],
             },
@@ -344,8 +374,8 @@ impl Pilot {
         let link_age = wall - ap.t;
         let cfg_safety = self.s.gate.config().clone();
         let healthy_link = link_age <= cfg_safety.autopilot_timeout_s;
-        let fresh_state = state_age <= cfg_safety.state_timeout_s
-            && inp.state.is_some_and(|s| s.is_finite());
+        let fresh_state =
+            state_age <= cfg_safety.state_timeout_s && inp.state.is_some_and(|s| s.is_finite());
         let state_t = inp.state.map_or(f64::NEG_INFINITY, |s| s.t);
         // Controllers see the flight clock (lockstep-safe); the gate sees receive ages.
         let state = inp.state.map(|mut s| {
@@ -356,6 +386,9 @@ impl Pilot {
         // Reports from the autopilot about our commands.
         let report = (inp.report.seq != self.last_report_seq).then_some(inp.report);
         self.last_report_seq = inp.report.seq;
+        if let Some(r) = report.filter(|r| !r.accepted) {
+            self.refused = Some(r.label);
+        }
 
         // Operator commands and signals.
         let kill = cmds.killed();
@@ -394,7 +427,7 @@ impl Pilot {
                         t,
                         format_args!(
                             "autopilot {} (system {}) in {}, state from the estimator is fresh",
-                            self.s.profile.stack.name(),
+                            self.s.profile.kind.name(),
                             ap.system,
                             ap.mode_name
                         ),
@@ -413,8 +446,8 @@ impl Pilot {
                 } else if t - since >= self.s.cfg.stream_before_mode_s {
                     let m = self.s.profile.offboard_mode();
                     out.requests[0] = Some(Request::SetMode(m, "offboard"));
-                    log.event(t, format_args!("requesting {}", self.s.profile.mode_name(m)));
-                    self.set_phase(Phase::Offboard { since: t }, t, log);
+                    log.event(t, format_args!("requesting {}", m.name()));
+                    self.set_phase(Phase::Offboard { since: self.wall }, t, log);
                 }
             }
             Phase::Offboard { since } => {
@@ -424,23 +457,41 @@ impl Pilot {
                 }
                 if let Some(r) = report.filter(|r| r.label == "offboard" && !r.accepted) {
                     let _ = r;
-                    return self.finish(t, false, "the autopilot refused the offboard mode (its reason is in the log)", &mut out, log);
+                    return self.finish(
+                        t,
+                        false,
+                        "the autopilot refused the offboard mode (its reason is in the log)",
+                        &mut out,
+                        log,
+                    );
                 }
                 if ap.offboard {
                     out.requests[0] = Some(Request::Arm);
                     log.event(t, format_args!("in {}; arming", ap.mode_name));
-                    self.set_phase(Phase::Arming { since: t }, t, log);
-                } else if t - since > self.s.cfg.handshake_timeout_s {
-                    return self.finish(t, false, "the autopilot did not enter the offboard mode in time", &mut out, log);
+                    self.set_phase(Phase::Arming { since: self.wall }, t, log);
+                } else if self.wall - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(
+                        t,
+                        false,
+                        "the autopilot did not enter the offboard mode in time",
+                        &mut out,
+                        log,
+                    );
                 }
             }
             Phase::Arming { since } => {
                 out.setpoint = Some(Self::idle(t, state_t));
                 if kill || self.shutting_down {
                     out.requests[0] = Some(Request::Disarm);
-                    self.set_phase(Phase::Disarming { since: t }, t, log);
+                    self.set_phase(Phase::Disarming { since: self.wall }, t, log);
                 } else if let Some(_r) = report.filter(|r| r.label == "arm" && !r.accepted) {
-                    return self.finish(t, false, "the autopilot refused to arm (its reason is in the log)", &mut out, log);
+                    return self.finish(
+                        t,
+                        false,
+                        "the autopilot refused to arm (its reason is in the log)",
+                        &mut out,
+                        log,
+                    );
                 } else if ap.armed {
                     if let Some(s) = state.filter(|_| fresh_state) {
                         let target = s.p + Vector3::new(0.0, 0.0, self.s.cfg.takeoff_height_m);
@@ -449,7 +500,10 @@ impl Pilot {
                         self.s.fallback.set_mode(ClassicalMode::Hover(Some(target)));
                         log.event(
                             t,
-                            format_args!("armed; taking off to ({:.2}, {:.2}, {:.2})", target.x, target.y, target.z),
+                            format_args!(
+                                "armed; taking off to ({:.2}, {:.2}, {:.2})",
+                                target.x, target.y, target.z
+                            ),
                         );
                         self.set_phase(
                             Phase::Takeoff {
@@ -460,10 +514,22 @@ impl Pilot {
                             log,
                         );
                     }
-                } else if !ap.offboard && t - since > 0.5 {
-                    return self.finish(t, false, "the autopilot left the offboard mode before arming", &mut out, log);
-                } else if t - since > self.s.cfg.handshake_timeout_s {
-                    return self.finish(t, false, "the autopilot did not arm in time", &mut out, log);
+                } else if !ap.offboard && self.wall - since > 0.5 {
+                    return self.finish(
+                        t,
+                        false,
+                        "the autopilot left the offboard mode before arming",
+                        &mut out,
+                        log,
+                    );
+                } else if self.wall - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(
+                        t,
+                        false,
+                        "the autopilot did not arm in time",
+                        &mut out,
+                        log,
+                    );
                 }
             }
             _ => {}
@@ -476,8 +542,14 @@ impl Pilot {
         if ap.armed && !ap.offboard && link_age <= cfg_safety.autopilot_timeout_s {
             let since = *self.left_offboard_since.get_or_insert(t);
             if t - since > 0.3 {
-                log.event(t, format_args!("the autopilot left offboard (now {}): it has control", ap.mode_name));
-                self.set_phase(Phase::HandedOver { since: t }, t, log);
+                log.event(
+                    t,
+                    format_args!(
+                        "the autopilot left offboard (now {}): it has control",
+                        ap.mode_name
+                    ),
+                );
+                self.set_phase(Phase::HandedOver { since: self.wall }, t, log);
                 return self.after_flight(t, inp, &ap, state_t, out, log);
             }
         } else {
@@ -502,7 +574,10 @@ impl Pilot {
             self.advance_phase(&s, t, log);
             if let Phase::Task { since } = self.phase {
                 if self.task_finished(t, since) {
-                    log.event(t, format_args!("task {} complete; landing", self.task.kind()));
+                    log.event(
+                        t,
+                        format_args!("task {} complete; landing", self.task.kind()),
+                    );
                     self.s.fallback.set_mode(ClassicalMode::Land);
                     self.set_phase(Phase::Landing, t, log);
                 } else {
@@ -530,7 +605,7 @@ impl Pilot {
         if !task_flew {
             // Takeoff, entry, landing and every failsafe: the classical controller.
             controller = "classical";
-            self.timeouts(&evidence, t, log);
+            self.timeouts(t, log);
             match self.verdict.authority {
                 Authority::Policy | Authority::Hover | Authority::Land => {
                     let input = ControlInput {
@@ -548,7 +623,7 @@ impl Pilot {
                             ),
                         );
                         out.requests[0] = Some(Request::Disarm);
-                        self.set_phase(Phase::Disarming { since: t }, t, log);
+                        self.set_phase(Phase::Disarming { since: self.wall }, t, log);
                         action = [-1.0, 0.0, 0.0, 0.0];
                     }
                 }
@@ -566,7 +641,16 @@ impl Pilot {
         let cmd = self.s.map.command(&action);
         let sp = setpoint(cmd, &self.s.curve, t, state_t);
         out.setpoint = Some(sp);
-        self.fill_record(inp, &s, state_age, &action, cmd.thrust, &sp, controller, controller_us);
+        self.fill_record(
+            inp,
+            &s,
+            state_age,
+            &action,
+            cmd.thrust,
+            &sp,
+            controller,
+            controller_us,
+        );
         self.a_prev = action;
         self.prev_p = Some(s.p);
         out
@@ -589,7 +673,8 @@ impl Pilot {
                 };
                 if since.is_some_and(|x| t - x >= self.s.cfg.takeoff_settle_s) {
                     log.event(t, format_args!("takeoff complete at z = {:.2} m", s.p.z));
-                    if self.task.kind() == TaskKind::Stabilize && self.s.cfg.stabilize_entry_s > 0.0 {
+                    if self.task.kind() == TaskKind::Stabilize && self.s.cfg.stabilize_entry_s > 0.0
+                    {
                         let v = Vector3::from(self.s.cfg.stabilize_entry_velocity_mps);
                         self.s.fallback.set_mode(ClassicalMode::Velocity(v));
                         self.set_phase(Phase::Entry { since: t }, t, log);
@@ -605,28 +690,34 @@ impl Pilot {
         }
     }
 
-    /// A hover that lasts too long lands; a shutdown's hover lands after its pause.
-    fn timeouts(&mut self, evidence: &Evidence, t: f64, log: &mut TickSender) {
-        if self.verdict.authority == Authority::Hover {
-            let since = *self.hover_since.get_or_insert(t);
-            let timeout = self.s.cfg.hover_timeout_s;
-            if timeout > 0.0 && t - since >= timeout {
-                log.event(t, format_args!("hovered {timeout:.0} s without a resume; landing"));
-                self.s.gate.request(Authority::Land);
-                self.assess(evidence, t, log);
-            }
-        } else {
+    /// A hover that lasts too long lands; a shutdown's hover lands after its pause. Neither
+    /// asks the gate (the failsafe's reason stays the reason the flight ends with): the
+    /// classical controller simply switches from holding to landing.
+    fn timeouts(&mut self, t: f64, log: &mut TickSender) {
+        if self.phase == Phase::Landing {
+            return;
+        }
+        let hovering = self.verdict.authority == Authority::Hover;
+        if !hovering {
             self.hover_since = None;
         }
-        if let Some(at) = self.shutdown_land_at {
-            if t >= at && self.phase != Phase::Landing {
-                self.s.gate.request(Authority::Land);
-                self.assess(evidence, t, log);
-                if self.phase != Phase::Landing {
-                    // The gate already holds something more severe than land; it acts.
-                    self.shutdown_land_at = None;
-                }
+        let since = hovering.then(|| *self.hover_since.get_or_insert(t));
+        let timeout = self.s.cfg.hover_timeout_s;
+        let hover_done = since.is_some_and(|x| timeout > 0.0 && t - x >= timeout);
+        let shutdown_due = self.shutdown_land_at.is_some_and(|at| t >= at)
+            && matches!(self.verdict.authority, Authority::Policy | Authority::Hover);
+        if hover_done || shutdown_due {
+            if hover_done {
+                log.event(
+                    t,
+                    format_args!("hovered {timeout:.0} s without a resume; landing"),
+                );
+            } else {
+                log.event(t, format_args!("shutdown: landing"));
             }
+            self.shutdown_land_at = None;
+            self.s.fallback.set_mode(ClassicalMode::Land);
+            self.set_phase(Phase::Landing, t, log);
         }
     }
 
@@ -644,13 +735,16 @@ impl Pilot {
         match self.verdict.authority {
             Authority::Killed if !matches!(self.phase, Phase::Killed { .. } | Phase::Done) => {
                 out.requests[0] = Some(Request::ForceDisarm);
-                self.set_phase(Phase::Killed { since: t }, t, log);
+                self.set_phase(Phase::Killed { since: self.wall }, t, log);
             }
             Authority::Autopilot
-                if !matches!(self.phase, Phase::HandedOver { .. } | Phase::Killed { .. } | Phase::Done) =>
+                if !matches!(
+                    self.phase,
+                    Phase::HandedOver { .. } | Phase::Killed { .. } | Phase::Done
+                ) =>
             {
                 out.requests[0] = Some(Request::Handover);
-                self.set_phase(Phase::HandedOver { since: t }, t, log);
+                self.set_phase(Phase::HandedOver { since: self.wall }, t, log);
             }
             _ => {}
         }
@@ -658,27 +752,57 @@ impl Pilot {
             Phase::Disarming { since } => {
                 out.setpoint = Some(Self::idle(t, state_t));
                 if !ap.armed {
-                    return self.finish(t, self.verdict.reason.is_none(), "landed and disarmed", &mut out, log);
+                    // Landed after nothing worse than an operator's request: a clean flight.
+                    let clean = matches!(self.verdict.reason, None | Some(Reason::OperatorRequest));
+                    return self.finish(t, clean, "landed and disarmed", &mut out, log);
                 }
-                if t - since > self.s.cfg.handshake_timeout_s {
+                // The autopilot's land detector may not agree yet ("Disarming denied: not
+                // landed"): ask again a second later, idle thrust meanwhile.
+                if self.refused == Some("disarm") {
+                    self.refused = None;
+                    self.disarm_retry_at = Some(t + 1.0);
+                }
+                if self.disarm_retry_at.is_some_and(|at| t >= at) {
+                    self.disarm_retry_at = None;
+                    out.requests[0] = Some(Request::Disarm);
+                }
+                if self.wall - since > self.s.cfg.handshake_timeout_s {
                     out.requests[0] = Some(Request::ForceDisarm);
-                    self.set_phase(Phase::Killed { since: t }, t, log);
+                    self.set_phase(Phase::Killed { since: self.wall }, t, log);
                 }
             }
             Phase::Killed { since } => {
                 out.setpoint = Some(Self::idle(t, state_t));
                 if !ap.armed && ap.t > self.phase_wall {
-                    return self.finish(t, false, "killed: motors stopped and disarmed", &mut out, log);
+                    return self.finish(
+                        t,
+                        false,
+                        "killed: motors stopped and disarmed",
+                        &mut out,
+                        log,
+                    );
                 }
-                if t - since > self.s.cfg.handshake_timeout_s {
-                    return self.finish(t, false, "killed, but the autopilot never confirmed the disarm", &mut out, log);
+                if self.wall - since > self.s.cfg.handshake_timeout_s {
+                    return self.finish(
+                        t,
+                        false,
+                        "killed, but the autopilot never confirmed the disarm",
+                        &mut out,
+                        log,
+                    );
                 }
             }
             Phase::HandedOver { since } => {
                 if !ap.armed && ap.t > self.phase_wall {
-                    return self.finish(t, false, "handed over; the autopilot landed and disarmed", &mut out, log);
+                    return self.finish(
+                        t,
+                        false,
+                        "handed over; the autopilot landed and disarmed",
+                        &mut out,
+                        log,
+                    );
                 }
-                if t - since > self.s.cfg.handover_wait_s {
+                if self.wall - since > self.s.cfg.handover_wait_s {
                     return self.finish(t, false, "handed over to the autopilot", &mut out, log);
                 }
             }
@@ -687,6 +811,7 @@ impl Pilot {
         }
         let mut r = TickRecord::EMPTY;
         r.t = t;
+        r.wall_t = self.wall;
         r.tick = self.tick;
         if let Some(s) = inp.state {
             r.state_t = s.t;
@@ -708,8 +833,18 @@ impl Pilot {
         out
     }
 
-    fn finish(&mut self, t: f64, clean: bool, why: &'static str, out: &mut Outputs, log: &mut TickSender) -> Outputs {
-        log.event(t, format_args!("flight ended: {why} ({})", ReasonText(self.verdict)));
+    fn finish(
+        &mut self,
+        t: f64,
+        clean: bool,
+        why: &'static str,
+        out: &mut Outputs,
+        log: &mut TickSender,
+    ) -> Outputs {
+        log.event(
+            t,
+            format_args!("flight ended: {why} ({})", ReasonText(self.verdict)),
+        );
         self.set_phase(Phase::Done, t, log);
         out.ending = Some(Ending {
             clean,
@@ -718,6 +853,7 @@ impl Pilot {
         });
         let mut r = TickRecord::EMPTY;
         r.t = t;
+        r.wall_t = self.wall;
         r.tick = self.tick;
         self.fill_names(&mut r, "none", &AutopilotStatus::UNKNOWN);
         self.record = r;
@@ -729,7 +865,12 @@ impl Pilot {
         if v != self.verdict {
             log.event(
                 t,
-                format_args!("authority {} -> {}: {}", authority_name(self.verdict.authority), authority_name(v.authority), ReasonText(v)),
+                format_args!(
+                    "authority {} -> {}: {}",
+                    authority_name(self.verdict.authority),
+                    authority_name(v.authority),
+                    ReasonText(v)
+                ),
             );
             match v.authority {
                 Authority::Hover => {
@@ -839,7 +980,10 @@ impl Pilot {
                         if let Some(m) = &mut self.metrics {
                             m.gate_pass(t, error);
                         }
-                        log.event(t, format_args!("gate {} passed, {error:.3} m from its centre", k + 1));
+                        log.event(
+                            t,
+                            format_args!("gate {} passed, {error:.3} m from its centre", k + 1),
+                        );
                     }
                     Crossing::Frame { .. } => {
                         if let Some(m) = &mut self.metrics {
@@ -915,6 +1059,7 @@ impl Pilot {
     ) {
         let mut r = TickRecord::EMPTY;
         r.t = inp.flight_t;
+        r.wall_t = inp.t;
         r.tick = self.tick;
         r.state_t = inp.state.map_or(f64::NAN, |x| x.t);
         r.state_age_s = state_age;
@@ -942,11 +1087,12 @@ impl Pilot {
 
 /// The setpoint for `cmd`, with the wire values read back from the shared mapping's message
 /// (so the log shows exactly what is sent).
-pub fn setpoint(cmd: Command<f64>, curve: &ThrustCurve, t: f64, state_t: f64) -> Setpoint {
+pub fn setpoint(cmd: FcCommand<f64>, curve: &ThrustCurve, t: f64, state_t: f64) -> Setpoint {
     let (thrust, rates_frd) = match set_attitude_target_rates(&cmd, curve, 0, 0, 0) {
-        MavMessage::SET_ATTITUDE_TARGET(m) => {
-            (m.thrust, [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate])
-        }
+        MavMessage::SET_ATTITUDE_TARGET(m) => (
+            m.thrust,
+            [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate],
+        ),
         _ => (f32::NAN, [f32::NAN; 3]),
     };
     Setpoint {

@@ -138,7 +138,11 @@ impl Profile {
 
     /// PX4 with the defaults (hand over by landing).
     pub fn px4() -> Self {
-        Self::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land)
+        Self::new(
+            AutopilotKind::Px4,
+            ArdupilotGuidedMode::GuidedNogps,
+            HandoverMode::Land,
+        )
     }
 
     /// MAV_CMD_DO_SET_MODE for `m`.
@@ -176,11 +180,19 @@ mod tests {
 
     #[test]
     fn px4_offboard_is_recognised_and_other_modes_are_not() {
-        let p = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land);
-        let s = p.status(&hb(FlightMode::Px4(Px4Mode::Offboard), true), 1.0, 1, 1).unwrap();
+        let p = Profile::new(
+            AutopilotKind::Px4,
+            ArdupilotGuidedMode::GuidedNogps,
+            HandoverMode::Land,
+        );
+        let s = p
+            .status(&hb(FlightMode::Px4(Px4Mode::Offboard), true), 1.0, 1, 1)
+            .unwrap();
         assert!(s.armed && s.offboard);
         assert_eq!(s.mode_name, "OFFBOARD");
-        let s = p.status(&hb(FlightMode::Px4(Px4Mode::AutoLand), true), 1.0, 1, 1).unwrap();
+        let s = p
+            .status(&hb(FlightMode::Px4(Px4Mode::AutoLand), true), 1.0, 1, 1)
+            .unwrap();
         assert!(!s.offboard);
         assert_eq!(p.handover_mode(), Some(FlightMode::Px4(Px4Mode::AutoLand)));
         let c = p.set_mode(FlightMode::Px4(Px4Mode::AutoLand), (1, 1));
@@ -190,20 +202,42 @@ mod tests {
 
     #[test]
     fn ardupilot_guided_flavour_is_configurable_and_the_wrong_stack_is_named() {
-        let nogps = Profile::new(AutopilotKind::Ardupilot, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Hold);
-        let guided = Profile::new(AutopilotKind::Ardupilot, ArdupilotGuidedMode::Guided, HandoverMode::Land);
+        let nogps = Profile::new(
+            AutopilotKind::Ardupilot,
+            ArdupilotGuidedMode::GuidedNogps,
+            HandoverMode::Hold,
+        );
+        let guided = Profile::new(
+            AutopilotKind::Ardupilot,
+            ArdupilotGuidedMode::Guided,
+            HandoverMode::Land,
+        );
         let h = hb(FlightMode::Copter(CopterMode::GuidedNoGps), false);
         assert!(nogps.status(&h, 0.0, 1, 1).unwrap().offboard);
         assert!(!guided.status(&h, 0.0, 1, 1).unwrap().offboard);
-        assert_eq!(nogps.handover_mode(), Some(FlightMode::Copter(CopterMode::Loiter)));
-        let px4 = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::None);
-        assert_eq!(px4.status(&h, 0.0, 1, 1), Err(NotOurs::OtherStack(AutopilotKind::Ardupilot)));
+        assert_eq!(
+            nogps.handover_mode(),
+            Some(FlightMode::Copter(CopterMode::Loiter))
+        );
+        let px4 = Profile::new(
+            AutopilotKind::Px4,
+            ArdupilotGuidedMode::GuidedNogps,
+            HandoverMode::None,
+        );
+        assert_eq!(
+            px4.status(&h, 0.0, 1, 1),
+            Err(NotOurs::OtherStack(AutopilotKind::Ardupilot))
+        );
         assert_eq!(px4.handover_mode(), None);
     }
 
     #[test]
     fn force_disarm_uses_the_magic_number() {
-        let p = Profile::new(AutopilotKind::Px4, ArdupilotGuidedMode::GuidedNogps, HandoverMode::Land);
+        let p = Profile::new(
+            AutopilotKind::Px4,
+            ArdupilotGuidedMode::GuidedNogps,
+            HandoverMode::Land,
+        );
         let c = p.arm(false, true, (1, 1));
         assert_eq!(c.command, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM);
         assert_eq!((c.param1, c.param2), (0.0, 21196.0));

@@ -349,7 +349,7 @@ mod tests {
     }
 
     #[test]
-    fn a_corrupt_quaternion_yields_a_non_finite_state_for_the_gate() {
+    fn a_corrupt_estimate_is_refused_and_counted() {
         let mut s = AutopilotEstimator::new(9.81);
         let m = odometry(
             0.0,
@@ -359,7 +359,8 @@ mod tests {
             [0.0; 3],
             MavFrame::MAV_FRAME_LOCAL_NED,
         );
-        assert!(!s.feed(Input::Mavlink(&m), 0.0).unwrap().is_finite());
+        assert!(s.feed(Input::Mavlink(&m), 0.0).is_none());
+        assert_eq!(s.refused, 1);
     }
 
     fn pose(frame: u32, p: [f64; 3], yaw: f64) -> MocapPose {
@@ -372,12 +373,7 @@ mod tests {
 
     #[test]
     fn mocap_differentiation_recovers_constant_velocity_and_yaw_rate() {
-        let mut s = MocapSource::new(
-            100.0,
-            20.0,
-            Derivatives::Differentiate,
-            9.81,
-        );
+        let mut s = MocapSource::new(100.0, 20.0, Derivatives::Differentiate, 9.81);
         let mut last = None;
         for k in 0..200u32 {
             let t = k as f64 / 100.0;
@@ -399,12 +395,7 @@ mod tests {
 
     #[test]
     fn mocap_duplicates_are_dropped_and_a_gap_restarts_the_filter() {
-        let mut s = MocapSource::new(
-            100.0,
-            20.0,
-            Derivatives::Differentiate,
-            9.81,
-        );
+        let mut s = MocapSource::new(100.0, 20.0, Derivatives::Differentiate, 9.81);
         assert!(s
             .feed(Input::Mocap(&pose(10, [0.0; 3], 0.0)), 0.0)
             .is_some());

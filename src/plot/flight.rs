@@ -13,13 +13,13 @@ use std::path::Path;
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
 /// One line of a time-series panel.
-struct Line {
+pub(super) struct Line {
     label: String,
     color: RGBColor,
     points: Vec<(f64, f64)>,
 }
 
-fn line(label: &str, color: RGBColor, points: Vec<(f64, f64)>) -> Line {
+pub(super) fn line(label: &str, color: RGBColor, points: Vec<(f64, f64)>) -> Line {
     Line {
         label: label.to_string(),
         color,
@@ -45,7 +45,7 @@ fn range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
 }
 
 /// A time-series panel of `lines` (NaN points are skipped).
-fn panel(
+pub(super) fn panel(
     area: &Area<'_>,
     title: &str,
     y_desc: &str,

@@ -48,7 +48,12 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
     let tilt: Vec<f64> = qw
         .iter()
         .zip(qx.iter().zip(&qy))
-        .map(|(_, (x, y))| (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0).acos().to_degrees())
+        .map(|(_, (x, y))| {
+            (1.0 - 2.0 * (x * x + y * y))
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees()
+        })
         .collect();
     let authority: Vec<f64> = log
         .strs("authority")?
@@ -78,7 +83,11 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
             "tilt and authority (0 policy, 1 hover, 2 land, 3 autopilot, 4 killed)",
             "deg / level",
             vec![
-                line("tilt / 10 deg", ORANGE, series(&t, &tilt.iter().map(|x| x / 10.0).collect::<Vec<_>>())),
+                line(
+                    "tilt / 10 deg",
+                    ORANGE,
+                    series(&t, &tilt.iter().map(|x| x / 10.0).collect::<Vec<_>>()),
+                ),
                 line("authority", BLACK, series(&t, &authority)),
             ],
         ),
@@ -96,7 +105,17 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
             "setpoint as sent (thrust 0..1, rates FRD)",
             "- / rad/s",
             vec![
-                line("thrust x 10", BLACK, series(&t, &col("thrust_norm")?.iter().map(|x| x * 10.0).collect::<Vec<_>>())),
+                line(
+                    "thrust x 10",
+                    BLACK,
+                    series(
+                        &t,
+                        &col("thrust_norm")?
+                            .iter()
+                            .map(|x| x * 10.0)
+                            .collect::<Vec<_>>(),
+                    ),
+                ),
                 line("p", RED, s("rate_frd_x")?),
                 line("q", GREEN, s("rate_frd_y")?),
                 line("r", BLUE, s("rate_frd_z")?),

@@ -8,6 +8,7 @@
 //! still drawn, without any text; plotting never fails for want of a font.
 
 pub mod flight;
+pub mod flightlog;
 
 use crate::eval::FlightTrace;
 use crate::tasks::Track;
@@ -71,7 +72,8 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 pub enum What {
-    /// Draw a flight trace (a CSV from `quadpilot eval --csv`) to PNG.
+    /// Draw a flight trace (a CSV from `quadpilot eval --csv`) or a `quadpilot fly` flight log
+    /// to PNG.
     Flight(FlightArgs),
 }
 
@@ -91,6 +93,13 @@ pub struct FlightArgs {
 }
 
 fn flight(args: FlightArgs) -> crate::Result<()> {
+    // A `quadpilot fly` flight log rather than an eval trace.
+    if flightlog::is_flight_log(&args.csv) {
+        let out = args.out.unwrap_or_else(|| args.csv.with_extension("png"));
+        flightlog::plot_file(&args.csv, &out)?;
+        println!("{}", out.display());
+        return Ok(());
+    }
     let trace = FlightTrace::read_csv(&args.csv)?;
     let track = if trace.task == "racing" {
         let path = args.track.clone().or_else(|| trace.track.clone()).context(

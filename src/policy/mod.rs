@@ -10,7 +10,6 @@
 
 pub mod controller;
 mod error;
-pub mod controller;
 pub mod export;
 mod loader;
 pub mod metadata;
@@ -18,6 +17,5 @@ pub mod network;
 
 pub use controller::PolicyController;
 pub use error::{PolicyFileError, Problem};
-pub use controller::PolicyController;
 pub use loader::OnnxPolicy;
 pub use metadata::{Expectations, PolicyMetadata, Provenance};

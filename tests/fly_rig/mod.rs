@@ -5,10 +5,10 @@
 
 #![allow(dead_code)]
 
+use mavlink::dialects::common::MavMessage;
 use quadpilot::flightlog::{self, Table};
 use quadpilot::link::codec::{decode_one, Step};
 use quadpilot::link::mavlink_map::parse_heartbeat;
-use mavlink::dialects::common::MavMessage;
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -121,7 +121,12 @@ impl ConfigDir {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(dir.join("tracks")).expect("temp dir");
         let src = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config");
-        for f in ["quadpilot.toml", "quadrotor.toml", "tasks.toml", "classical.toml"] {
+        for f in [
+            "quadpilot.toml",
+            "quadrotor.toml",
+            "tasks.toml",
+            "classical.toml",
+        ] {
             std::fs::copy(src.join(f), dir.join(f)).unwrap_or_else(|e| panic!("copy {f}: {e}"));
         }
         for e in std::fs::read_dir(src.join("tracks")).expect("tracks") {
@@ -338,7 +343,11 @@ impl Truth {
     }
 
     pub fn last(&self, col: &str) -> String {
-        let i = self.cols.iter().position(|c| c == col).expect("truth column");
+        let i = self
+            .cols
+            .iter()
+            .position(|c| c == col)
+            .expect("truth column");
         self.rows.last().expect("truth rows")[i].clone()
     }
 
@@ -348,7 +357,11 @@ impl Truth {
 
     /// Largest value of a column.
     pub fn max_f(&self, col: &str) -> f64 {
-        let i = self.cols.iter().position(|c| c == col).expect("truth column");
+        let i = self
+            .cols
+            .iter()
+            .position(|c| c == col)
+            .expect("truth column");
         self.rows
             .iter()
             .filter_map(|r| r[i].parse::<f64>().ok())
