@@ -154,7 +154,13 @@ fn toml_error(path: &Path, text: &str, e: toml::de::Error) -> ConfigError {
             format!(" (line {line})")
         })
         .unwrap_or_default();
-    let mut key = key_from_message(&message);
+    // The span points into the offending `key = value` line for bad values and unknown keys,
+    // and at the table for missing keys (then serde's message names the key in backticks).
+    let mut key = e
+        .span()
+        .filter(|_| !message.starts_with("missing field"))
+        .and_then(|s| line_key(text, s.start))
+        .unwrap_or_else(|| key_from_message(&message));
     if let (Some(span), false) = (e.span(), key.is_empty()) {
         let table = enclosing_table(&text[..span.end.min(text.len())]);
         if !table.is_empty() {
@@ -166,6 +172,20 @@ fn toml_error(path: &Path, text: &str, e: toml::de::Error) -> ConfigError {
         key,
         message: format!("{message}{location}"),
     }
+}
+
+/// The key of the `key = value` line holding byte `at`, if that line is one.
+fn line_key(text: &str, at: usize) -> Option<String> {
+    let at = at.min(text.len());
+    let start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let end = text[at..].find('\n').map_or(text.len(), |i| at + i);
+    let line = text[start..end].trim();
+    if line.starts_with('[') || line.starts_with('#') {
+        return None;
+    }
+    let (key, _) = line.split_once('=')?;
+    let key = key.trim().trim_matches('"');
+    (!key.is_empty()).then(|| key.to_string())
 }
 
 /// The `[table]` header in force at the end of `before` (empty at top level).

@@ -186,3 +186,25 @@ fn inconsistent_vehicle_values_are_named() {
     let e = parse::<quadpilot::physics::QuadrotorFile>(&bad_type).unwrap_err();
     assert!(e.to_string().contains("line"), "{e}");
 }
+
+#[test]
+fn quadpilot_toml_error_paths() {
+    check_file::<quadpilot::config::ProgramFile>("config/quadpilot.toml", &[]);
+}
+
+#[test]
+fn tasks_toml_error_paths() {
+    check_file::<quadpilot::tasks::config::TasksFile>("config/tasks.toml", &[]);
+}
+
+#[test]
+fn classical_toml_error_paths() {
+    check_file::<quadpilot::control::classical::ClassicalConfig>("config/classical.toml", &[]);
+}
+
+#[test]
+fn track_files_error_paths() {
+    for t in ["config/tracks/figure8.toml", "config/tracks/splits.toml"] {
+        check_file::<quadpilot::tasks::track::TrackFile>(t, &[]);
+    }
+}

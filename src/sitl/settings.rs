@@ -358,7 +358,7 @@ mod program_file_tests {
             "loss_uplink = 0.0",
             "loss_uplink = 0.0\nloss_sideways = 1.0",
         );
-        assert_eq!(e.key, "loss_sideways");
+        assert_eq!(e.key, "sitl.faults.loss_sideways");
         let e = err(
             "offboard_loss_action = \"land\"",
             "offboard_loss_action = \"panic\"",
