@@ -207,18 +207,6 @@ impl Validate for SafetyConfig {
             1000,
         );
         c.range(prefix, "tilt_max_deg", self.tilt_max_deg, 5.0, 180.0);
-        for i in 0..3 {
-            if !(self.geofence_min_m[i] < self.geofence_max_m[i]) {
-                c.fail(
-                    prefix,
-                    &format!("geofence_max_m[{i}]"),
-                    format!(
-                        "{} must be above geofence_min_m[{i}] = {}",
-                        self.geofence_max_m[i], self.geofence_min_m[i]
-                    ),
-                );
-            }
-        }
         c.range_all(
             prefix,
             "geofence_min_m",
@@ -233,6 +221,18 @@ impl Validate for SafetyConfig {
             -10_000.0,
             10_000.0,
         );
+        for i in 0..3 {
+            if !(self.geofence_min_m[i] < self.geofence_max_m[i]) {
+                c.fail(
+                    prefix,
+                    &format!("geofence_max_m[{i}]"),
+                    format!(
+                        "{} is not above geofence_min_m[{i}] = {}; allowed: a box with min < max on every axis",
+                        self.geofence_max_m[i], self.geofence_min_m[i]
+                    ),
+                );
+            }
+        }
         if self.state_stale_action != FailsafeAction::Handover {
             c.fail(
                 prefix,
