@@ -90,6 +90,7 @@ pub fn channel(capacity: usize) -> (CommandSender, CommandReceiver) {
 /// What the loop publishes every tick for `quadpilot ctl status` and the operator socket.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Status {
+    /// Flight time of the tick, s.
     pub t: f64,
     pub task: TaskKind,
     pub phase: &'static str,

@@ -105,7 +105,8 @@ pub fn run(
             rec.latency_us = ((handed_t - s.t) * 1e6) as f32;
         }
         io.log.tick(rec);
-        io.status.publish(pilot.status(t, &autopilot, rate_hz));
+        io.status
+            .publish(pilot.status(inputs.flight_t, &autopilot, rate_hz));
         if ticker.overran(Instant::now()) {
             consecutive = consecutive.saturating_add(1);
             stats.overruns += 1;

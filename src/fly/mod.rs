@@ -391,6 +391,17 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
 }
 
 impl Daemon {
+    /// What the control loop published last (phase, authority, task, position...).
+    pub fn status(&mut self) -> Status {
+        self.status.latest().0
+    }
+
+    /// Hand a command to the control loop (the operator seam); `Err` gives it back when the
+    /// queue is full (a kill still takes effect, see [`command::CommandSender::send`]).
+    pub fn send(&self, c: Command) -> Result<(), Command> {
+        self.commands.send(c)
+    }
+
     /// Wait for the flight to end, stop the I/O side, close the log.
     pub fn wait(self) -> crate::Result<Report> {
         let (ending, loop_stats) = self

@@ -395,3 +395,169 @@ pub fn mean_in_phase(t: &Table, col: &str, phase: &str) -> f64 {
     assert!(n > 0, "no ticks in phase {phase}");
     s / n as f64
 }
+
+/// A SITL + config for one test. `peer` is where the SITL sends telemetry (the daemon's port,
+/// or a proxy's).
+pub struct Flight {
+    pub cfg: ConfigDir,
+    pub daemon_port: u16,
+    pub sitl_port: u16,
+    pub vicon_port: u16,
+}
+
+impl Flight {
+    pub fn new(test: &str) -> Flight {
+        let cfg = ConfigDir::new(test);
+        let daemon_port = free_port();
+        let sitl_port = free_port();
+        let vicon_port = free_port();
+        cfg.set(
+            "quadpilot.toml",
+            "link.connection",
+            &format!("\"udpin:127.0.0.1:{daemon_port}\""),
+        )
+        .set(
+            "quadpilot.toml",
+            "link.vicon.listen",
+            &format!("\"127.0.0.1:{vicon_port}\""),
+        )
+        .set("quadpilot.toml", "fly.trigger", "\"lockstep\"")
+        .set("quadpilot.toml", "fly.controller", "\"classical\"")
+        .set("quadpilot.toml", "fly.task", "\"stabilize\"")
+        .set("quadpilot.toml", "fly.stabilize_entry_s", "0.0")
+        .set("quadpilot.toml", "fly.task_duration_s", "3.0")
+        .set("quadpilot.toml", "fly.stream_before_mode_s", "1.2")
+        .set("quadpilot.toml", "fly.takeoff_settle_s", "0.5")
+        .set("quadpilot.toml", "fly.hover_timeout_s", "1.0")
+        .set("quadpilot.toml", "fly.handover_wait_s", "20.0");
+        Flight {
+            cfg,
+            daemon_port,
+            sitl_port,
+            vicon_port,
+        }
+    }
+
+    pub fn set(&self, key: &str, value: &str) -> &Self {
+        self.cfg.set("quadpilot.toml", key, value);
+        self
+    }
+
+    pub fn sitl(&self, extra: &[&str], peer: u16) -> Proc {
+        let mut args: Vec<String> = vec![
+            "sitl".into(),
+            "--config".into(),
+            self.cfg.program().display().to_string(),
+            "--vehicle".into(),
+            self.cfg.path("quadrotor.toml").display().to_string(),
+            "--bind".into(),
+            format!("127.0.0.1:{}", self.sitl_port),
+            "--peer".into(),
+            format!("127.0.0.1:{peer}"),
+            "--truth-log".into(),
+            self.cfg.path("truth.csv").display().to_string(),
+        ];
+        if !extra.iter().any(|a| a.starts_with("--vicon")) {
+            args.push("--vicon".into());
+            args.push("off".into());
+        }
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Proc::spawn("sitl", &self.cfg.dir, &args)
+    }
+
+    pub fn fly(&self, extra: &[&str]) -> Proc {
+        let mut args: Vec<String> = vec![
+            "fly".into(),
+            "--config".into(),
+            self.cfg.program().display().to_string(),
+            "--flight-log".into(),
+            self.log_path().display().to_string(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        Proc::spawn("fly", &self.cfg.dir, &args)
+    }
+
+    pub fn log_path(&self) -> std::path::PathBuf {
+        self.cfg.path("flight.csv")
+    }
+
+    /// Run the daemon to its end against a SITL sending straight to it; the flight log, the
+    /// truth log and the daemon's exit status.
+    pub fn run(&self, sitl_args: &[&str], fly_args: &[&str], limit: Duration) -> Outcome {
+        let mut sitl = self.sitl(sitl_args, self.daemon_port);
+        let mut fly = self.fly(fly_args);
+        let status = fly.wait(limit);
+        sitl.terminate(Duration::from_secs(5));
+        self.outcome(status, &fly, &sitl)
+    }
+
+    pub fn outcome(&self, status: std::process::ExitStatus, fly: &Proc, sitl: &Proc) -> Outcome {
+        Outcome {
+            ok: status.success(),
+            fly_out: fly.output(),
+            sitl_out: sitl.output(),
+            log: flight_log(&self.log_path()),
+            truth: Truth::read(&self.cfg.path("truth.csv")),
+        }
+    }
+}
+
+pub struct Outcome {
+    pub ok: bool,
+    pub fly_out: String,
+    pub sitl_out: String,
+    pub log: quadpilot::flightlog::Table,
+    pub truth: Truth,
+}
+
+impl Outcome {
+    pub fn context(&self) -> String {
+        format!(
+            "--- fly output ---\n{}\n--- events ---\n{}\n--- sitl output (tail) ---\n{}",
+            self.fly_out,
+            events(&self.log),
+            tail(&self.sitl_out, 30)
+        )
+    }
+
+    pub fn event(&self, needle: &str) -> bool {
+        !self.log.events_containing(needle).is_empty()
+    }
+
+    /// The vehicle ended disarmed on the ground (SITL truth).
+    pub fn landed_and_disarmed(&self) -> bool {
+        self.truth.last("armed") == "0" && self.truth.last("on_ground") == "1"
+    }
+
+    pub fn assert_event(&self, needle: &str) {
+        assert!(
+            self.event(needle),
+            "no event containing {needle:?}\n{}",
+            self.context()
+        );
+    }
+}
+
+pub fn tail(s: &str, n: usize) -> String {
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// A hover flight ends well: took off, held the task height, landed, disarmed.
+pub fn assert_clean_hover(o: &Outcome) {
+    assert!(o.ok, "the daemon did not end cleanly\n{}", o.context());
+    o.assert_event("takeoff complete");
+    o.assert_event("landed and disarmed");
+    let z = mean_in_phase(&o.log, "pz", "task");
+    assert!(
+        (z - 2.0).abs() < 0.15,
+        "hover height {z:.3}\n{}",
+        o.context()
+    );
+    assert!(
+        o.landed_and_disarmed(),
+        "SITL truth does not end landed and disarmed\n{}",
+        o.context()
+    );
+    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+}
