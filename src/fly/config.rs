@@ -40,8 +40,12 @@ pub struct FlyConfig {
     pub policy: String,
     pub controller: ControllerKind,
     pub trigger: Trigger,
-    /// Spin (instead of sleeping) this long before each deadline, µs.
+    /// Spin (instead of sleeping) this long before each deadline, µs (normal scheduling only).
     pub spin_us: u32,
+    /// SCHED_FIFO priority of the control thread, 1..=99 (0 = normal scheduling).
+    pub realtime_priority: u8,
+    /// Lock the daemon's memory in RAM (mlockall).
+    pub lock_memory: bool,
     pub state_source: SourceKind,
     pub forward_mocap: MocapForward,
     /// Takeoff climbs this far above the starting point, m.
@@ -117,6 +121,8 @@ impl Default for FlyConfig {
             controller: ControllerKind::Policy,
             trigger: Trigger::Clock,
             spin_us: 200,
+            realtime_priority: 50,
+            lock_memory: false,
             state_source: SourceKind::Autopilot,
             forward_mocap: MocapForward::VisionPositionEstimate,
             takeoff_height_m: 2.0,
@@ -162,6 +168,13 @@ impl Validate for FlyConfig {
             );
         }
         c.range_u(prefix, "spin_us", self.spin_us as u64, 0, 5000);
+        c.range_u(
+            prefix,
+            "realtime_priority",
+            self.realtime_priority as u64,
+            0,
+            99,
+        );
         c.range(prefix, "takeoff_height_m", self.takeoff_height_m, 0.3, 50.0);
         c.range(
             prefix,

@@ -25,6 +25,7 @@ pub mod latest;
 pub mod metrics;
 pub mod pilot;
 pub mod profile;
+pub mod realtime;
 pub mod safety;
 pub mod source;
 
@@ -352,12 +353,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let pilot = Pilot::new(setup);
     let metrics_slot = Arc::new(std::sync::Mutex::new(None));
     let slot = metrics_slot.clone();
-    let ticker = Ticker::new(
-        epoch,
-        Duration::from_secs_f64(period),
-        Duration::from_micros(f.spin_us as u64),
-        f.trigger,
-    );
+    let (spin_us, trigger) = (f.spin_us, f.trigger);
     let loop_io = control_loop::LoopIo {
         state: state_r,
         autopilot: ap_r,
@@ -368,9 +364,34 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         commands: cmd_rx,
         log: ticks,
     };
+    let priority = f.realtime_priority;
+    let lock = f.lock_memory;
+    let rt_events = log.events.clone();
     let control = std::thread::Builder::new()
         .name("fly-control".into())
         .spawn(move || {
+            if lock {
+                if let Err(e) = realtime::lock_memory() {
+                    tracing::warn!("{e}");
+                    rt_events.event(&e);
+                }
+            }
+            // Under SCHED_FIFO the kernel wakes the thread on time: spinning would only burn CPU.
+            let mut spin = Duration::from_micros(spin_us as u64);
+            if priority > 0 {
+                match realtime::set_fifo_priority(priority) {
+                    Ok(()) => {
+                        spin = Duration::ZERO;
+                        rt_events.event(&format!("control thread: SCHED_FIFO {priority}"));
+                    }
+                    Err(e) => {
+                        tracing::warn!("{e}; flying with normal scheduling");
+                        rt_events.event(&e);
+                    }
+                }
+            }
+            drop(rt_events);
+            let ticker = Ticker::new(epoch, Duration::from_secs_f64(period), spin, trigger);
             let (ending, stats, pilot) = control_loop::run(pilot, loop_io, ticker, epoch);
             // After the loop: the one place the pilot's metrics leave the thread.
             if let Ok(mut m) = slot.lock() {
