@@ -109,6 +109,83 @@ fn wrong_autopilot_kind_is_refused_by_name() {
         .all(|(_, e)| !e.contains("arm: accepted")));
 }
 
+#[test]
+fn fly_with_builtin_sitl_flies_the_task_prints_metrics_and_plots() {
+    // The README's main job, `quadpilot fly --task racing --sitl`, with the classical
+    // controller (the trained policy ships with issue 4) and free ports.
+    let f = Flight::new("with-sitl");
+    f.set("fly.task_duration_s", "6.0");
+    f.cfg
+        .set(
+            "quadpilot.toml",
+            "sitl.bind",
+            &format!("\"127.0.0.1:{}\"", f.sitl_port),
+        )
+        .set(
+            "quadpilot.toml",
+            "sitl.peers",
+            &format!("[\"127.0.0.1:{}\"]", f.daemon_port),
+        )
+        .set("quadpilot.toml", "sitl.vicon.rate_hz", "0.0");
+    let mut fly = f.fly(&["--task", "racing", "--sitl"]);
+    let status = fly.wait(LIMIT);
+    let out = fly.output();
+    assert!(status.success(), "{out}");
+    assert!(
+        out.contains("quadpilot sitl: profile px4, clock lockstep"),
+        "{out}"
+    );
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("{\"task\":\"racing\""))
+        .expect(&out);
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    assert!(v["gate_passes"].as_f64().unwrap() >= 1.0, "{line}");
+    let png = f.log_path().with_extension("png");
+    assert!(
+        std::fs::metadata(&png)
+            .map(|m| m.len() > 10_000)
+            .unwrap_or(false),
+        "{out}"
+    );
+}
+
+#[test]
+fn a_policy_for_another_vehicle_is_refused_before_anything_flies() {
+    use quadpilot::physics::QuadrotorFile;
+    use quadpilot::policy::network::ActorNetwork;
+    use quadpilot::policy::{export, PolicyMetadata, Provenance};
+    let f = Flight::new("wrong-vehicle");
+    let mut q = QuadrotorFile::load_default().unwrap();
+    q.vehicle.mass_kg = 0.9;
+    let net = ActorNetwork::random("mtrl", 1).unwrap();
+    let path = f.cfg.path("heavy.onnx");
+    export::write(
+        &path,
+        &net,
+        &PolicyMetadata::new(&net, &q, Provenance::now("mtrl", 0, 1, "test")),
+    )
+    .unwrap();
+    let mut fly = f.fly(&[
+        "--controller",
+        "policy",
+        "--policy",
+        &path.display().to_string(),
+    ]);
+    let status = fly.wait(Duration::from_secs(20));
+    let out = fly.output();
+    assert!(!status.success());
+    assert!(out.contains("heavy.onnx") && out.contains("mass"), "{out}");
+    assert!(!f.log_path().exists(), "nothing flew, so no flight log");
+    let mut fly = f.fly(&["--controller", "policy", "--policy", "/nonexistent/p.onnx"]);
+    assert!(!fly.wait(Duration::from_secs(20)).success());
+    assert!(
+        fly.output().contains("--controller classical"),
+        "{}",
+        fly.output()
+    );
+}
+
 // ---- failsafes ---------------------------------------------------------------------------------
 
 /// A failsafe flight: the reason is logged and the vehicle ends landed and disarmed.

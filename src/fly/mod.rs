@@ -171,6 +171,13 @@ fn task_controller(l: &Loaded) -> crate::Result<(Box<dyn Controller>, f64, Strin
     match f.controller {
         ControllerKind::Policy => {
             let path = PathBuf::from(&f.policy);
+            if !path.exists() {
+                anyhow::bail!(
+                    "policy file {} does not exist; train one (`quadpilot train`), pass \
+                     --policy FILE, or fly the built-in controller with --controller classical",
+                    path.display()
+                );
+            }
             let policy = OnnxPolicy::load(&path, &Expectations::for_vehicle(&l.vehicle))?;
             let rate = policy.metadata().control_rate_hz;
             let what = format!(
@@ -586,10 +593,13 @@ struct SitlChild(std::process::Child);
 impl SitlChild {
     fn start(config: &Path) -> crate::Result<Self> {
         let exe = std::env::current_exe().context("locating the quadpilot binary")?;
+        let vehicle = config.with_file_name("quadrotor.toml");
         let child = std::process::Command::new(exe)
             .arg("sitl")
             .arg("--config")
             .arg(config)
+            .arg("--vehicle")
+            .arg(vehicle)
             .arg("--lockstep")
             .stdin(std::process::Stdio::null())
             .spawn()
