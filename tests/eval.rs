@@ -358,7 +358,7 @@ fn eval_refuses_bad_input_with_clear_errors() {
         String::from_utf8_lossy(&o.stderr).to_string()
     };
     let e = run(&["eval", "--policy", "nope.onnx", "--episodes", "1"]);
-    assert!(e.contains("nope.onnx") && e.contains("ONNX"), "{e}");
+    assert!(e.contains("nope.onnx") && e.contains("cannot read"), "{e}");
     let e = run(&["eval", "--controller", "classical", "--task", "flip"]);
     assert!(e.contains("flip") && e.contains("stabilize"), "{e}");
     let e = run(&["eval", "--episodes", "2"]);

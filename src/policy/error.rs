@@ -18,14 +18,8 @@ impl fmt::Display for PolicyFileError {
     }
 }
 
-impl std::error::Error for PolicyFileError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match &self.problem {
-            Problem::Io(e) => Some(e),
-            _ => None,
-        }
-    }
-}
+// The problem's text already carries the I/O error, so no `source` (it would print twice).
+impl std::error::Error for PolicyFileError {}
 
 /// What is wrong with a policy file. Variants name the metadata key (see `docs/POLICY_FILE.md`)
 /// or graph element at fault.
