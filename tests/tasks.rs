@@ -534,7 +534,7 @@ fn config_files_load_and_errors_name_the_key() {
     assert_eq!(e.key, "racing.gate_outer_m", "{e}");
     let bad = text.replace("episode_s = 8.0", "episode_s = 8.0\nbogus = 1");
     let e = quadpilot::config::parse::<TasksFile>(Path::new("tasks.toml"), &bad).unwrap_err();
-    assert_eq!(e.key, "bogus", "{e}");
+    assert_eq!(e.key, "stabilize.bogus", "{e}");
 
     let track = "name = \"x\"\nstart_centre_m = [0.0, 0.0, 2.0]\nstart_half_extent_m = \
                  [1.0, 1.0, 0.5]\narena_min_m = [-5.0, -5.0, 0.0]\narena_max_m = [5.0, 5.0, \
