@@ -1,0 +1,401 @@
+//! The CPU training engine: batched forward passes for the rollout, and the loss gradient of
+//! a PPO minibatch, spread over a fixed number of threads.
+//!
+//! How the work is cut: the rows of a batch are sorted by task (a stable counting sort), the
+//! sorted list is cut into one contiguous share per thread, and each thread walks its share in
+//! chunks of [`CHUNK_ROWS`] rows through the whole network — gather and normalise, forward,
+//! per-sample loss, backward — accumulating parameter gradients into its own gradient vector.
+//! Chunks keep the activations in cache and make every buffer a fixed size, allocated once;
+//! data parallelism spreads the elementwise passes over the cores too, not only the matrix
+//! products. The per-thread gradients are summed in thread order, so a given seed and thread
+//! count always give bit-identical parameters (a different thread count changes the summation
+//! order and therefore the last bits).
+
+use super::adam::{clip_global_norm, Adam};
+use super::checkpoint::Checkpoint;
+use super::init::Rng;
+use super::net::{ActorCritic, Arch, Heads, Segments, Workspace, OBS_WIDTH};
+use super::normalize::{task_of_row, ObsNormalizer, RewardScaler};
+use super::ppo::{sample_loss, LossCoefs, LossSums, PpoConfig, Sample};
+use crate::policy::network::{ActorNetwork, ACTION_DIM, INPUT_WIDTH, N_TASKS};
+
+/// Rows a thread pushes through the network at once.
+pub const CHUNK_ROWS: usize = 512;
+
+/// One PPO training batch as parallel arrays over samples (a rollout buffer's storage).
+#[derive(Debug, Clone, Copy)]
+pub struct Batch<'a> {
+    /// Raw policy input rows, `[n][INPUT_WIDTH]` (normalised inside the engine).
+    pub obs: &'a [f32],
+    /// Actions as sampled, `[n][ACTION_DIM]`.
+    pub actions: &'a [f32],
+    /// Log-probabilities of the actions under the rollout policy.
+    pub logprobs: &'a [f32],
+    /// GAE advantages (normalised per task and minibatch via [`LossCoefs::adv_norm`]).
+    pub advantages: &'a [f32],
+    /// Value targets (advantage + value).
+    pub returns: &'a [f32],
+    /// Values predicted during the rollout (for value clipping).
+    pub values: &'a [f32],
+}
+
+impl Batch<'_> {
+    pub fn len(&self) -> usize {
+        self.logprobs.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.logprobs.is_empty()
+    }
+}
+
+/// Per-thread state: its workspace, its gradient sum and its share's outputs.
+#[derive(Debug)]
+struct Worker {
+    ws: Workspace,
+    grad: Vec<f32>,
+    tasks: Vec<u8>,
+    means: Vec<f32>,
+    values: Vec<f32>,
+    sums: LossSums,
+}
+
+/// The networks, their optimiser and normalisers, and the threads that run them.
+pub struct Learner {
+    pub net: ActorCritic,
+    pub adam: Adam,
+    pub obs_norm: ObsNormalizer,
+    /// Mean loss gradient of the last [`Learner::loss_and_grad`] with `backward`, laid out like
+    /// `net.params`.
+    pub grad: Vec<f32>,
+    threads: usize,
+    pool: Option<rayon::ThreadPool>,
+    workers: Vec<Worker>,
+    /// Row order (sorted by task) of the current batch.
+    order: Vec<u32>,
+}
+
+impl std::fmt::Debug for Learner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Learner")
+            .field("arch", &self.net.arch)
+            .field("params", &self.net.params.len())
+            .field("threads", &self.threads)
+            .field("adam_step", &self.adam.step)
+            .finish()
+    }
+}
+
+impl Learner {
+    /// A freshly initialised learner for `arch` with the seed, thread count, log-std,
+    /// normalisation and Adam settings of `cfg`.
+    pub fn new(arch: Arch, cfg: &PpoConfig) -> crate::Result<Self> {
+        let net = ActorCritic::new(arch, cfg.init_log_std as f32, cfg.seed);
+        let adam = Adam::new(net.params.len(), 0.9, 0.999, cfg.adam_eps as f32);
+        let obs_norm = ObsNormalizer::new(cfg.norm_obs, cfg.obs_clip as f32);
+        Self::from_parts(net, adam, obs_norm, cfg.threads)
+    }
+
+    /// A learner around existing state (a checkpoint), running on `threads` threads.
+    pub fn from_parts(
+        net: ActorCritic,
+        adam: Adam,
+        obs_norm: ObsNormalizer,
+        threads: usize,
+    ) -> crate::Result<Self> {
+        anyhow::ensure!(
+            (1..=256).contains(&threads),
+            "engine threads must be 1 ..= 256, got {threads}"
+        );
+        anyhow::ensure!(
+            adam.m.len() == net.params.len() && adam.v.len() == net.params.len(),
+            "optimiser state has {} values for {} parameters",
+            adam.m.len(),
+            net.params.len()
+        );
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("train-{i}"))
+                    .build()?,
+            )
+        } else {
+            None
+        };
+        let workers = (0..threads)
+            .map(|_| Worker {
+                ws: net.workspace(CHUNK_ROWS, true),
+                grad: vec![0.0; net.params.len()],
+                tasks: vec![0; CHUNK_ROWS],
+                means: Vec::new(),
+                values: Vec::new(),
+                sums: LossSums::default(),
+            })
+            .collect();
+        Ok(Self {
+            grad: vec![0.0; net.params.len()],
+            net,
+            adam,
+            obs_norm,
+            threads,
+            pool,
+            workers,
+            order: Vec::new(),
+        })
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// A snapshot of the learner's state plus the loop's parts, for [`Checkpoint::save`].
+    pub fn checkpoint(
+        &self,
+        reward_scaler: Option<&RewardScaler>,
+        rng: Option<&Rng>,
+        extra: serde_json::Value,
+    ) -> Checkpoint {
+        Checkpoint {
+            net: self.net.clone(),
+            adam: self.adam.clone(),
+            obs_norm: self.obs_norm.clone(),
+            reward_scaler: reward_scaler.cloned(),
+            rng: rng.map(Rng::state),
+            extra,
+        }
+    }
+
+    /// A learner that continues from a checkpoint on `threads` threads (bit for bit when the
+    /// thread count is the one the run started with).
+    pub fn from_checkpoint(c: &Checkpoint, threads: usize) -> crate::Result<Self> {
+        Self::from_parts(c.net.clone(), c.adam.clone(), c.obs_norm.clone(), threads)
+    }
+
+    /// The deployable actor: current weights and the frozen observation normalisers.
+    pub fn to_actor_network(&self) -> ActorNetwork {
+        self.net.to_actor_network(&self.obs_norm)
+    }
+
+    /// Action means (deterministic actions) and values of policy input rows (`[n][INPUT_WIDTH]`
+    /// in any task order) into `means` (`[n][ACTION_DIM]`) and `values` (`[n]`).
+    pub fn evaluate(&mut self, rows: &[f32], means: &mut [f32], values: &mut [f32]) {
+        self.forward_rows(rows, Heads::BOTH, means, values);
+    }
+
+    /// Deterministic actions (the means) only.
+    pub fn act_deterministic(&mut self, rows: &[f32], means: &mut [f32]) {
+        self.forward_rows(rows, Heads::ACTOR, means, &mut []);
+    }
+
+    /// Values only (e.g. of the final observations of truncated episodes).
+    pub fn values(&mut self, rows: &[f32], values: &mut [f32]) {
+        self.forward_rows(rows, Heads::CRITIC, &mut [], values);
+    }
+
+    fn forward_rows(&mut self, rows: &[f32], heads: Heads, means: &mut [f32], values: &mut [f32]) {
+        let n = rows.len() / INPUT_WIDTH;
+        assert_eq!(rows.len(), n * INPUT_WIDTH, "rows must be INPUT_WIDTH wide");
+        if heads.actor {
+            assert_eq!(means.len(), n * ACTION_DIM, "means: one action per row");
+        }
+        if heads.critic {
+            assert_eq!(values.len(), n, "values: one per row");
+        }
+        sort_by_task(rows, None, &mut self.order);
+        let (net, norm, order) = (&self.net, &self.obs_norm, &self.order);
+        let threads = self.threads;
+        run_workers(&self.pool, &mut self.workers, |t, w| {
+            let share = share(order.len(), threads, t);
+            w.means.resize(share.len() * ACTION_DIM, 0.0);
+            w.values.resize(share.len(), 0.0);
+            let mut done = 0;
+            for chunk in order[share].chunks(CHUNK_ROWS) {
+                let seg = gather(w, norm, rows, chunk);
+                let m = chunk.len();
+                net.forward(&mut w.ws, m, &seg, heads);
+                if heads.actor {
+                    w.means[done * ACTION_DIM..(done + m) * ACTION_DIM]
+                        .copy_from_slice(w.ws.mean(0, m));
+                }
+                if heads.critic {
+                    w.values[done..done + m].copy_from_slice(w.ws.value(0, m));
+                }
+                done += m;
+            }
+        });
+        let mut pos = 0;
+        for (t, w) in self.workers.iter().enumerate() {
+            let s = share(self.order.len(), self.threads, t);
+            for (j, &i) in self.order[s].iter().enumerate() {
+                let i = i as usize;
+                if heads.actor {
+                    means[i * ACTION_DIM..(i + 1) * ACTION_DIM]
+                        .copy_from_slice(&w.means[j * ACTION_DIM..(j + 1) * ACTION_DIM]);
+                }
+                if heads.critic {
+                    values[i] = w.values[j];
+                }
+                pos += 1;
+            }
+        }
+        debug_assert_eq!(pos, n);
+    }
+
+    /// The PPO loss over the samples `indices` of `batch` (any order), and with `backward` its
+    /// gradient (mean over the samples) into [`Learner::grad`]. Returns the loss terms summed
+    /// over the samples.
+    pub fn loss_and_grad(
+        &mut self,
+        batch: &Batch<'_>,
+        indices: &[u32],
+        coefs: &LossCoefs,
+        backward: bool,
+    ) -> LossSums {
+        let n = indices.len();
+        if n == 0 {
+            self.grad.fill(0.0);
+            return LossSums::default();
+        }
+        sort_by_task(batch.obs, Some(indices), &mut self.order);
+        let inv_n = 1.0 / n as f64;
+        let (net, norm, order) = (&self.net, &self.obs_norm, &self.order);
+        let threads = self.threads;
+        run_workers(&self.pool, &mut self.workers, |t, w| {
+            w.sums = LossSums::default();
+            if backward {
+                w.grad.fill(0.0);
+            }
+            let mut d_log_std = [[0.0f64; ACTION_DIM]; N_TASKS];
+            for chunk in order[share(order.len(), threads, t)].chunks(CHUNK_ROWS) {
+                let seg = gather(w, norm, batch.obs, chunk);
+                let m = chunk.len();
+                net.forward(&mut w.ws, m, &seg, Heads::BOTH);
+                let (mean, d_mean, value, d_value) = w.ws.heads_mut(m);
+                for (r, &i) in chunk.iter().enumerate() {
+                    let i = i as usize;
+                    let k = w.tasks[r] as usize;
+                    let a = ACTION_DIM;
+                    let s = Sample {
+                        mean: &mean[r * a..(r + 1) * a],
+                        log_std: net.log_std(k),
+                        action: &batch.actions[i * a..(i + 1) * a],
+                        old_logprob: batch.logprobs[i],
+                        advantage: coefs.normalized_advantage(k, batch.advantages[i]),
+                        ret: batch.returns[i],
+                        old_value: batch.values[i],
+                        value: value[r],
+                    };
+                    let (terms, g) = sample_loss(&s, coefs);
+                    w.sums.add(&terms);
+                    if backward {
+                        for j in 0..a {
+                            d_mean[r * a + j] = (g.d_mean[j] * inv_n) as f32;
+                            d_log_std[k][j] += g.d_log_std[j];
+                        }
+                        d_value[r] = (g.d_value * inv_n) as f32;
+                    }
+                }
+                if backward {
+                    net.backward(&mut w.ws, m, &seg, &mut w.grad);
+                }
+            }
+            if backward {
+                let o = net.layout.log_std;
+                let dst = &mut w.grad[o..o + N_TASKS * ACTION_DIM];
+                for (g, d) in dst.iter_mut().zip(d_log_std.iter().flatten()) {
+                    *g = (d * inv_n) as f32;
+                }
+            }
+        });
+        let mut sums = LossSums::default();
+        for w in &self.workers {
+            sums.merge(&w.sums);
+        }
+        if backward {
+            self.grad.copy_from_slice(&self.workers[0].grad);
+            for w in &self.workers[1..] {
+                super::activation::add_assign(&mut self.grad, &w.grad);
+            }
+        }
+        sums
+    }
+
+    /// Clip [`Learner::grad`] to global norm `max_grad_norm` and take one Adam step with
+    /// learning rate `lr`. Returns the gradient norm before clipping; a non-finite norm skips
+    /// the step (the parameters stay as they were) so one bad batch cannot destroy the run.
+    pub fn apply_gradient(&mut self, lr: f32, max_grad_norm: f32) -> f64 {
+        let norm = clip_global_norm(&mut self.grad, max_grad_norm);
+        if norm.is_finite() {
+            self.adam.update(&mut self.net.params, &self.grad, lr);
+        }
+        norm
+    }
+}
+
+/// Contiguous share of thread `t` out of `n` items over `threads` threads.
+fn share(n: usize, threads: usize, t: usize) -> std::ops::Range<usize> {
+    (n * t / threads)..(n * (t + 1) / threads)
+}
+
+/// Run `f(thread index, worker)` for every worker, in parallel when there is a pool.
+fn run_workers<F>(pool: &Option<rayon::ThreadPool>, workers: &mut [Worker], f: F)
+where
+    F: Fn(usize, &mut Worker) + Sync,
+{
+    match pool {
+        None => {
+            for (t, w) in workers.iter_mut().enumerate() {
+                f(t, w);
+            }
+        }
+        Some(pool) => pool.scope(|s| {
+            let f = &f;
+            for (t, w) in workers.iter_mut().enumerate() {
+                s.spawn(move |_| f(t, w));
+            }
+        }),
+    }
+}
+
+/// Stable counting sort of rows (all of `rows`, or the given `indices` into it) by task.
+fn sort_by_task(rows: &[f32], indices: Option<&[u32]>, order: &mut Vec<u32>) {
+    let n = indices.map_or(rows.len() / INPUT_WIDTH, |i| i.len());
+    let index = |j: usize| indices.map_or(j as u32, |i| i[j]);
+    let task =
+        |i: u32| task_of_row(&rows[i as usize * INPUT_WIDTH..(i as usize + 1) * INPUT_WIDTH]);
+    let mut start = [0usize; N_TASKS + 1];
+    for j in 0..n {
+        start[task(index(j)) + 1] += 1;
+    }
+    for k in 0..N_TASKS {
+        start[k + 1] += start[k];
+    }
+    order.clear();
+    order.resize(n, 0);
+    for j in 0..n {
+        let i = index(j);
+        let k = task(i);
+        order[start[k]] = i;
+        start[k] += 1;
+    }
+}
+
+/// Normalise the rows `chunk` (sorted by task) into the worker's workspace; returns the task
+/// segments of the chunk.
+fn gather(w: &mut Worker, norm: &ObsNormalizer, rows: &[f32], chunk: &[u32]) -> Segments {
+    let mut counts = [0usize; N_TASKS];
+    for (r, &i) in chunk.iter().enumerate() {
+        let row = &rows[i as usize * INPUT_WIDTH..(i as usize + 1) * INPUT_WIDTH];
+        let k = task_of_row(row);
+        norm.normalize_row(row, k, &mut w.ws.x[r * OBS_WIDTH..(r + 1) * OBS_WIDTH]);
+        w.tasks[r] = k as u8;
+        counts[k] += 1;
+    }
+    let mut seg: Segments = Default::default();
+    let mut s = 0;
+    for k in 0..N_TASKS {
+        seg[k] = s..s + counts[k];
+        s += counts[k];
+    }
+    seg
+}
