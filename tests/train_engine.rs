@@ -296,10 +296,9 @@ fn small_config(threads: usize) -> PpoConfig {
 }
 
 #[test]
-fn same_seed_and_threads_give_bit_identical_parameters() {
-    let cfg = small_config(2);
-    let run = |seed: u64| {
-        let mut c = cfg.clone();
+fn same_seed_gives_bit_identical_parameters_at_any_thread_count() {
+    let run = |seed: u64, threads: usize| {
+        let mut c = small_config(threads);
         c.seed = seed;
         let mut l = Learner::new(Arch::Mtrl, &c).unwrap();
         let b = rollout(&mut l, c.n_envs, c.rollout_steps, 4);
@@ -312,13 +311,23 @@ fn same_seed_and_threads_give_bit_identical_parameters() {
             .map(|p| p.to_bits())
             .collect::<Vec<u32>>()
     };
-    let a = run(1);
+    let a = run(1, 2);
+    assert_eq!(a, run(1, 2), "same seed and thread count: bit for bit");
     assert_eq!(
         a,
-        run(1),
-        "same seed and thread count must reproduce bit for bit"
+        run(1, 1),
+        "the thread count (up to 8) must not change the result"
     );
-    assert_ne!(a, run(2), "a different seed must give a different network");
+    assert_eq!(
+        a,
+        run(1, 3),
+        "the thread count (up to 8) must not change the result"
+    );
+    assert_ne!(
+        a,
+        run(2, 2),
+        "a different seed must give a different network"
+    );
 }
 
 #[test]
@@ -425,4 +434,42 @@ fn train_config_loads_and_bad_values_name_their_key() {
     let bad = text.replace("lr_schedule = \"linear\"", "lr_schedule = \"cosine\"");
     let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert!(e.to_string().contains("linear"), "{e}");
+}
+
+#[test]
+fn sampled_actions_carry_their_log_prob_and_the_critic_value() {
+    let mut l = perturbed_learner(Arch::Single, 2, 4);
+    let n = 90;
+    let obs = rows(n, &mut Rng::new(6));
+    let (mut a, mut lp, mut v) = (
+        vec![0.0f32; n * ACTION_DIM],
+        vec![0.0f32; n],
+        vec![0.0f32; n],
+    );
+    l.sample_actions(&obs, &mut Rng::new(1), &mut a, &mut lp, &mut v);
+    let (mut m, mut v2) = (vec![0.0f32; n * ACTION_DIM], vec![0.0f32; n]);
+    l.evaluate(&obs, &mut m, &mut v2);
+    assert_eq!(v, v2);
+    let mut total_dev = 0.0f64;
+    for i in 0..n {
+        let k = quadpilot::train::normalize::task_of_row(&obs[i * INPUT_WIDTH..]);
+        let (ai, mi) = (
+            &a[i * ACTION_DIM..(i + 1) * ACTION_DIM],
+            &m[i * ACTION_DIM..(i + 1) * ACTION_DIM],
+        );
+        let want = gaussian::log_prob(ai, mi, l.net.log_std(k));
+        assert!((lp[i] as f64 - want).abs() < 1e-5);
+        total_dev += ai
+            .iter()
+            .zip(mi)
+            .map(|(x, y)| ((x - y) as f64).abs())
+            .sum::<f64>();
+    }
+    // Exploration noise is there (std exp(-0.5) = 0.61, mean |deviation| about 0.48).
+    let mean_dev = total_dev / (n * ACTION_DIM) as f64;
+    assert!((0.35..0.65).contains(&mean_dev), "{mean_dev}");
+    // Same generator state, same actions.
+    let mut a2 = vec![0.0f32; n * ACTION_DIM];
+    l.sample_actions(&obs, &mut Rng::new(1), &mut a2, &mut lp, &mut v);
+    assert_eq!(a, a2);
 }

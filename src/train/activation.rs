@@ -106,10 +106,13 @@ fn exp_pos(y: f32) -> f32 {
     // ln 2 split so that n * LN2_HI is exact for the n that occur (|n| < 2^9).
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer in the default rounding
-    // mode without a rounding instruction (the baseline build has none).
+    // Adding 1.5 * 2^23 rounds to the nearest integer n in the default rounding mode and
+    // leaves n in the low mantissa bits (`bits(t) = 0x4B40_0000 + n`), so 2^n is built with
+    // integer operations only: no rounding instruction (the baseline build has none) and no
+    // float-to-int cast (whose saturating semantics stop LLVM from vectorising).
     const ROUND: f32 = 12_582_912.0;
-    let n = y.mul_add(LOG2E, ROUND) - ROUND;
+    let t = y.mul_add(LOG2E, ROUND);
+    let n = t - ROUND;
     let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, y));
     let mut p: f32 = 1.0 / 5040.0;
     p = p.mul_add(r, 1.0 / 720.0);
@@ -119,7 +122,7 @@ fn exp_pos(y: f32) -> f32 {
     p = p.mul_add(r, 0.5);
     p = p.mul_add(r, 1.0);
     p = p.mul_add(r, 1.0);
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(t.to_bits().wrapping_add(127u32.wrapping_sub(0x4B40_0000)) << 23);
     p * scale
 }
 

@@ -1,23 +1,29 @@
 //! The CPU training engine: batched forward passes for the rollout, and the loss gradient of
 //! a PPO minibatch, spread over a fixed number of threads.
 //!
-//! How the work is cut: the rows of a batch are sorted by task (a stable counting sort), the
-//! sorted list is cut into one contiguous share per thread, and each thread walks its share in
-//! chunks of [`CHUNK_ROWS`] rows through the whole network — gather and normalise, forward,
-//! per-sample loss, backward — accumulating parameter gradients into its own gradient vector.
-//! Chunks keep the activations in cache and make every buffer a fixed size, allocated once;
-//! data parallelism spreads the elementwise passes over the cores too, not only the matrix
-//! products. The per-thread gradients are summed in thread order, so a given seed and thread
-//! count always give bit-identical parameters (a different thread count changes the summation
-//! order and therefore the last bits).
+//! How the work is cut: the rows of a batch are sorted by task (a stable counting sort) and
+//! the sorted list is cut into a fixed number of contiguous groups ([`Learner::groups`]). Any
+//! free thread takes the next group and walks it in chunks of [`CHUNK_ROWS`] rows through the
+//! whole network — gather and normalise, forward, per-sample loss, backward — accumulating
+//! the group's gradient in the group's own vector. Chunks keep the activations in cache and
+//! make every buffer a fixed size, allocated once; splitting the batch (rather than each
+//! matrix product) spreads the elementwise passes over the cores too, and more groups than
+//! threads keep both cores busy when other processes take turns on one of them.
+//!
+//! Determinism: what a group computes depends only on its rows, and the group gradients are
+//! summed in group order, so results are bit-identical for a seed whichever thread ran which
+//! group — and, since the group count is `max(8, threads rounded up to a power of two)`, the
+//! same for every thread count up to 8.
 
 use super::adam::{clip_global_norm, Adam};
 use super::checkpoint::Checkpoint;
+use super::gaussian;
 use super::init::Rng;
 use super::net::{ActorCritic, Arch, Heads, Segments, Workspace, OBS_WIDTH};
 use super::normalize::{task_of_row, ObsNormalizer, RewardScaler};
 use super::ppo::{sample_loss, LossCoefs, LossSums, PpoConfig, Sample};
 use crate::policy::network::{ActorNetwork, ACTION_DIM, INPUT_WIDTH, N_TASKS};
+use std::sync::Mutex;
 
 /// Rows a thread pushes through the network at once.
 pub const CHUNK_ROWS: usize = 512;
@@ -48,15 +54,20 @@ impl Batch<'_> {
     }
 }
 
-/// Per-thread state: its workspace, its gradient sum and its share's outputs.
+/// Per-thread scratch: a workspace and the current chunk's task slots.
 #[derive(Debug)]
-struct Worker {
+struct Scratch {
     ws: Workspace,
-    grad: Vec<f32>,
     tasks: Vec<u8>,
+}
+
+/// Per-group results: its gradient sum, loss sums and (for inference) outputs.
+#[derive(Debug, Default)]
+struct Group {
+    grad: Vec<f32>,
+    sums: LossSums,
     means: Vec<f32>,
     values: Vec<f32>,
-    sums: LossSums,
 }
 
 /// The networks, their optimiser and normalisers, and the threads that run them.
@@ -69,9 +80,12 @@ pub struct Learner {
     pub grad: Vec<f32>,
     threads: usize,
     pool: Option<rayon::ThreadPool>,
-    workers: Vec<Worker>,
+    scratch: Vec<Mutex<Scratch>>,
+    groups: Vec<Group>,
     /// Row order (sorted by task) of the current batch.
     order: Vec<u32>,
+    /// Means of the last `sample_actions` (kept to avoid allocating per step).
+    means: Vec<f32>,
 }
 
 impl std::fmt::Debug for Learner {
@@ -122,14 +136,18 @@ impl Learner {
         } else {
             None
         };
-        let workers = (0..threads)
-            .map(|_| Worker {
-                ws: net.workspace(CHUNK_ROWS, true),
+        let scratch = (0..threads)
+            .map(|_| {
+                Mutex::new(Scratch {
+                    ws: net.workspace(CHUNK_ROWS, true),
+                    tasks: vec![0; CHUNK_ROWS],
+                })
+            })
+            .collect();
+        let groups = (0..8.max(threads.next_power_of_two()))
+            .map(|_| Group {
                 grad: vec![0.0; net.params.len()],
-                tasks: vec![0; CHUNK_ROWS],
-                means: Vec::new(),
-                values: Vec::new(),
-                sums: LossSums::default(),
+                ..Group::default()
             })
             .collect();
         Ok(Self {
@@ -139,13 +157,20 @@ impl Learner {
             obs_norm,
             threads,
             pool,
-            workers,
+            scratch,
+            groups,
             order: Vec::new(),
+            means: Vec::new(),
         })
     }
 
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Number of gradient groups a batch is cut into (fixes the summation order).
+    pub fn groups(&self) -> usize {
+        self.groups.len()
     }
 
     /// A snapshot of the learner's state plus the loop's parts, for [`Checkpoint::save`].
@@ -165,8 +190,8 @@ impl Learner {
         }
     }
 
-    /// A learner that continues from a checkpoint on `threads` threads (bit for bit when the
-    /// thread count is the one the run started with).
+    /// A learner that continues from a checkpoint on `threads` threads (bit for bit when both
+    /// thread counts are at most 8, or equal; see the module comment).
     pub fn from_checkpoint(c: &Checkpoint, threads: usize) -> crate::Result<Self> {
         Self::from_parts(c.net.clone(), c.adam.clone(), c.obs_norm.clone(), threads)
     }
@@ -180,6 +205,35 @@ impl Learner {
     /// in any task order) into `means` (`[n][ACTION_DIM]`) and `values` (`[n]`).
     pub fn evaluate(&mut self, rows: &[f32], means: &mut [f32], values: &mut [f32]) {
         self.forward_rows(rows, Heads::BOTH, means, values);
+    }
+
+    /// One rollout step of the policy over `rows` (`[n][INPUT_WIDTH]`): each row's value, an
+    /// action drawn from the Gaussian around its mean (standard-normal noise from `rng`, row
+    /// after row), and that action's log-probability. Actions come out unclamped.
+    pub fn sample_actions(
+        &mut self,
+        rows: &[f32],
+        rng: &mut Rng,
+        actions: &mut [f32],
+        logprobs: &mut [f32],
+        values: &mut [f32],
+    ) {
+        let n = rows.len() / INPUT_WIDTH;
+        assert_eq!(actions.len(), n * ACTION_DIM, "actions: one per row");
+        assert_eq!(logprobs.len(), n, "logprobs: one per row");
+        let mut means = std::mem::take(&mut self.means);
+        means.resize(n * ACTION_DIM, 0.0);
+        self.forward_rows(rows, Heads::BOTH, &mut means, values);
+        for i in 0..n {
+            let k = task_of_row(&rows[i * INPUT_WIDTH..(i + 1) * INPUT_WIDTH]);
+            let mut noise = [0.0f32; ACTION_DIM];
+            noise.iter_mut().for_each(|z| *z = rng.normal() as f32);
+            let m = &means[i * ACTION_DIM..(i + 1) * ACTION_DIM];
+            let a = &mut actions[i * ACTION_DIM..(i + 1) * ACTION_DIM];
+            gaussian::sample(m, self.net.log_std(k), &noise, a);
+            logprobs[i] = gaussian::log_prob(a, m, self.net.log_std(k)) as f32;
+        }
+        self.means = means;
     }
 
     /// Deterministic actions (the means) only.
@@ -203,42 +257,39 @@ impl Learner {
         }
         sort_by_task(rows, None, &mut self.order);
         let (net, norm, order) = (&self.net, &self.obs_norm, &self.order);
-        let threads = self.threads;
-        run_workers(&self.pool, &mut self.workers, |t, w| {
-            let share = share(order.len(), threads, t);
-            w.means.resize(share.len() * ACTION_DIM, 0.0);
-            w.values.resize(share.len(), 0.0);
+        let n_groups = self.groups.len();
+        run_groups(&self.pool, &self.scratch, &mut self.groups, |g, grp, sc| {
+            let share = share(order.len(), n_groups, g);
+            grp.means.resize(share.len() * ACTION_DIM, 0.0);
+            grp.values.resize(share.len(), 0.0);
             let mut done = 0;
             for chunk in order[share].chunks(CHUNK_ROWS) {
-                let seg = gather(w, norm, rows, chunk);
+                let seg = gather(sc, norm, rows, chunk);
                 let m = chunk.len();
-                net.forward(&mut w.ws, m, &seg, heads);
+                net.forward(&mut sc.ws, m, &seg, heads);
                 if heads.actor {
-                    w.means[done * ACTION_DIM..(done + m) * ACTION_DIM]
-                        .copy_from_slice(w.ws.mean(0, m));
+                    grp.means[done * ACTION_DIM..(done + m) * ACTION_DIM]
+                        .copy_from_slice(sc.ws.mean(0, m));
                 }
                 if heads.critic {
-                    w.values[done..done + m].copy_from_slice(w.ws.value(0, m));
+                    grp.values[done..done + m].copy_from_slice(sc.ws.value(0, m));
                 }
                 done += m;
             }
         });
-        let mut pos = 0;
-        for (t, w) in self.workers.iter().enumerate() {
-            let s = share(self.order.len(), self.threads, t);
+        for (g, grp) in self.groups.iter().enumerate() {
+            let s = share(self.order.len(), n_groups, g);
             for (j, &i) in self.order[s].iter().enumerate() {
                 let i = i as usize;
                 if heads.actor {
                     means[i * ACTION_DIM..(i + 1) * ACTION_DIM]
-                        .copy_from_slice(&w.means[j * ACTION_DIM..(j + 1) * ACTION_DIM]);
+                        .copy_from_slice(&grp.means[j * ACTION_DIM..(j + 1) * ACTION_DIM]);
                 }
                 if heads.critic {
-                    values[i] = w.values[j];
+                    values[i] = grp.values[j];
                 }
-                pos += 1;
             }
         }
-        debug_assert_eq!(pos, n);
     }
 
     /// The PPO loss over the samples `indices` of `batch` (any order), and with `backward` its
@@ -259,21 +310,21 @@ impl Learner {
         sort_by_task(batch.obs, Some(indices), &mut self.order);
         let inv_n = 1.0 / n as f64;
         let (net, norm, order) = (&self.net, &self.obs_norm, &self.order);
-        let threads = self.threads;
-        run_workers(&self.pool, &mut self.workers, |t, w| {
-            w.sums = LossSums::default();
+        let n_groups = self.groups.len();
+        run_groups(&self.pool, &self.scratch, &mut self.groups, |g, grp, sc| {
+            grp.sums = LossSums::default();
             if backward {
-                w.grad.fill(0.0);
+                grp.grad.fill(0.0);
             }
             let mut d_log_std = [[0.0f64; ACTION_DIM]; N_TASKS];
-            for chunk in order[share(order.len(), threads, t)].chunks(CHUNK_ROWS) {
-                let seg = gather(w, norm, batch.obs, chunk);
+            for chunk in order[share(order.len(), n_groups, g)].chunks(CHUNK_ROWS) {
+                let seg = gather(sc, norm, batch.obs, chunk);
                 let m = chunk.len();
-                net.forward(&mut w.ws, m, &seg, Heads::BOTH);
-                let (mean, d_mean, value, d_value) = w.ws.heads_mut(m);
+                net.forward(&mut sc.ws, m, &seg, Heads::BOTH);
+                let (mean, d_mean, value, d_value) = sc.ws.heads_mut(m);
                 for (r, &i) in chunk.iter().enumerate() {
                     let i = i as usize;
-                    let k = w.tasks[r] as usize;
+                    let k = sc.tasks[r] as usize;
                     let a = ACTION_DIM;
                     let s = Sample {
                         mean: &mean[r * a..(r + 1) * a],
@@ -285,36 +336,36 @@ impl Learner {
                         old_value: batch.values[i],
                         value: value[r],
                     };
-                    let (terms, g) = sample_loss(&s, coefs);
-                    w.sums.add(&terms);
+                    let (terms, grad) = sample_loss(&s, coefs);
+                    grp.sums.add(&terms);
                     if backward {
                         for j in 0..a {
-                            d_mean[r * a + j] = (g.d_mean[j] * inv_n) as f32;
-                            d_log_std[k][j] += g.d_log_std[j];
+                            d_mean[r * a + j] = (grad.d_mean[j] * inv_n) as f32;
+                            d_log_std[k][j] += grad.d_log_std[j];
                         }
-                        d_value[r] = (g.d_value * inv_n) as f32;
+                        d_value[r] = (grad.d_value * inv_n) as f32;
                     }
                 }
                 if backward {
-                    net.backward(&mut w.ws, m, &seg, &mut w.grad);
+                    net.backward(&mut sc.ws, m, &seg, &mut grp.grad);
                 }
             }
             if backward {
                 let o = net.layout.log_std;
-                let dst = &mut w.grad[o..o + N_TASKS * ACTION_DIM];
+                let dst = &mut grp.grad[o..o + N_TASKS * ACTION_DIM];
                 for (g, d) in dst.iter_mut().zip(d_log_std.iter().flatten()) {
                     *g = (d * inv_n) as f32;
                 }
             }
         });
         let mut sums = LossSums::default();
-        for w in &self.workers {
-            sums.merge(&w.sums);
+        for grp in &self.groups {
+            sums.merge(&grp.sums);
         }
         if backward {
-            self.grad.copy_from_slice(&self.workers[0].grad);
-            for w in &self.workers[1..] {
-                super::activation::add_assign(&mut self.grad, &w.grad);
+            self.grad.copy_from_slice(&self.groups[0].grad);
+            for grp in &self.groups[1..] {
+                super::activation::add_assign(&mut self.grad, &grp.grad);
             }
         }
         sums
@@ -332,26 +383,39 @@ impl Learner {
     }
 }
 
-/// Contiguous share of thread `t` out of `n` items over `threads` threads.
-fn share(n: usize, threads: usize, t: usize) -> std::ops::Range<usize> {
-    (n * t / threads)..(n * (t + 1) / threads)
+/// Contiguous share `t` of `n` items cut into `parts` parts.
+fn share(n: usize, parts: usize, t: usize) -> std::ops::Range<usize> {
+    (n * t / parts)..(n * (t + 1) / parts)
 }
 
-/// Run `f(thread index, worker)` for every worker, in parallel when there is a pool.
-fn run_workers<F>(pool: &Option<rayon::ThreadPool>, workers: &mut [Worker], f: F)
-where
-    F: Fn(usize, &mut Worker) + Sync,
+/// Run `f(group index, group, scratch of the running thread)` for every group: on the pool's
+/// threads, each taking the next group when free, or in order without a pool.
+fn run_groups<F>(
+    pool: &Option<rayon::ThreadPool>,
+    scratch: &[Mutex<Scratch>],
+    groups: &mut [Group],
+    f: F,
+) where
+    F: Fn(usize, &mut Group, &mut Scratch) + Sync,
 {
+    // A panic inside `f` (a bug) poisons nothing worth refusing: the scratch is overwritten
+    // before every use.
+    let lock = |t: usize| scratch[t].lock().unwrap_or_else(|e| e.into_inner());
     match pool {
         None => {
-            for (t, w) in workers.iter_mut().enumerate() {
-                f(t, w);
+            let mut sc = lock(0);
+            for (g, grp) in groups.iter_mut().enumerate() {
+                f(g, grp, &mut sc);
             }
         }
         Some(pool) => pool.scope(|s| {
-            let f = &f;
-            for (t, w) in workers.iter_mut().enumerate() {
-                s.spawn(move |_| f(t, w));
+            let (f, lock) = (&f, &lock);
+            for (g, grp) in groups.iter_mut().enumerate() {
+                s.spawn(move |_| {
+                    // Each pool thread has its own scratch, so the lock is never contended.
+                    let t = rayon::current_thread_index().unwrap_or(0);
+                    f(g, grp, &mut lock(t))
+                });
             }
         }),
     }
@@ -382,13 +446,13 @@ fn sort_by_task(rows: &[f32], indices: Option<&[u32]>, order: &mut Vec<u32>) {
 
 /// Normalise the rows `chunk` (sorted by task) into the worker's workspace; returns the task
 /// segments of the chunk.
-fn gather(w: &mut Worker, norm: &ObsNormalizer, rows: &[f32], chunk: &[u32]) -> Segments {
+fn gather(sc: &mut Scratch, norm: &ObsNormalizer, rows: &[f32], chunk: &[u32]) -> Segments {
     let mut counts = [0usize; N_TASKS];
     for (r, &i) in chunk.iter().enumerate() {
         let row = &rows[i as usize * INPUT_WIDTH..(i as usize + 1) * INPUT_WIDTH];
         let k = task_of_row(row);
-        norm.normalize_row(row, k, &mut w.ws.x[r * OBS_WIDTH..(r + 1) * OBS_WIDTH]);
-        w.tasks[r] = k as u8;
+        norm.normalize_row(row, k, &mut sc.ws.x[r * OBS_WIDTH..(r + 1) * OBS_WIDTH]);
+        sc.tasks[r] = k as u8;
         counts[k] += 1;
     }
     let mut seg: Segments = Default::default();

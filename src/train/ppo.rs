@@ -32,7 +32,8 @@ pub enum LrSchedule {
 pub struct PpoConfig {
     /// Seed of initialisation, minibatch shuffling and exploration noise.
     pub seed: u64,
-    /// Threads of the training engine (results are bit-identical for a seed and thread count).
+    /// Threads of the training engine (results are bit-identical for a seed at any thread
+    /// count up to 8; above 8, for the same thread count).
     pub threads: usize,
     /// Environments stepped in parallel.
     pub n_envs: usize,
