@@ -96,6 +96,7 @@ impl RunningMeanStd {
 pub struct ObsNormalizer {
     /// When false, `observe` does nothing and the frozen normalisers stay the identity.
     pub enabled: bool,
+    /// Clip of the normalised values (`f32::MAX` when disabled).
     pub clip: f32,
     pub shared: RunningMeanStd,
     /// Per task (one-hot order), over that task's own observation width.
@@ -105,24 +106,22 @@ pub struct ObsNormalizer {
 }
 
 impl ObsNormalizer {
+    /// Normalisation with running statistics and clip `clip`, or (`enabled = false`) the
+    /// identity: mean 0, scale 1 and no clipping, whatever the observations do.
     pub fn new(enabled: bool, clip: f32) -> Self {
         let dims: Vec<usize> = TaskKind::LEARNED.iter().map(|t| t.obs_dim()).collect();
-        let mut frozen_shared = Normalizer::identity(SHARED_OBS);
-        frozen_shared.clip = clip;
+        let clip = if enabled { clip } else { f32::MAX };
+        let identity = |d: usize| Normalizer {
+            clip,
+            ..Normalizer::identity(d)
+        };
         Self {
             enabled,
             clip,
             shared: RunningMeanStd::new(SHARED_OBS),
             tasks: dims.iter().map(|&d| RunningMeanStd::new(d)).collect(),
-            frozen_shared,
-            frozen_tasks: dims
-                .iter()
-                .map(|&d| {
-                    let mut n = Normalizer::identity(d);
-                    n.clip = clip;
-                    n
-                })
-                .collect(),
+            frozen_shared: identity(SHARED_OBS),
+            frozen_tasks: dims.iter().map(|&d| identity(d)).collect(),
         }
     }
 
@@ -316,6 +315,21 @@ mod tests {
         // Row 1 is task 1 with task value 101 -> (101 - 100.5) / 0.5 = 1.
         assert!((out[SHARED_OBS] - 1.0).abs() < 1e-6, "{}", out[SHARED_OBS]);
         assert!(out[SHARED_OBS + 4..].iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn disabled_normalisation_is_the_identity() {
+        let mut n = ObsNormalizer::new(false, 10.0);
+        let mut row = [0.0f32; INPUT_WIDTH];
+        let obs: Vec<f32> = (0..SHARED_OBS + 24)
+            .map(|i| 50.0 * i as f32 - 300.0)
+            .collect();
+        pack_input(0, &obs, &mut row);
+        n.observe(&row);
+        n.freeze();
+        let mut out = [0.0f32; SHARED_OBS + MAX_TASK_OBS];
+        n.normalize_row(&row, 0, &mut out);
+        assert_eq!(&out[..], &obs[..]);
     }
 
     #[test]
