@@ -25,14 +25,6 @@ pub mod net;
 pub mod normalize;
 pub mod ppo;
 
-/// Command-line arguments of `quadpilot train`.
-#[derive(Debug, clap::Args)]
-pub struct Args {
-    /// (not built yet)
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
-}
+pub mod run;
 
-pub fn run(_args: Args) -> crate::Result<()> {
-    crate::not_built("train", "4")
-}
+pub use run::{run, Args};

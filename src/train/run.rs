@@ -1,0 +1,447 @@
+//! The training loop of `quadpilot train`, top to bottom: rollout on the vectorised
+//! environment, GAE, PPO update, diagnostics, checkpoint, and at the end the ONNX export.
+//!
+//! Output folder (`--out runs/NAME`): `train.jsonl` (one line per update with CleanRL's
+//! diagnostics), `checkpoint.bin` (every `checkpoint_interval` updates and at exit),
+//! `policy.onnx` (the deployable actor) and `command.txt` (the exact command line).
+
+use super::checkpoint::Checkpoint;
+use super::engine::Learner;
+use super::init::Rng;
+use super::net::Arch;
+use super::normalize::RewardScaler;
+use super::ppo::{ppo_update, Diagnostics, PpoConfig, RolloutBuffer};
+use crate::physics::QuadrotorFile;
+use crate::policy::network::{ACTION_DIM, INPUT_WIDTH};
+use crate::policy::{export, PolicyMetadata, Provenance};
+use crate::tasks::config::TasksConfig;
+use crate::tasks::vec_env::{StepOut, VecEnv};
+use crate::tasks::TaskKind;
+use anyhow::{bail, Context};
+use serde_json::json;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Command-line arguments of `quadpilot train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Tasks to train, comma separated (racing, stabilize, track).
+    #[arg(long, value_delimiter = ',', default_value = "racing,stabilize,track")]
+    pub tasks: Vec<TaskKind>,
+    /// Architecture: mtrl (the paper's), actor, separate or single.
+    #[arg(long, default_value = "mtrl")]
+    pub arch: Arch,
+    /// Samples to collect, e.g. 40M, 500k or 1000000.
+    #[arg(long, default_value = "40M", value_parser = parse_samples)]
+    pub samples: u64,
+    /// Seed (overrides `seed` in train.toml).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// PPO hyperparameters.
+    #[arg(long, default_value = "config/train.toml")]
+    pub config: PathBuf,
+    /// Folder with quadrotor.toml and tasks.toml.
+    #[arg(long, value_name = "DIR")]
+    pub config_dir: Option<PathBuf>,
+    /// Continue from `OUT/checkpoint.bin` (parameters, optimiser, normalisers and generator
+    /// are restored bit for bit; the environments restart from fresh episodes).
+    #[arg(long)]
+    pub resume: bool,
+    /// No progress line (the JSONL log is still written).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `40M`, `500k`, `1000000`.
+pub fn parse_samples(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (num, mult) = match t.chars().last() {
+        Some('k' | 'K') => (&t[..t.len() - 1], 1e3),
+        Some('M' | 'm') => (&t[..t.len() - 1], 1e6),
+        Some('G' | 'g') => (&t[..t.len() - 1], 1e9),
+        _ => (t, 1.0),
+    };
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("{s:?} is not a sample count; allowed e.g. 40M, 500k, 100000"))?;
+    let n = v * mult;
+    if !(n >= 1.0 && n <= 1e12) {
+        return Err(format!("{s:?}: allowed 1 ..= 1e12 samples"));
+    }
+    Ok(n.round() as u64)
+}
+
+/// Everything one run needs, loaded and checked before anything trains.
+pub struct Setup {
+    pub ppo: PpoConfig,
+    pub vehicle: QuadrotorFile,
+    pub tasks_cfg: TasksConfig,
+}
+
+impl Setup {
+    pub fn load(args: &Args) -> crate::Result<Self> {
+        let mut ppo: PpoConfig = crate::config::load(&args.config)?;
+        if let Some(s) = args.seed {
+            ppo.seed = s;
+        }
+        let dir = args
+            .config_dir
+            .clone()
+            .unwrap_or_else(crate::config::default_config_dir);
+        let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
+        let tasks_cfg = TasksConfig::load(&dir.join("tasks.toml"))?;
+        Ok(Self {
+            ppo,
+            vehicle,
+            tasks_cfg,
+        })
+    }
+}
+
+/// Per-update summary of finished episodes per task.
+#[derive(Debug, Default, Clone, Copy)]
+struct TaskStats {
+    episodes: u64,
+    return_sum: f64,
+    crashes: u64,
+}
+
+pub fn run(args: Args) -> crate::Result<()> {
+    if args.tasks.is_empty() {
+        bail!("--tasks: give at least one of racing, stabilize, track");
+    }
+    let mut tasks = args.tasks.clone();
+    tasks.dedup();
+    let setup = Setup::load(&args)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
+    let command_line = std::env::args().collect::<Vec<_>>().join(" ");
+    std::fs::write(args.out.join("command.txt"), format!("{command_line}\n"))?;
+    let outcome = train(&args, &tasks, &setup, &command_line)?;
+    eprintln!(
+        "trained {} samples in {:.0} s ({:.0} samples/s); policy: {}",
+        outcome.samples,
+        outcome.wall_s,
+        outcome.samples as f64 / outcome.wall_s.max(1e-9),
+        outcome.policy.display()
+    );
+    Ok(())
+}
+
+/// What a finished run produced.
+pub struct Outcome {
+    pub samples: u64,
+    pub wall_s: f64,
+    pub policy: PathBuf,
+    pub learner: Learner,
+}
+
+/// The loop. Public so tests can run real (small) trainings in-process.
+pub fn train(
+    args: &Args,
+    tasks: &[TaskKind],
+    setup: &Setup,
+    command_line: &str,
+) -> crate::Result<Outcome> {
+    let cfg = &setup.ppo;
+    let n = cfg.n_envs;
+    let steps = cfg.rollout_steps;
+    let ckpt_path = args.out.join("checkpoint.bin");
+    let (mut learner, mut rng, mut scaler, mut samples, mut iteration) = if args.resume {
+        let ck = Checkpoint::load(&ckpt_path)
+            .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
+        let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
+        let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
+        let scaler = ck
+            .reward_scaler
+            .clone()
+            .unwrap_or_else(|| RewardScaler::new(cfg.norm_returns, cfg.gamma, n));
+        let samples = ck.extra["samples"].as_u64().unwrap_or(0);
+        let iteration = ck.extra["iteration"].as_u64().unwrap_or(0);
+        (learner, rng, scaler, samples, iteration)
+    } else {
+        (
+            Learner::new(args.arch, cfg)?,
+            // shuffling and exploration noise get their own stream, apart from initialisation
+            Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
+            RewardScaler::new(cfg.norm_returns, cfg.gamma, n),
+            0,
+            0,
+        )
+    };
+    let mut env = VecEnv::new(
+        &setup.tasks_cfg,
+        &setup.vehicle,
+        tasks,
+        n,
+        cfg.seed.wrapping_add(iteration),
+        cfg.threads,
+    );
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(args.resume)
+        .write(true)
+        .truncate(!args.resume)
+        .open(args.out.join("train.jsonl"))?;
+
+    let mut buf = RolloutBuffer::new(n, steps);
+    let mut rows = vec![0.0f32; n * INPUT_WIDTH];
+    let mut actions = vec![0.0f32; n * ACTION_DIM];
+    let mut logprobs = vec![0.0f32; n];
+    let mut values = vec![0.0f32; n];
+    let mut env_actions = vec![[0.0f32; 4]; n];
+    let mut out = StepOut::new(n);
+    let mut trunc_rows: Vec<f32> = Vec::with_capacity(n * INPUT_WIDTH);
+    let mut trunc_values: Vec<f32> = Vec::with_capacity(n);
+    let mut last_values = vec![0.0f32; n];
+
+    let progress = if args.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let pb = indicatif::ProgressBar::new(args.samples);
+        pb.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} samples, ETA {eta} | {msg}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
+        );
+        pb.set_position(samples);
+        pb
+    };
+    let start = Instant::now();
+    let start_samples = samples;
+    env.observe(&mut rows);
+    while samples < args.samples {
+        let t_iter = Instant::now();
+        env.set_total_samples(samples);
+        let mut stats = [TaskStats::default(); 3];
+        for t in 0..steps {
+            learner.obs_norm.observe(&rows);
+            learner.sample_actions(&rows, &mut rng, &mut actions, &mut logprobs, &mut values);
+            let base = t * n;
+            buf.obs[base * INPUT_WIDTH..(base + n) * INPUT_WIDTH].copy_from_slice(&rows);
+            buf.actions[base * ACTION_DIM..(base + n) * ACTION_DIM].copy_from_slice(&actions);
+            buf.logprobs[base..base + n].copy_from_slice(&logprobs);
+            buf.values[base..base + n].copy_from_slice(&values);
+            for (i, a) in env_actions.iter_mut().enumerate() {
+                a.copy_from_slice(&actions[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
+            }
+            env.step(&env_actions, &mut out);
+            trunc_rows.clear();
+            for i in 0..n {
+                let k = env.task_of(i).index();
+                let done = out.terminated[i] || out.truncated[i];
+                buf.rewards[base + i] = scaler.scale(i, k, out.rewards[i], done);
+                buf.terminated[base + i] = out.terminated[i];
+                buf.truncated[base + i] = out.truncated[i] && !out.terminated[i];
+                if buf.truncated[base + i] {
+                    trunc_rows
+                        .extend_from_slice(&out.final_rows[i * INPUT_WIDTH..(i + 1) * INPUT_WIDTH]);
+                }
+            }
+            if !trunc_rows.is_empty() {
+                trunc_values.resize(trunc_rows.len() / INPUT_WIDTH, 0.0);
+                learner.values(&trunc_rows, &mut trunc_values);
+                let mut j = 0;
+                for i in 0..n {
+                    if buf.truncated[base + i] {
+                        buf.final_values[base + i] = trunc_values[j];
+                        j += 1;
+                    }
+                }
+            }
+            for f in &out.finished {
+                let s = &mut stats[f.task.index()];
+                s.episodes += 1;
+                s.return_sum += f.ret;
+                s.crashes += f.crashed as u64;
+            }
+            env.observe(&mut rows);
+            samples += n as u64;
+        }
+        let rollout_s = t_iter.elapsed().as_secs_f64();
+        learner.values(&rows, &mut last_values);
+        buf.compute_gae(&last_values, cfg.gamma, cfg.gae_lambda);
+        let lr = cfg.learning_rate_at((samples as f64 / args.samples as f64).min(1.0));
+        let t_update = Instant::now();
+        let diag = ppo_update(&mut learner, &buf, cfg, lr, &mut rng);
+        learner.obs_norm.freeze();
+        let update_s = t_update.elapsed().as_secs_f64();
+        iteration += 1;
+        let sps = (samples - start_samples) as f64 / start.elapsed().as_secs_f64().max(1e-9);
+        let line = log_line(
+            iteration, samples, sps, rollout_s, update_s, tasks, &stats, &env, &diag,
+        );
+        writeln!(log, "{line}")?;
+        progress.set_position(samples.min(args.samples));
+        progress.set_message(progress_message(sps, tasks, &stats, &env, &diag));
+        if cfg.checkpoint_interval > 0 && iteration % cfg.checkpoint_interval as u64 == 0 {
+            save_checkpoint(&learner, &scaler, &rng, samples, iteration, &ckpt_path)?;
+        }
+    }
+    progress.finish();
+    save_checkpoint(&learner, &scaler, &rng, samples, iteration, &ckpt_path)?;
+    let net = learner.to_actor_network();
+    let meta = PolicyMetadata::new(
+        &net,
+        &setup.vehicle,
+        Provenance::now(args.arch.name(), samples, cfg.seed, command_line),
+    );
+    let policy = args.out.join("policy.onnx");
+    export::write(&policy, &net, &meta)?;
+    Ok(Outcome {
+        samples,
+        wall_s: start.elapsed().as_secs_f64(),
+        policy,
+        learner,
+    })
+}
+
+fn save_checkpoint(
+    learner: &Learner,
+    scaler: &RewardScaler,
+    rng: &Rng,
+    samples: u64,
+    iteration: u64,
+    path: &Path,
+) -> crate::Result<()> {
+    let tmp = path.with_extension("bin.tmp");
+    learner
+        .checkpoint(
+            Some(scaler),
+            Some(rng),
+            json!({"samples": samples, "iteration": iteration}),
+        )
+        .save(&tmp)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn log_line(
+    iteration: u64,
+    samples: u64,
+    sps: f64,
+    rollout_s: f64,
+    update_s: f64,
+    tasks: &[TaskKind],
+    stats: &[TaskStats; 3],
+    env: &VecEnv,
+    d: &Diagnostics,
+) -> String {
+    let mut per_task = serde_json::Map::new();
+    for &t in tasks {
+        let s = stats[t.index()];
+        per_task.insert(
+            t.name().to_string(),
+            json!({
+                "episodes": s.episodes,
+                "mean_return": if s.episodes > 0 { Some(s.return_sum / s.episodes as f64) } else { None },
+                "crash_rate": if s.episodes > 0 { Some(s.crashes as f64 / s.episodes as f64) } else { None },
+                "curriculum": finite(env.curriculum_level(t)),
+                "explained_variance": finite(d.explained_variance[t.index()]),
+            }),
+        );
+    }
+    json!({
+        "iteration": iteration,
+        "samples": samples,
+        "sps": sps,
+        "rollout_s": rollout_s,
+        "update_s": update_s,
+        "learning_rate": d.learning_rate,
+        "policy_loss": finite(d.policy_loss),
+        "value_loss": finite(d.value_loss),
+        "entropy": finite(d.entropy),
+        "approx_kl": finite(d.approx_kl),
+        "clip_fraction": finite(d.clip_fraction),
+        "grad_norm": finite(d.grad_norm),
+        "epochs": d.epochs,
+        "skipped_steps": d.skipped_steps,
+        "tasks": per_task,
+    })
+    .to_string()
+}
+
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
+fn progress_message(
+    sps: f64,
+    tasks: &[TaskKind],
+    stats: &[TaskStats; 3],
+    env: &VecEnv,
+    d: &Diagnostics,
+) -> String {
+    let mut m = format!("{sps:.0} sps kl {:.4}", d.approx_kl);
+    for &t in tasks {
+        let s = stats[t.index()];
+        let r = if s.episodes > 0 {
+            s.return_sum / s.episodes as f64
+        } else {
+            f64::NAN
+        };
+        let c = env.curriculum_level(t);
+        if c.is_finite() && c > 0.0 {
+            m.push_str(&format!(" | {} R {r:.1} lvl {c:.1}", t.name()));
+        } else {
+            m.push_str(&format!(" | {} R {r:.1}", t.name()));
+        }
+    }
+    m
+}
+
+/// Mean return of the deterministic policy over the first episode of each of `n_envs` fresh
+/// environments of `task` (seeded), cut at `steps` control steps: the evaluated return the
+/// training test compares before and after training.
+pub fn evaluated_return(
+    learner: &mut Learner,
+    setup: &Setup,
+    task: TaskKind,
+    n_envs: usize,
+    steps: usize,
+    seed: u64,
+) -> f64 {
+    let mut env = VecEnv::new(&setup.tasks_cfg, &setup.vehicle, &[task], n_envs, seed, 1);
+    let mut rows = vec![0.0f32; n_envs * INPUT_WIDTH];
+    let mut means = vec![0.0f32; n_envs * ACTION_DIM];
+    let mut acts = vec![[0.0f32; 4]; n_envs];
+    let mut out = StepOut::new(n_envs);
+    let mut running = vec![0.0f64; n_envs];
+    let mut first_done = vec![false; n_envs];
+    let (mut sum, mut count) = (0.0, 0u64);
+    env.observe(&mut rows);
+    for _ in 0..steps {
+        learner.act_deterministic(&rows, &mut means);
+        for (i, a) in acts.iter_mut().enumerate() {
+            a.copy_from_slice(&means[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
+        }
+        env.step(&acts, &mut out);
+        for i in 0..n_envs {
+            if first_done[i] {
+                continue;
+            }
+            running[i] += out.rewards[i] as f64;
+            if out.terminated[i] || out.truncated[i] {
+                sum += running[i];
+                count += 1;
+                first_done[i] = true;
+            }
+        }
+        env.observe(&mut rows);
+    }
+    // Episodes still running count with what they collected so far.
+    for i in 0..n_envs {
+        if !first_done[i] {
+            sum += running[i];
+            count += 1;
+        }
+    }
+    sum / count.max(1) as f64
+}
