@@ -169,6 +169,15 @@ impl ConfigDir {
     }
 }
 
+impl Drop for ConfigDir {
+    /// A passing test leaves nothing behind; a failing one keeps its logs for a look.
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
 /// What the proxy does to traffic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
