@@ -10,16 +10,16 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
 /// One line of a time-series panel.
-struct Line {
+pub(crate) struct Line {
     label: String,
     color: RGBColor,
     points: Vec<(f64, f64)>,
 }
 
-fn line(label: &str, color: RGBColor, points: Vec<(f64, f64)>) -> Line {
+pub(crate) fn line(label: &str, color: RGBColor, points: Vec<(f64, f64)>) -> Line {
     Line {
         label: label.to_string(),
         color,
@@ -52,6 +52,18 @@ fn panel(
     lines: &[Line],
     style: &PlotStyle,
 ) -> crate::Result<()> {
+    series_panel(area, title, "t [s]", y_desc, lines, style)
+}
+
+/// A panel of `lines` over x from 0 (NaN points are skipped).
+pub(crate) fn series_panel(
+    area: &Area<'_>,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    lines: &[Line],
+    style: &PlotStyle,
+) -> crate::Result<()> {
     let t_max = lines
         .iter()
         .flat_map(|l| l.points.iter().map(|p| p.0))
@@ -68,7 +80,7 @@ fn panel(
     let mut chart = b.build_cartesian_2d(0.0..t_max, yr).map_err(drawing)?;
     let mut mesh = chart.configure_mesh();
     if style.text {
-        mesh.x_desc("t [s]").y_desc(y_desc).label_style((FONT, 13));
+        mesh.x_desc(x_desc).y_desc(y_desc).label_style((FONT, 13));
     } else {
         mesh.x_labels(0).y_labels(0);
     }

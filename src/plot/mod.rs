@@ -1,5 +1,6 @@
 //! PNG plots of flights and training curves: `quadpilot plot`.
 //!
+//! - [`training`]: return curves per task from training logs (the paper's return figure).
 //! - [`flight`]: the paper's flight figures from a flight trace (racing: 3-D path with the
 //!   gates; stabilize: speed over time; track: commanded vs flown velocity).
 //!
@@ -8,6 +9,7 @@
 //! still drawn, without any text; plotting never fails for want of a font.
 
 pub mod flight;
+pub mod training;
 
 use crate::eval::FlightTrace;
 use crate::tasks::Track;
@@ -73,6 +75,8 @@ pub struct Args {
 pub enum What {
     /// Draw a flight trace (a CSV from `quadpilot eval --csv`) to PNG.
     Flight(FlightArgs),
+    /// Draw the return curves of training runs (their train.jsonl) to PNG, one panel per task.
+    Training(training::TrainingArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -121,6 +125,7 @@ fn flight(args: FlightArgs) -> crate::Result<()> {
 pub fn run(args: Args) -> crate::Result<()> {
     match args.what {
         What::Flight(a) => flight(a),
+        What::Training(a) => training::run(a),
     }
 }
 

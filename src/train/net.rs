@@ -246,6 +246,18 @@ impl ActorCritic {
         }
     }
 
+    /// Set the output bias of every actor so the untrained policy's mean action is `action`
+    /// (component-wise, inside (-1, 1)): starting at hover thrust instead of half thrust
+    /// spares PPO millions of samples of flying out of the arena.
+    pub fn set_mean_action(&mut self, action: [f32; ACTION_DIM]) {
+        for mlp in &self.layout.actor {
+            let last = mlp.layers.last().expect("actor has layers");
+            for (k, a) in action.iter().enumerate() {
+                self.params[last.bias + k] = a.clamp(-0.999, 0.999).atanh();
+            }
+        }
+    }
+
     /// The log-std of task `k`.
     pub fn log_std(&self, k: usize) -> &[f32] {
         let o = self.layout.log_std + k * ACTION_DIM;

@@ -117,10 +117,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     let mut tasks = args.tasks.clone();
     tasks.dedup();
     let setup = Setup::load(&args)?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let command_line = std::env::args().collect::<Vec<_>>().join(" ");
-    std::fs::write(args.out.join("command.txt"), format!("{command_line}\n"))?;
     let outcome = train(&args, &tasks, &setup, &command_line)?;
     eprintln!(
         "trained {} samples in {:.0} s ({:.0} samples/s); policy: {}",
@@ -147,9 +144,12 @@ pub fn train(
     setup: &Setup,
     command_line: &str,
 ) -> crate::Result<Outcome> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let cfg = &setup.ppo;
     let n = cfg.n_envs;
     let steps = cfg.rollout_steps;
+    std::fs::write(args.out.join("command.txt"), format!("{command_line}\n"))?;
     let ckpt_path = args.out.join("checkpoint.bin");
     let (mut learner, mut rng, mut scaler, mut samples, mut iteration) = if args.resume {
         let ck = Checkpoint::load(&ckpt_path)
@@ -164,8 +164,9 @@ pub fn train(
         let iteration = ck.extra["iteration"].as_u64().unwrap_or(0);
         (learner, rng, scaler, samples, iteration)
     } else {
+        let learner = new_learner(args.arch, setup)?;
         (
-            Learner::new(args.arch, cfg)?,
+            learner,
             // shuffling and exploration noise get their own stream, apart from initialisation
             Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
             RewardScaler::new(cfg.norm_returns, cfg.gamma, n),
@@ -300,6 +301,21 @@ pub fn train(
         policy,
         learner,
     })
+}
+
+/// A freshly initialised learner whose untrained policy commands hover thrust and zero rates
+/// (Flightmare's mapping puts a = 0 at half of max thrust, 2.9 g on this vehicle; starting at
+/// hover spares PPO millions of samples of flying out of the arena).
+pub fn new_learner(arch: Arch, setup: &Setup) -> crate::Result<Learner> {
+    let mut learner = Learner::new(arch, &setup.ppo)?;
+    let hover = crate::physics::Command {
+        thrust: setup.vehicle.params().hover_thrust(),
+        rates: [0.0; 3],
+    };
+    learner
+        .net
+        .set_mean_action(setup.vehicle.action_map().action(&hover));
+    Ok(learner)
 }
 
 fn save_checkpoint(

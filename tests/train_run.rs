@@ -1,0 +1,93 @@
+//! A real (small) training run: PPO on the stabilize task from the curriculum's easy start
+//! (initial speeds up to 2 m/s) must raise the deterministic policy's evaluated return clearly
+//! above the untrained policy's, with a fixed seed; and its exported ONNX file must load
+//! through the production loader and act like the trained engine.
+
+use quadpilot::physics::QuadrotorFile;
+use quadpilot::policy::network::{pack_input, INPUT_WIDTH};
+use quadpilot::policy::{Expectations, OnnxPolicy};
+use quadpilot::tasks::TaskKind;
+use quadpilot::train::run::{evaluated_return, new_learner, train, Args, Setup};
+use std::path::PathBuf;
+
+#[test]
+fn stabilize_training_improves_the_evaluated_return() {
+    let out = std::env::temp_dir().join(format!("quadpilot-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let args = Args {
+        tasks: vec![TaskKind::Stabilize],
+        arch: "mtrl".parse().unwrap(),
+        samples: 400_000,
+        seed: Some(3),
+        out: out.clone(),
+        config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/train.toml")),
+        config_dir: Some(PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config"
+        ))),
+        resume: false,
+        quiet: true,
+    };
+    let mut setup = Setup::load(&args).unwrap();
+    setup.ppo.n_envs = 256;
+    setup.ppo.rollout_steps = 64;
+    setup.ppo.minibatch_size = 4096;
+    setup.ppo.checkpoint_interval = 0;
+    // The easy start distribution is the curriculum's first levels (2 m/s at 0 samples, 2.9 m/s
+    // at 400k).
+    let mut untrained = new_learner(args.arch, &setup).unwrap();
+    let before = evaluated_return(&mut untrained, &setup, TaskKind::Stabilize, 64, 400, 11);
+    let outcome = train(&args, &[TaskKind::Stabilize], &setup, "test").unwrap();
+    let mut learner = outcome.learner;
+    let after = evaluated_return(&mut learner, &setup, TaskKind::Stabilize, 64, 400, 11);
+    eprintln!("evaluated return: untrained {before:.2}, trained {after:.2}");
+    assert!(
+        after > before + 5.0,
+        "training did not improve the evaluated return enough: {before:.2} -> {after:.2}"
+    );
+
+    // The exported file flies like the engine.
+    let vehicle = QuadrotorFile::load_default().unwrap();
+    let mut policy =
+        OnnxPolicy::load(&outcome.policy, &Expectations::for_vehicle(&vehicle)).unwrap();
+    assert_eq!(policy.metadata().provenance.samples, outcome.samples);
+    let mut row = [0.0f32; INPUT_WIDTH];
+    let obs: Vec<f32> = (0..23).map(|i| ((i * 7 % 11) as f32 - 5.0) * 0.3).collect();
+    pack_input(TaskKind::Stabilize.index(), &obs, &mut row);
+    let mut mean = [0.0f32; 4];
+    learner.act_deterministic(&row, &mut mean);
+    let a = policy.act(&row).unwrap();
+    for k in 0..4 {
+        assert!(
+            (a[k] - mean[k]).abs() < 1e-5,
+            "tract {a:?} vs engine {mean:?}"
+        );
+    }
+    assert!(out.join("train.jsonl").exists() && out.join("checkpoint.bin").exists());
+
+    // Every update logged CleanRL's diagnostics, and the return curves plot from the log.
+    let log = std::fs::read_to_string(out.join("train.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(log.lines().last().unwrap()).unwrap();
+    for k in [
+        "approx_kl",
+        "clip_fraction",
+        "entropy",
+        "learning_rate",
+        "sps",
+    ] {
+        assert!(last[k].as_f64().is_some(), "log lacks {k}: {last}");
+    }
+    assert!(last["tasks"]["stabilize"]["explained_variance"]
+        .as_f64()
+        .is_some());
+    let png = out.join("returns.png");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_quadpilot"))
+        .args(["plot", "training"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&png)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+}
