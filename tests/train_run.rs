@@ -91,3 +91,41 @@ fn stabilize_training_improves_the_evaluated_return() {
     assert!(status.success());
     assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
 }
+
+#[test]
+fn training_is_deterministic_for_a_seed() {
+    let run = |name: &str| {
+        let out = std::env::temp_dir().join(format!("quadpilot-det-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let args = Args {
+            tasks: TaskKind::LEARNED.to_vec(),
+            arch: "mtrl".parse().unwrap(),
+            samples: 2 * 64 * 32,
+            seed: Some(9),
+            out: out.clone(),
+            config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/train.toml")),
+            config_dir: Some(PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/config"
+            ))),
+            resume: false,
+            quiet: true,
+        };
+        let mut setup = Setup::load(&args).unwrap();
+        setup.ppo.n_envs = 64;
+        setup.ppo.rollout_steps = 32;
+        setup.ppo.minibatch_size = 512;
+        let o = train(&args, &TaskKind::LEARNED, &setup, "test").unwrap();
+        (
+            o.learner.net.params.clone(),
+            std::fs::read(o.policy).unwrap(),
+        )
+    };
+    let (a, fa) = run("a");
+    let (b, fb) = run("b");
+    assert_eq!(
+        a, b,
+        "same seed, same thread count: parameters must be identical"
+    );
+    assert!(fa.len() > 1000 && fb.len() > 1000);
+}
