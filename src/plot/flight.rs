@@ -45,7 +45,7 @@ fn range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
 }
 
 /// A time-series panel of `lines` (NaN points are skipped).
-fn panel(
+pub(super) fn panel(
     area: &Area<'_>,
     title: &str,
     y_desc: &str,

@@ -1,0 +1,460 @@
+//! `quadpilot fly` against `quadpilot sitl`, both real processes talking MAVLink over UDP on
+//! loopback (issue 7's acceptance): take off, hover and land on PX4 and ArduPilot, in lockstep
+//! and in real time, from the estimator and from Vicon; every failsafe triggered for real
+//! (stale state and a lost link through a proxy that drops datagrams, a NaN policy file, the
+//! geofence, the tilt limit, an injected deadline overrun, an operator kill), each logging its
+//! reason and ending hovering or landed and disarmed; SIGINT landing; the learned policy's
+//! tasks when `policies/mtrl.onnx` exists.
+//!
+//! Most flights run in lockstep (the SITL advances one control period per setpoint), so a
+//! 15 s flight takes a second or two of wall time.
+
+mod fly_rig;
+
+use fly_rig::*;
+use std::time::Duration;
+
+const LIMIT: Duration = Duration::from_secs(60);
+
+#[test]
+fn px4_lockstep_takeoff_hover_land() {
+    let f = Flight::new("px4-hover");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_clean_hover(&o);
+    // The handshake went in the order PX4 needs: setpoints, then OFFBOARD, then arming.
+    let ev = events(&o.log);
+    let streaming = ev.find("phase connecting -> streaming").expect("streaming");
+    let offboard = ev.find("offboard: accepted").expect("offboard acked");
+    let arm = ev.find("arm: accepted").expect("arm acked");
+    assert!(streaming < offboard && offboard < arm, "{ev}");
+    // Setpoints carry hover-ish thrust in the task: the log's thrust against the curve.
+    let thrust = mean_in_phase(&o.log, "thrust_n", "task");
+    assert!((thrust - 0.6 * 9.81).abs() < 0.6, "hover thrust {thrust}");
+}
+
+#[test]
+fn realtime_flight_reaches_the_same_hover_as_lockstep() {
+    let lock = Flight::new("hover-lockstep");
+    let a = lock.run(&["--lockstep"], &[], LIMIT);
+    assert_clean_hover(&a);
+    let real = Flight::new("hover-realtime");
+    real.set("fly.trigger", "\"clock\"");
+    let b = real.run(&["--realtime"], &[], LIMIT);
+    assert_clean_hover(&b);
+    for c in ["px", "py", "pz"] {
+        let (x, y) = (
+            mean_in_phase(&a.log, c, "task"),
+            mean_in_phase(&b.log, c, "task"),
+        );
+        assert!(
+            (x - y).abs() < 0.05,
+            "{c}: lockstep {x:.3} vs realtime {y:.3}"
+        );
+    }
+    // Real time really ran on the wall clock: ticks at the control rate.
+    let t = b.log.f64s("t").unwrap();
+    let span = t.last().unwrap() - t.first().unwrap();
+    let rate = t.len() as f64 / span;
+    assert!(
+        (rate - 50.0).abs() < 5.0,
+        "real-time tick rate {rate:.1} Hz"
+    );
+}
+
+#[test]
+fn vicon_path_flies_the_same_hover() {
+    let f = Flight::new("vicon-hover");
+    f.set("fly.state_source", "\"vicon\"")
+        .set("fly.forward_mocap", "\"vision_position_estimate\"")
+        .set("fly.mocap.rate_hz", "50.0");
+    f.cfg.set("quadpilot.toml", "sitl.vicon.rate_hz", "50.0");
+    let vicon = format!("--vicon=127.0.0.1:{}", f.vicon_port);
+    let o = f.run(&["--lockstep", &vicon], &[], LIMIT);
+    assert_clean_hover(&o);
+    let src = o.log.events_containing("state Vicon");
+    assert!(!src.is_empty(), "{}", o.context());
+}
+
+#[test]
+fn ardupilot_profile_takeoff_hover_land() {
+    let f = Flight::new("ardupilot-hover");
+    f.set("link.autopilot", "\"ardupilot\"");
+    let o = f.run(&["--lockstep", "--profile", "ardupilot"], &[], LIMIT);
+    assert_clean_hover(&o);
+    o.assert_event("GUIDED_NOGPS");
+}
+
+#[test]
+fn wrong_autopilot_kind_is_refused_by_name() {
+    let f = Flight::new("wrong-stack");
+    f.set("fly.handshake_timeout_s", "2.0");
+    let mut sitl = f.sitl(&["--lockstep", "--profile", "ardupilot"], f.daemon_port);
+    let mut fly = f.fly(&[]);
+    // Never connects: the daemon waits in `connecting`; stop it with SIGINT.
+    std::thread::sleep(Duration::from_millis(1500));
+    fly.signal("INT");
+    let status = fly.wait(Duration::from_secs(10));
+    sitl.terminate(Duration::from_secs(5));
+    let log = flight_log(&f.log_path());
+    assert!(status.success(), "{}", fly.output());
+    assert!(
+        !log.events_containing("is ardupilot but [link] autopilot = px4")
+            .is_empty(),
+        "{}",
+        events(&log)
+    );
+    assert!(log
+        .events_containing("arm")
+        .iter()
+        .all(|(_, e)| !e.contains("arm: accepted")));
+}
+
+#[test]
+fn fly_with_builtin_sitl_flies_the_task_prints_metrics_and_plots() {
+    // The README's main job, `quadpilot fly --task racing --sitl`, with the classical
+    // controller (the trained policy ships with issue 4) and free ports.
+    let f = Flight::new("with-sitl");
+    f.set("fly.task_duration_s", "6.0");
+    f.cfg
+        .set(
+            "quadpilot.toml",
+            "sitl.bind",
+            &format!("\"127.0.0.1:{}\"", f.sitl_port),
+        )
+        .set(
+            "quadpilot.toml",
+            "sitl.peers",
+            &format!("[\"127.0.0.1:{}\"]", f.daemon_port),
+        )
+        .set("quadpilot.toml", "sitl.vicon.rate_hz", "0.0");
+    let mut fly = f.fly(&["--task", "racing", "--sitl"]);
+    let status = fly.wait(LIMIT);
+    let out = fly.output();
+    assert!(status.success(), "{out}");
+    assert!(
+        out.contains("quadpilot sitl: profile px4, clock lockstep"),
+        "{out}"
+    );
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("{\"task\":\"racing\""))
+        .expect(&out);
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    assert!(v["gate_passes"].as_f64().unwrap() >= 1.0, "{line}");
+    let png = f.log_path().with_extension("png");
+    assert!(
+        std::fs::metadata(&png)
+            .map(|m| m.len() > 10_000)
+            .unwrap_or(false),
+        "{out}"
+    );
+}
+
+#[test]
+fn a_policy_for_another_vehicle_is_refused_before_anything_flies() {
+    use quadpilot::physics::QuadrotorFile;
+    use quadpilot::policy::network::ActorNetwork;
+    use quadpilot::policy::{export, PolicyMetadata, Provenance};
+    let f = Flight::new("wrong-vehicle");
+    let mut q = QuadrotorFile::load_default().unwrap();
+    q.vehicle.mass_kg = 0.9;
+    let net = ActorNetwork::random("mtrl", 1).unwrap();
+    let path = f.cfg.path("heavy.onnx");
+    export::write(
+        &path,
+        &net,
+        &PolicyMetadata::new(&net, &q, Provenance::now("mtrl", 0, 1, "test")),
+    )
+    .unwrap();
+    let mut fly = f.fly(&[
+        "--controller",
+        "policy",
+        "--policy",
+        &path.display().to_string(),
+    ]);
+    let status = fly.wait(Duration::from_secs(20));
+    let out = fly.output();
+    assert!(!status.success());
+    assert!(out.contains("heavy.onnx") && out.contains("mass"), "{out}");
+    assert!(!f.log_path().exists(), "nothing flew, so no flight log");
+    let mut fly = f.fly(&["--controller", "policy", "--policy", "/nonexistent/p.onnx"]);
+    assert!(!fly.wait(Duration::from_secs(20)).success());
+    assert!(
+        fly.output().contains("--controller classical"),
+        "{}",
+        fly.output()
+    );
+}
+
+// ---- failsafes ---------------------------------------------------------------------------------
+
+/// A failsafe flight: the reason is logged and the vehicle ends landed and disarmed.
+fn assert_failsafe(o: &Outcome, reason: &str) {
+    o.assert_event(reason);
+    assert!(!o.ok, "a failsafe flight exits non-zero\n{}", o.context());
+    assert!(
+        o.fly_out.contains(reason),
+        "the daemon's exit message names the reason {reason:?}\n{}",
+        o.context()
+    );
+    assert!(
+        o.landed_and_disarmed(),
+        "not landed and disarmed\n{}",
+        o.context()
+    );
+    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+}
+
+fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool, sitl_args: &[&str]) -> Outcome {
+    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
+    proxy.when_above(1.5, mode);
+    let mut sitl = f.sitl(sitl_args, proxy.sitl_side);
+    let mut fly = f.fly(&[]);
+    let status = fly.wait(LIMIT);
+    if wait_disarm {
+        // The autopilot's own failsafe lands on its own clock: watch its heartbeats.
+        let end = std::time::Instant::now() + Duration::from_secs(30);
+        while proxy.seen().armed && std::time::Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        // ... and let the truth log record a few steps on the ground.
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    sitl.terminate(Duration::from_secs(5));
+    assert_ne!(proxy.mode(), ProxyMode::Pass, "the proxy never triggered");
+    f.outcome(status, &fly, &sitl)
+}
+
+#[test]
+fn failsafe_state_stale_hands_over_and_the_autopilot_lands() {
+    let f = Flight::new("fs-stale");
+    f.set("fly.task_duration_s", "30.0");
+    let o = run_with_proxy(&f, ProxyMode::DropState, false, &["--lockstep"]);
+    assert_failsafe(&o, "state stale");
+    o.assert_event("requesting AUTO.LAND");
+    o.assert_event("the autopilot landed and disarmed");
+}
+
+#[test]
+fn failsafe_link_lost_hands_over_and_the_autopilot_lands() {
+    // State from Vicon keeps arriving when the MAVLink link dies, so the gate sees the link
+    // loss itself (with the autopilot's estimator the state goes stale first: also a
+    // handover). Real time: a lockstep SITL would stop its clock, and its Vicon stream, with
+    // the setpoints.
+    let f = Flight::new("fs-link");
+    f.set("fly.task_duration_s", "30.0")
+        .set("fly.handover_wait_s", "2.0")
+        .set("fly.trigger", "\"clock\"")
+        .set("fly.state_source", "\"vicon\"");
+    let vicon = format!("--vicon=127.0.0.1:{}", f.vicon_port);
+    let o = run_with_proxy(&f, ProxyMode::Cut, true, &["--realtime", &vicon]);
+    assert_failsafe(&o, "autopilot link lost");
+}
+
+#[test]
+fn failsafe_nan_policy_output_hovers_then_lands() {
+    let f = Flight::new("fs-nan");
+    let policy = f.cfg.path("broken.onnx");
+    write_nan_policy(&policy);
+    f.set("fly.controller", "\"policy\"")
+        .set("fly.policy", &format!("{:?}", policy.display().to_string()));
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "policy output not finite");
+    o.assert_event("authority policy -> hover");
+    o.assert_event("landing");
+    // The NaN never reached the wire: every logged setpoint is finite.
+    for c in ["thrust_norm", "rate_frd_x", "rate_frd_y", "rate_frd_z"] {
+        assert!(o.log.f64s(c).unwrap().iter().all(|x| x.is_finite()), "{c}");
+    }
+}
+
+#[test]
+fn failsafe_geofence_lands() {
+    let f = Flight::new("fs-fence");
+    f.set("fly.stabilize_entry_s", "2.0")
+        .set("fly.stabilize_entry_velocity_mps", "[2.0, 0.0, 0.0]")
+        .set("safety.geofence_max_m", "[1.0, 30.0, 20.0]");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "geofence breach");
+    o.assert_event("authority policy -> land");
+}
+
+#[test]
+fn failsafe_tilt_hovers_then_lands() {
+    let f = Flight::new("fs-tilt");
+    f.set("fly.stabilize_entry_s", "1.0")
+        .set("fly.stabilize_entry_velocity_mps", "[3.0, 0.0, 0.0]")
+        .set("safety.tilt_max_deg", "12.0");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "tilt");
+    o.assert_event("authority policy -> hover");
+}
+
+#[test]
+fn failsafe_deadline_overrun_hovers_then_lands() {
+    let f = Flight::new("fs-overrun");
+    // FAULT INJECTION: every task tick sleeps 30 ms (the period is 20 ms) after 0.5 s.
+    f.set("fly.fault_injection.tick_delay_ms", "30.0")
+        .set("fly.fault_injection.tick_delay_after_s", "0.5")
+        .set("fly.task_duration_s", "10.0");
+    let o = f.run(&["--lockstep"], &[], LIMIT);
+    assert_failsafe(&o, "deadline overrun");
+    let overruns = o.log.f64s("consecutive_overruns").unwrap();
+    assert!(overruns.iter().any(|&x| x >= 5.0));
+}
+
+#[test]
+fn sigint_hovers_lands_and_disarms() {
+    // Real time, so the signal arrives mid-flight.
+    let f = Flight::new("sigint");
+    f.set("fly.task_duration_s", "60.0")
+        .set("fly.trigger", "\"clock\"");
+    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
+    let mut sitl = f.sitl(&["--realtime"], proxy.sitl_side);
+    let mut fly = f.fly(&[]);
+    let end = std::time::Instant::now() + Duration::from_secs(30);
+    while proxy.seen().z < 1.9 && std::time::Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    fly.signal("INT");
+    let status = fly.wait(LIMIT);
+    std::thread::sleep(Duration::from_millis(200));
+    sitl.terminate(Duration::from_secs(5));
+    let o = f.outcome(status, &fly, &sitl);
+    assert!(o.ok, "{}", o.context());
+    o.assert_event("operator: Shutdown");
+    o.assert_event("authority policy -> hover");
+    o.assert_event("landed and disarmed");
+    assert!(o.landed_and_disarmed(), "{}", o.context());
+}
+
+/// A policy file that outputs NaN in flight but passes the loader's trial run (an all-zero
+/// observation). tract's tanh turns a NaN input into a finite, saturated value (its clamp
+/// drops NaN), so the NaN must be made after the last tanh: the stabilize branch passes z_d
+/// (zero at the trial, about 2 m in flight) through to the actor, whose last two layers are
+/// made linear here; the second-to-last overflows to +inf in one unit and -inf in another, and
+/// the action layer adds them: inf - inf = NaN.
+fn write_nan_policy(path: &std::path::Path) {
+    use quadpilot::physics::QuadrotorFile;
+    use quadpilot::policy::network::{
+        Activation, ActorArch, ActorNetwork, INPUT_WIDTH, SHARED_OBS,
+    };
+    use quadpilot::policy::{export, Expectations, OnnxPolicy, PolicyMetadata, Provenance};
+    use quadpilot::tasks::TaskKind;
+    let mut net = ActorNetwork::random("mtrl", 3).unwrap();
+    for norm in std::iter::once(&mut net.shared_norm).chain(net.task_norm.iter_mut()) {
+        norm.mean.iter_mut().for_each(|m| *m = 0.0);
+        norm.inv_std.iter_mut().for_each(|s| *s = 1.0);
+    }
+    let ActorArch::Mtrl { task, actor, .. } = &mut net.arch else {
+        unreachable!()
+    };
+    // Only unit 0 of each row set is rewired: `only(layer, unit, [(input, weight)])`.
+    fn only(l: &mut quadpilot::policy::network::Dense, unit: usize, w: &[(usize, f32)]) {
+        let n = l.inputs;
+        l.weight[unit * n..(unit + 1) * n].fill(0.0);
+        for &(i, x) in w {
+            l.weight[unit * n + i] = x;
+        }
+        l.bias[unit] = 0.0;
+    }
+    let enc = &mut task[TaskKind::Stabilize.index()];
+    let emb = enc.layers[0].inputs - TaskKind::Stabilize.obs_dim();
+    only(&mut enc.layers[0], 0, &[(emb + 3, 1.0)]); // z_d
+    only(&mut enc.layers[1], 0, &[(0, 1.0)]);
+    only(&mut enc.layers[2], 0, &[(0, 1.0)]); // task embedding[0] = tanh(tanh(z_d))
+    let se = actor.layers[0].inputs - enc.layers[2].outputs;
+    only(&mut actor.layers[0], 0, &[(se, 1.0)]);
+    only(&mut actor.layers[0], 1, &[(se, 1.0)]);
+    let n = actor.layers.len();
+    actor.layers[n - 2].activation = Activation::Identity;
+    only(&mut actor.layers[n - 2], 0, &[(0, 3e38), (1, 3e38)]);
+    only(&mut actor.layers[n - 2], 1, &[(0, -3e38), (1, -3e38)]);
+    let last = &mut actor.layers[n - 1];
+    last.activation = Activation::Identity;
+    for o in 0..last.outputs {
+        let k = last.inputs;
+        last.weight[o * k] = 1.0;
+        last.weight[o * k + 1] = 1.0;
+    }
+    let q = QuadrotorFile::load_default().unwrap();
+    let meta = PolicyMetadata::new(&net, &q, Provenance::now("mtrl", 0, 3, "test: NaN policy"));
+    export::write(path, &net, &meta).unwrap();
+    // tract carries it: finite at rest, NaN with z_d = 2.
+    let mut p = OnnxPolicy::load(path, &Expectations::for_vehicle(&q)).unwrap();
+    let mut row = [0.0f32; INPUT_WIDTH];
+    row[3] = 1.0;
+    row[7] = 1.0;
+    row[INPUT_WIDTH - 3 + TaskKind::Stabilize.index()] = 1.0;
+    assert!(p.act(&row).is_ok());
+    row[2] = 2.0;
+    row[SHARED_OBS + 3] = 2.0;
+    assert!(
+        net.forward(&row).iter().all(|x| x.is_nan()),
+        "reference pass"
+    );
+    let e = p.act(&row).unwrap_err().to_string();
+    assert!(e.contains("NaN"), "{e}");
+}
+
+// ---- the learned policy ------------------------------------------------------------------------
+
+fn mtrl() -> Option<std::path::PathBuf> {
+    let p = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("policies/mtrl.onnx");
+    if p.is_file() {
+        Some(p)
+    } else {
+        eprintln!("SKIPPED: policies/mtrl.onnx does not exist yet (the trained policy ships with issue 4)");
+        None
+    }
+}
+
+fn fly_task_with_policy(task: &str) -> Option<Outcome> {
+    let policy = mtrl()?;
+    let f = Flight::new(&format!("policy-{task}"));
+    f.set("fly.controller", "\"policy\"")
+        .set("fly.policy", &format!("{:?}", policy.display().to_string()))
+        .set("fly.task", &format!("\"{task}\""))
+        .set("fly.task_duration_s", "12.0")
+        .set("fly.stabilize_entry_s", "1.0");
+    Some(f.run(&["--lockstep"], &[], LIMIT))
+}
+
+fn metric(o: &Outcome, key: &str) -> f64 {
+    let line = o
+        .fly_out
+        .lines()
+        .find(|l| l.starts_with("{\"task\""))
+        .unwrap_or_else(|| panic!("no metrics line\n{}", o.context()));
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    v[key].as_f64().unwrap_or(f64::NAN)
+}
+
+#[test]
+fn learned_policy_races_a_lap() {
+    let Some(o) = fly_task_with_policy("racing") else {
+        return;
+    };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "laps") >= 1.0, "{}", o.context());
+    assert!(metric(&o, "mean_gate_error_m") < 0.5, "{}", o.context());
+}
+
+#[test]
+fn learned_policy_stabilizes() {
+    let Some(o) = fly_task_with_policy("stabilize") else {
+        return;
+    };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "t_full_s") < 4.0, "{}", o.context());
+}
+
+#[test]
+fn learned_policy_tracks_velocity() {
+    let Some(o) = fly_task_with_policy("track") else {
+        return;
+    };
+    assert!(o.ok, "{}", o.context());
+    assert!(metric(&o, "velocity_error_mps") < 1.5, "{}", o.context());
+}
