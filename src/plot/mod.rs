@@ -1,5 +1,6 @@
 //! PNG plots of flights and training curves: `quadpilot plot`.
 //!
+//! - [`training`]: return curves per task from training logs (the paper's return figure).
 //! - [`flight`]: the paper's flight figures from a flight trace (racing: 3-D path with the
 //!   gates; stabilize: speed over time; track: commanded vs flown velocity).
 //!
@@ -9,6 +10,7 @@
 
 pub mod flight;
 pub mod flightlog;
+pub mod training;
 
 use crate::eval::FlightTrace;
 use crate::tasks::Track;
@@ -75,6 +77,8 @@ pub enum What {
     /// Draw a flight trace (a CSV from `quadpilot eval --csv`) or a `quadpilot fly` flight log
     /// to PNG.
     Flight(FlightArgs),
+    /// Draw the return curves of training runs (their train.jsonl) to PNG, one panel per task.
+    Training(training::TrainingArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -130,6 +134,7 @@ fn flight(args: FlightArgs) -> crate::Result<()> {
 pub fn run(args: Args) -> crate::Result<()> {
     match args.what {
         What::Flight(a) => flight(a),
+        What::Training(a) => training::run(a),
     }
 }
 
