@@ -679,7 +679,8 @@ fn vec_env_curriculum_follows_the_sample_count() {
     assert_eq!(env.curriculum_level(TaskKind::Stabilize), 2.0);
     assert_eq!(env.curriculum_level(TaskKind::Track), 1.0);
     assert!(env.curriculum_level(TaskKind::Racing).is_nan());
-    env.set_total_samples(1_000_000);
+    // two tasks with two environments each: each task's curriculum sees half the samples
+    env.set_total_samples(2_000_000);
     assert!(close(
         env.curriculum_level(TaskKind::Stabilize),
         5.187_484_9,

@@ -161,11 +161,21 @@ impl VecEnv {
         &self.envs[i]
     }
 
-    /// Total training samples so far; drives the curricula of every later reset.
+    /// Total training samples so far (all tasks, all environments). Each task's curriculum
+    /// advances on that task's own share of them (the environments of a task step together,
+    /// so its share is `samples * envs_of_task / n_envs`): the paper defines the curricula per
+    /// 100,000 samples of single-task runs, and a task trained alongside two others should not
+    /// see its difficulty grow three times as fast.
     pub fn set_total_samples(&mut self, samples: u64) {
         self.total_samples = samples;
+        let n = self.envs.len() as u64;
+        let mut per_task = [0u64; N_TASKS];
+        for e in &self.envs {
+            per_task[e.kind().index()] += 1;
+        }
         for e in &mut self.envs {
-            e.set_total_samples(samples);
+            let share = (samples as u128 * per_task[e.kind().index()] as u128 / n as u128) as u64;
+            e.set_total_samples(share);
         }
     }
 
