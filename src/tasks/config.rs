@@ -4,6 +4,7 @@
 //! race track file it names is loaded next to it into a [`TasksConfig`].
 
 use super::track::Track;
+use super::TaskKind;
 use crate::config::{self, join_key, Checker, ConfigError, Validate};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -325,6 +326,15 @@ pub struct TasksConfig {
 }
 
 impl TasksConfig {
+    /// Length of a training episode of `task`, s (the clock truncates it there).
+    pub fn episode_s(&self, task: TaskKind) -> f64 {
+        match task {
+            TaskKind::Racing => self.file.racing.episode_s,
+            TaskKind::Stabilize => self.file.stabilize.episode_s,
+            TaskKind::Track => self.file.track.episode_s,
+        }
+    }
+
     /// Load `tasks.toml` and the track it names (relative to the file's directory).
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let file: TasksFile = config::load(path)?;

@@ -126,6 +126,8 @@ pub struct TaskEnv {
     a_prev: [f32; 4],
     a_reset: [f32; 4],
     episode_return: f64,
+    /// The crash that ended the last step, if any (read by `VecEnv` for training logs).
+    last_crash: Option<Crash>,
     total_samples: u64,
 }
 
@@ -174,6 +176,7 @@ impl TaskEnv {
             a_prev: a_reset,
             a_reset,
             episode_return: 0.0,
+            last_crash: None,
             total_samples: 0,
             cfg,
         }
@@ -219,6 +222,11 @@ impl TaskEnv {
         self.steps as f64 * self.dt
     }
 
+    /// The crash that ended the latest step, if it ended in one.
+    pub fn last_crash(&self) -> Option<Crash> {
+        self.last_crash
+    }
+
     pub fn episode_return(&self) -> f64 {
         self.episode_return
     }
@@ -255,6 +263,7 @@ impl TaskEnv {
     /// puts it into its simulator with [`initial_body`] and reads back the full state).
     pub fn reset(&mut self) -> QuadState {
         self.steps = 0;
+        self.last_crash = None;
         self.episode_return = 0.0;
         self.a_prev = self.a_reset;
         let limits = self.speed_limits();
@@ -434,6 +443,7 @@ impl TaskEnv {
         self.steps += 1;
         self.a_prev = *action;
         self.episode_return += reward;
+        self.last_crash = crash;
         let lap_end = self.protocol == Protocol::Evaluation && lap_completed;
         let terminated = crash.is_some() || lap_end;
         StepInfo {

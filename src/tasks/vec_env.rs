@@ -7,7 +7,7 @@
 //! [`super::observe`] and [`pack_input`], exactly as evaluation and flight build them.
 
 use super::config::TasksConfig;
-use super::episode::{initial_body, Protocol, TaskEnv};
+use super::episode::{initial_body, Crash, Protocol, TaskEnv};
 use super::{derive_seed, TaskKind, MAX_OBS_LEN};
 use crate::physics::batch::BatchSim;
 use crate::physics::{substeps_per, ActionMap, QuadState, QuadrotorFile};
@@ -25,6 +25,8 @@ pub struct FinishedEpisode {
     pub length: u32,
     /// Ended by a crash (not by the clock or a completed evaluation lap).
     pub crashed: bool,
+    /// Which crash, when `crashed`.
+    pub crash: Option<Crash>,
 }
 
 /// What one [`VecEnv::step`] produced; allocate once with [`StepOut::new`] and reuse.
@@ -189,6 +191,17 @@ impl VecEnv {
         }
     }
 
+    /// Start a fresh episode in every environment (drawn at the current curriculum level).
+    pub fn reset_all(&mut self) {
+        let params = self.sim.params.clone();
+        for i in 0..self.envs.len() {
+            let s0 = self.envs[i].reset();
+            self.sim.set(i, &initial_body(&s0, &params));
+            self.states[i] = self.sim.quad_state(i, 0.0);
+            self.pending_reset[i] = false;
+        }
+    }
+
     /// Write the policy input row of every environment's current state into `rows`
     /// (`n_envs * INPUT_WIDTH`).
     pub fn observe(&self, rows: &mut [f32]) {
@@ -292,6 +305,7 @@ impl VecEnv {
                 length: env.steps(),
                 // In training only a crash terminates.
                 crashed: out.terminated[i],
+                crash: env.last_crash(),
             });
             let s0 = env.reset();
             self.sim.set(i, &initial_body(&s0, &params));

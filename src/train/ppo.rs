@@ -77,6 +77,9 @@ pub struct PpoConfig {
     pub adam_eps: f64,
     /// Write a checkpoint every this many updates; 0 writes one only at the end.
     pub checkpoint_interval: u64,
+    /// Every this many updates, fly the deterministic policy (the mean action, as deployed)
+    /// on fresh episodes of each task and log its return and crash rate; 0 never.
+    pub eval_interval: u64,
 }
 
 impl Validate for PpoConfig {
@@ -121,6 +124,7 @@ impl Validate for PpoConfig {
             0,
             1 << 40,
         );
+        c.range_u(p, "eval_interval", self.eval_interval, 0, 1 << 40);
     }
 }
 

@@ -15,6 +15,7 @@ use crate::physics::QuadrotorFile;
 use crate::policy::network::{ACTION_DIM, INPUT_WIDTH};
 use crate::policy::{export, PolicyMetadata, Provenance};
 use crate::tasks::config::TasksConfig;
+use crate::tasks::episode::Crash;
 use crate::tasks::vec_env::{StepOut, VecEnv};
 use crate::tasks::TaskKind;
 use anyhow::{bail, Context};
@@ -107,8 +108,26 @@ impl Setup {
 struct TaskStats {
     episodes: u64,
     return_sum: f64,
+    length_sum: u64,
     crashes: u64,
+    /// Crashes by cause: ground, arena, upset (body rate), gate frame, non-finite state.
+    causes: [u64; 5],
 }
+
+fn cause_index(c: Crash) -> usize {
+    match c {
+        Crash::Ground => 0,
+        Crash::Arena => 1,
+        Crash::Upset => 2,
+        Crash::Gate(_) => 3,
+        Crash::NonFinite => 4,
+    }
+}
+
+/// Environments per task of the periodic deterministic evaluation (`eval_interval`).
+const EVAL_ENVS: usize = 64;
+
+const CAUSE_NAMES: [&str; 5] = ["ground", "arena", "upset", "gate", "non_finite"];
 
 pub fn run(args: Args) -> crate::Result<()> {
     if args.tasks.is_empty() {
@@ -261,6 +280,10 @@ pub fn train(
                 s.episodes += 1;
                 s.return_sum += f.ret;
                 s.crashes += f.crashed as u64;
+                s.length_sum += f.length as u64;
+                if let Some(c) = f.crash {
+                    s.causes[cause_index(c)] += 1;
+                }
             }
             env.observe(&mut rows);
             samples += n as u64;
@@ -275,9 +298,26 @@ pub fn train(
         let update_s = t_update.elapsed().as_secs_f64();
         iteration += 1;
         let sps = (samples - start_samples) as f64 / start.elapsed().as_secs_f64().max(1e-9);
-        let line = log_line(
+        let mut line = log_line(
             iteration, samples, sps, rollout_s, update_s, tasks, &stats, &env, &diag,
         );
+        if cfg.eval_interval > 0 && iteration % cfg.eval_interval == 0 {
+            for &t in tasks {
+                let episode_steps = (setup.tasks_cfg.episode_s(t) / env.dt()).round() as usize;
+                let e = evaluate_deterministic(
+                    &mut learner,
+                    setup,
+                    t,
+                    EVAL_ENVS,
+                    episode_steps,
+                    cfg.seed ^ 0xE7A1,
+                    samples,
+                );
+                let entry = &mut line["tasks"][t.name()];
+                entry["eval_return"] = json!(finite(e.mean_return));
+                entry["eval_crash_rate"] = json!(finite(e.crash_rate));
+            }
+        }
         writeln!(log, "{line}")?;
         progress.set_position(samples.min(args.samples));
         progress.set_message(progress_message(sps, tasks, &stats, &env, &diag));
@@ -349,7 +389,7 @@ fn log_line(
     stats: &[TaskStats; 3],
     env: &VecEnv,
     d: &Diagnostics,
-) -> String {
+) -> serde_json::Value {
     let mut per_task = serde_json::Map::new();
     for &t in tasks {
         let s = stats[t.index()];
@@ -359,6 +399,8 @@ fn log_line(
                 "episodes": s.episodes,
                 "mean_return": if s.episodes > 0 { Some(s.return_sum / s.episodes as f64) } else { None },
                 "crash_rate": if s.episodes > 0 { Some(s.crashes as f64 / s.episodes as f64) } else { None },
+                "mean_length_s": if s.episodes > 0 { Some(s.length_sum as f64 / s.episodes as f64 * env.dt()) } else { None },
+                "crashes": CAUSE_NAMES.iter().zip(s.causes).map(|(n, c)| (n.to_string(), json!(c))).collect::<serde_json::Map<_, _>>(),
                 "curriculum": finite(env.curriculum_level(t)),
                 "explained_variance": finite(d.explained_variance[t.index()]),
             }),
@@ -381,7 +423,6 @@ fn log_line(
         "skipped_steps": d.skipped_steps,
         "tasks": per_task,
     })
-    .to_string()
 }
 
 fn finite(x: f64) -> Option<f64> {
@@ -424,14 +465,44 @@ pub fn evaluated_return(
     steps: usize,
     seed: u64,
 ) -> f64 {
+    evaluate_deterministic(learner, setup, task, n_envs, steps, seed, 0).mean_return
+}
+
+/// What [`evaluate_deterministic`] measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DeterministicEval {
+    /// Mean undiscounted return of the first episode per environment (episodes still running
+    /// after `steps` count with what they collected).
+    pub mean_return: f64,
+    /// Share of those episodes that ended in a crash.
+    pub crash_rate: f64,
+}
+
+/// Fly the deterministic policy (the mean action, as deployed) for the first episode of each
+/// of `n_envs` fresh environments of `task`, at most `steps` control steps, with the curricula
+/// at `curriculum_samples` training samples (0: their easy start).
+pub fn evaluate_deterministic(
+    learner: &mut Learner,
+    setup: &Setup,
+    task: TaskKind,
+    n_envs: usize,
+    steps: usize,
+    seed: u64,
+    curriculum_samples: u64,
+) -> DeterministicEval {
     let mut env = VecEnv::new(&setup.tasks_cfg, &setup.vehicle, &[task], n_envs, seed, 1);
+    if curriculum_samples > 0 {
+        // the first episodes were drawn at construction: draw them again at this level
+        env.set_total_samples(curriculum_samples);
+        env.reset_all();
+    }
     let mut rows = vec![0.0f32; n_envs * INPUT_WIDTH];
     let mut means = vec![0.0f32; n_envs * ACTION_DIM];
     let mut acts = vec![[0.0f32; 4]; n_envs];
     let mut out = StepOut::new(n_envs);
     let mut running = vec![0.0f64; n_envs];
     let mut first_done = vec![false; n_envs];
-    let (mut sum, mut count) = (0.0, 0u64);
+    let (mut sum, mut count, mut crashes) = (0.0, 0u64, 0u64);
     env.observe(&mut rows);
     for _ in 0..steps {
         learner.act_deterministic(&rows, &mut means);
@@ -447,17 +518,23 @@ pub fn evaluated_return(
             if out.terminated[i] || out.truncated[i] {
                 sum += running[i];
                 count += 1;
+                crashes += out.terminated[i] as u64;
                 first_done[i] = true;
             }
         }
+        if first_done.iter().all(|&d| d) {
+            break;
+        }
         env.observe(&mut rows);
     }
-    // Episodes still running count with what they collected so far.
     for i in 0..n_envs {
         if !first_done[i] {
             sum += running[i];
             count += 1;
         }
     }
-    sum / count.max(1) as f64
+    DeterministicEval {
+        mean_return: sum / count.max(1) as f64,
+        crash_rate: crashes as f64 / count.max(1) as f64,
+    }
 }
