@@ -23,6 +23,7 @@ fn full_loop(c: &mut Criterion) {
         ))),
         resume: false,
         quiet: true,
+        snapshot_every: None,
     };
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.checkpoint_interval = 0;

@@ -23,6 +23,8 @@ enum Command {
     Sitl(sitl::Args),
     /// Train a multi-task policy with PPO.
     Train(train::Args),
+    /// Write a training checkpoint's actor as a policy file (ONNX).
+    Export(train::ExportArgs),
     /// Evaluate a policy or the classical controller with the paper's metrics.
     Eval(eval::Args),
     /// Operator client of a running daemon: task switch, references, kill, status.
@@ -47,6 +49,7 @@ fn main() {
         Command::Fly(a) => fly::run(a),
         Command::Sitl(a) => sitl::run(a),
         Command::Train(a) => train::run(a),
+        Command::Export(a) => train::export_checkpoint(a),
         Command::Eval(a) => eval::run(a),
         Command::Ctl(a) => operator::run(a),
         Command::Plot(a) => plot::run(a),

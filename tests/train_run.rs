@@ -27,6 +27,7 @@ fn stabilize_training_improves_the_evaluated_return() {
         ))),
         resume: false,
         quiet: true,
+        snapshot_every: None,
     };
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.n_envs = 256;
@@ -110,6 +111,7 @@ fn training_is_deterministic_for_a_seed() {
             ))),
             resume: false,
             quiet: true,
+            snapshot_every: None,
         };
         let mut setup = Setup::load(&args).unwrap();
         setup.ppo.n_envs = 64;

@@ -27,4 +27,4 @@ pub mod ppo;
 
 pub mod run;
 
-pub use run::{run, Args};
+pub use run::{export_checkpoint, run, Args, ExportArgs};

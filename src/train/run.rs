@@ -55,6 +55,10 @@ pub struct Args {
     /// No progress line (the JSONL log is still written).
     #[arg(long)]
     pub quiet: bool,
+    /// Also write the actor as `OUT/policy-at-<samples>.onnx` each time the run passes a
+    /// multiple of this many samples (e.g. 20M, for the paper's 20M/40M comparison).
+    #[arg(long, value_parser = parse_samples, value_name = "SAMPLES")]
+    pub snapshot_every: Option<u64>,
 }
 
 /// `40M`, `500k`, `1000000`.
@@ -128,6 +132,87 @@ fn cause_index(c: Crash) -> usize {
 const EVAL_ENVS: usize = 64;
 
 const CAUSE_NAMES: [&str; 5] = ["ground", "arena", "upset", "gate", "non_finite"];
+
+/// Command-line arguments of `quadpilot export`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportArgs {
+    /// A training checkpoint (`RUN/checkpoint.bin`; copy it aside during a run to keep a
+    /// sample count's policy).
+    pub checkpoint: PathBuf,
+    /// The policy file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Folder with quadrotor.toml (the vehicle recorded in the policy's metadata).
+    #[arg(long, value_name = "DIR")]
+    pub config_dir: Option<PathBuf>,
+}
+
+/// `quadpilot export`: a checkpoint's actor as a policy file, with the training run's
+/// provenance (samples, seed and command line from the checkpoint, or from the run's
+/// `command.txt` beside it for checkpoints that predate those fields).
+pub fn export_checkpoint(args: ExportArgs) -> crate::Result<()> {
+    let ck = Checkpoint::load(&args.checkpoint)
+        .with_context(|| format!("checkpoint {}", args.checkpoint.display()))?;
+    let dir = args
+        .config_dir
+        .clone()
+        .unwrap_or_else(crate::config::default_config_dir);
+    let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
+    let samples = ck.extra["samples"]
+        .as_u64()
+        .context("the checkpoint records no sample count")?;
+    let command_line = match ck.extra["command_line"].as_str() {
+        Some(c) => c.to_string(),
+        None => {
+            let beside = args.checkpoint.with_file_name("command.txt");
+            std::fs::read_to_string(&beside)
+                .with_context(|| {
+                    format!(
+                        "the checkpoint records no command line and {} is unreadable",
+                        beside.display()
+                    )
+                })?
+                .trim()
+                .to_string()
+        }
+    };
+    let seed = match ck.extra["seed"].as_u64() {
+        Some(s) => s,
+        None => seed_of_command(&command_line).context(
+            "the checkpoint records no seed and its command line has no --seed; allowed: a \
+             checkpoint written by `quadpilot train`",
+        )?,
+    };
+    let learner = Learner::from_checkpoint(&ck, 1)?;
+    let net = learner.to_actor_network();
+    let line = format!("{command_line}  # exported at {samples} samples by `quadpilot export`");
+    let meta = PolicyMetadata::new(
+        &net,
+        &vehicle,
+        Provenance::now(ck.net.arch.name(), samples, seed, &line),
+    );
+    export::write(&args.out, &net, &meta)?;
+    eprintln!(
+        "{}: {} actor at {samples} samples (seed {seed})",
+        args.out.display(),
+        ck.net.arch.name()
+    );
+    Ok(())
+}
+
+/// The value of `--seed` in a recorded command line.
+fn seed_of_command(line: &str) -> Option<u64> {
+    let mut words = line.split_whitespace();
+    while let Some(w) = words.next() {
+        if w == "--seed" {
+            return words.next()?.parse().ok();
+        }
+        if let Some(v) = w.strip_prefix("--seed=") {
+            return v.parse().ok();
+        }
+    }
+    None
+}
 
 pub fn run(args: Args) -> crate::Result<()> {
     if args.tasks.is_empty() {
@@ -322,19 +407,54 @@ pub fn train(
         progress.set_position(samples.min(args.samples));
         progress.set_message(progress_message(sps, tasks, &stats, &env, &diag));
         if cfg.checkpoint_interval > 0 && iteration % cfg.checkpoint_interval as u64 == 0 {
-            save_checkpoint(&learner, &scaler, &rng, samples, iteration, &ckpt_path)?;
+            save_checkpoint(
+                &learner,
+                &scaler,
+                &rng,
+                samples,
+                iteration,
+                cfg.seed,
+                command_line,
+                &ckpt_path,
+            )?;
+        }
+        if let Some(every) = args.snapshot_every.filter(|&e| e > 0) {
+            let rollout = (n * steps) as u64;
+            if samples / every > (samples - rollout) / every && samples < args.samples {
+                let path = args.out.join(format!("policy-at-{samples}.onnx"));
+                write_policy(
+                    &learner,
+                    setup,
+                    args.arch,
+                    samples,
+                    cfg.seed,
+                    command_line,
+                    &path,
+                )?;
+            }
         }
     }
     progress.finish();
-    save_checkpoint(&learner, &scaler, &rng, samples, iteration, &ckpt_path)?;
-    let net = learner.to_actor_network();
-    let meta = PolicyMetadata::new(
-        &net,
-        &setup.vehicle,
-        Provenance::now(args.arch.name(), samples, cfg.seed, command_line),
-    );
+    save_checkpoint(
+        &learner,
+        &scaler,
+        &rng,
+        samples,
+        iteration,
+        cfg.seed,
+        command_line,
+        &ckpt_path,
+    )?;
     let policy = args.out.join("policy.onnx");
-    export::write(&policy, &net, &meta)?;
+    write_policy(
+        &learner,
+        setup,
+        args.arch,
+        samples,
+        cfg.seed,
+        command_line,
+        &policy,
+    )?;
     Ok(Outcome {
         samples,
         wall_s: start.elapsed().as_secs_f64(),
@@ -358,12 +478,34 @@ pub fn new_learner(arch: Arch, setup: &Setup) -> crate::Result<Learner> {
     Ok(learner)
 }
 
+/// The learner's deployable actor, with its provenance, as a policy file at `path`.
+fn write_policy(
+    learner: &Learner,
+    setup: &Setup,
+    arch: Arch,
+    samples: u64,
+    seed: u64,
+    command_line: &str,
+    path: &Path,
+) -> crate::Result<()> {
+    let net = learner.to_actor_network();
+    let meta = PolicyMetadata::new(
+        &net,
+        &setup.vehicle,
+        Provenance::now(arch.name(), samples, seed, command_line),
+    );
+    export::write(path, &net, &meta)
+}
+
+#[allow(clippy::too_many_arguments)]
 fn save_checkpoint(
     learner: &Learner,
     scaler: &RewardScaler,
     rng: &Rng,
     samples: u64,
     iteration: u64,
+    seed: u64,
+    command_line: &str,
     path: &Path,
 ) -> crate::Result<()> {
     let tmp = path.with_extension("bin.tmp");
@@ -371,7 +513,7 @@ fn save_checkpoint(
         .checkpoint(
             Some(scaler),
             Some(rng),
-            json!({"samples": samples, "iteration": iteration}),
+            json!({"samples": samples, "iteration": iteration, "seed": seed, "command_line": command_line}),
         )
         .save(&tmp)?;
     std::fs::rename(&tmp, path)?;
