@@ -165,7 +165,9 @@ fn rotation_columns_are_column_major_for_a_yaw() {
 
 #[test]
 fn racing_reward_terms_for_fixed_states() {
-    let cfg = tasks().file.racing;
+    // The formulas with the paper's coefficients (the shipped file tunes some of them).
+    let mut cfg = tasks().file.racing;
+    cfg.perception = 0.025;
     let target = Vector3::new(5.0, 0.0, 2.0);
     let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0));
     s.omega = Vector3::new(3.0, 4.0, 0.0);
@@ -193,7 +195,8 @@ fn racing_reward_terms_for_fixed_states() {
 
 #[test]
 fn stabilize_reward_terms_for_fixed_states() {
-    let cfg = tasks().file.stabilize;
+    let mut cfg = tasks().file.stabilize;
+    (cfg.height, cfg.velocity) = (-2e-3, -4e-5);
     let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 3.0));
     s.q = UnitQuaternion::from_euler_angles(0.5, 0.0, 1.0);
     s.v = Vector3::new(3.0, 4.0, 0.0);
@@ -229,7 +232,8 @@ fn stabilize_reward_terms_for_fixed_states() {
 
 #[test]
 fn track_reward_terms_for_fixed_states() {
-    let cfg = tasks().file.track;
+    let mut cfg = tasks().file.track;
+    cfg.velocity = -2e-4;
     let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 3.0));
     s.v = Vector3::new(3.0, 0.0, 0.0);
     s.omega = Vector3::new(0.0, 0.0, 2.0);
