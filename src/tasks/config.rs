@@ -45,6 +45,13 @@ pub struct RacingConfig {
     pub body_rate: f64,
     pub gate_pass: f64,
     pub crash: f64,
+    /// Training only: the share of episodes that start on the track, in front of a random
+    /// gate, instead of in the start box (evaluation always starts in the box, SPEC 4).
+    pub track_start_share: f64,
+    /// Those starts lie this far in front of the gate, m (uniform in the range), moving
+    /// through it at up to `track_start_speed_mps`.
+    pub track_start_distance_m: [f64; 2],
+    pub track_start_speed_mps: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -186,6 +193,21 @@ impl Validate for TasksFile {
         c.range(&p, "episode_s", r.episode_s, 0.1, 600.0);
         c.range(&p, "gate_opening_m", r.gate_opening_m, 0.1, 20.0);
         c.range(&p, "gate_outer_m", r.gate_outer_m, 0.1, 30.0);
+        c.range(&p, "track_start_share", r.track_start_share, 0.0, 1.0);
+        for (i, d) in r.track_start_distance_m.iter().enumerate() {
+            c.range(&p, &format!("track_start_distance_m[{i}]"), *d, 0.0, 100.0);
+        }
+        if r.track_start_distance_m[0] > r.track_start_distance_m[1] {
+            c.fail(
+                &p,
+                "track_start_distance_m",
+                format!(
+                    "{:?} is not [low, high]; allowed: low <= high",
+                    r.track_start_distance_m
+                ),
+            );
+        }
+        c.range(&p, "track_start_speed_mps", r.track_start_speed_mps, 0.0, 50.0);
         if r.gate_outer_m < r.gate_opening_m {
             c.fail(
                 &p,

@@ -271,6 +271,30 @@ impl TaskEnv {
         let f = &cfg.file;
         let rng = &mut self.rng;
         match self.kind {
+            TaskKind::Racing
+                if self.protocol == Protocol::Training
+                    && !cfg.track.gates.is_empty()
+                    && rng.random::<f64>() < f.racing.track_start_share =>
+            {
+                let tr = &cfg.track;
+                let r = &f.racing;
+                let k = rng.random_range(0..tr.gates.len());
+                let g = &tr.gates[k];
+                let [near, far] = r.track_start_distance_m;
+                let back = uniform(rng, near, far);
+                let p = g.centre - g.normal * back;
+                let speed = uniform(rng, 0.0, r.track_start_speed_mps);
+                // laps count from this gate on (`passed` starts at 0)
+                self.ctx = TaskContext::Racing(RacingContext {
+                    track: tr.clone(),
+                    next: k,
+                    passed: 0,
+                });
+                let mut s = QuadState::at_rest(p);
+                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, g.yaw);
+                s.v = g.normal * speed;
+                s
+            }
             TaskKind::Racing => {
                 let tr = &cfg.track;
                 let mut p = tr.start_centre;
