@@ -105,6 +105,11 @@ fn setup(rate_hz: f64, trigger: &str, prio: i64, port: u16) -> PathBuf {
             ("fly.trigger", S(trigger.into())),
             ("fly.realtime_priority", toml::Value::Integer(prio)),
             ("fly.task", S("stabilize".into())),
+            // Each run its own operator socket (a developer's daemon may own the default).
+            (
+                "operator.socket",
+                S(dir.join("ctl.sock").display().to_string()),
+            ),
             ("fly.stabilize_entry_s", Float(0.0)),
             ("fly.takeoff_settle_s", Float(0.2)),
             ("fly.stream_before_mode_s", Float(0.2)),

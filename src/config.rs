@@ -222,6 +222,7 @@ pub struct ProgramFile {
     pub sitl: crate::sitl::SitlConfig,
     pub fly: crate::fly::config::FlyConfig,
     pub safety: crate::fly::safety::SafetyConfig,
+    pub operator: crate::operator::config::OperatorConfig,
 }
 
 impl Validate for ProgramFile {
@@ -230,6 +231,7 @@ impl Validate for ProgramFile {
         self.sitl.validate(c, &join_key(prefix, "sitl"));
         self.fly.validate(c, &join_key(prefix, "fly"));
         self.safety.validate(c, &join_key(prefix, "safety"));
+        self.operator.validate(c, &join_key(prefix, "operator"));
     }
 }
 

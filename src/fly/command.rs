@@ -8,6 +8,10 @@
 //! "busy"), so nothing ever waits on the control thread. A kill does not queue at all: it also
 //! raises an atomic flag that the loop reads first thing every tick, so it cannot be lost
 //! behind a full queue.
+//!
+//! Every command travels with who sent it ([`Caller`]: the operator socket's peer credentials,
+//! a signal, or the in-process API) and an optional short reason, both inline so the loop logs
+//! them without allocating.
 
 use crate::tasks::TaskKind;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -32,39 +36,125 @@ pub enum Command {
     Velocity([f64; 3]),
     /// Stabilize task's target height, world ENU z, m.
     Height(f64),
+    /// Switch to racing with gate `n` (0-based index into the track) as the next gate.
+    RaceFrom(u16),
     /// SIGINT/SIGTERM: hover, land, disarm, exit.
     Shutdown,
+}
+
+/// Who sent a command (logged with it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Caller {
+    /// The in-process API ([`super::Daemon::send`]).
+    Process,
+    /// SIGINT / SIGTERM.
+    Signal,
+    /// A client of the operator socket, by its peer credentials (SO_PEERCRED).
+    Peer { uid: u32, gid: u32, pid: i32 },
+}
+
+impl std::fmt::Display for Caller {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Caller::Process => f.write_str("in-process"),
+            Caller::Signal => f.write_str("signal"),
+            Caller::Peer { uid, gid, pid } => write!(f, "uid {uid} gid {gid} pid {pid}"),
+        }
+    }
+}
+
+/// Longest reason a command carries, bytes (longer ones are cut at a char boundary).
+pub const NOTE_BYTES: usize = 64;
+
+/// A short text kept inline, so a command stays `Copy` and the loop never allocates for it.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct Note {
+    bytes: [u8; NOTE_BYTES],
+    len: u8,
+}
+
+impl Note {
+    pub const EMPTY: Note = Note {
+        bytes: [0; NOTE_BYTES],
+        len: 0,
+    };
+
+    /// `s`, cut to [`NOTE_BYTES`] at a char boundary.
+    pub fn new(s: &str) -> Note {
+        let mut end = s.len().min(NOTE_BYTES);
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut n = Note::EMPTY;
+        n.bytes[..end].copy_from_slice(&s.as_bytes()[..end]);
+        n.len = end as u8;
+        n
+    }
+
+    pub fn as_str(&self) -> &str {
+        // Always cut at a char boundary of a `&str`, so valid UTF-8.
+        std::str::from_utf8(&self.bytes[..self.len as usize]).unwrap_or("")
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+impl std::fmt::Debug for Note {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:?}", self.as_str())
+    }
+}
+
+/// A command as the loop receives it: what, from whom, why.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Envelope {
+    pub command: Command,
+    pub caller: Caller,
+    pub reason: Note,
 }
 
 /// Where commands come from (all senders are equal; the loop sees one stream).
 #[derive(Clone)]
 pub struct CommandSender {
-    tx: SyncSender<Command>,
+    tx: SyncSender<Envelope>,
     kill: Arc<AtomicBool>,
 }
 
 impl CommandSender {
-    /// Queue `c`; `Err(c)` if the loop's queue is full or the loop has ended. A kill is also
-    /// latched in the kill flag, so it takes effect even when this returns `Err`.
+    /// Queue `c` from the in-process API; `Err(c)` if the loop's queue is full or the loop has
+    /// ended. A kill is also latched in the kill flag, so it takes effect even when this
+    /// returns `Err`.
     pub fn send(&self, c: Command) -> Result<(), Command> {
+        self.send_from(c, Caller::Process, Note::EMPTY)
+    }
+
+    /// [`Self::send`] with the caller and reason the loop logs.
+    pub fn send_from(&self, c: Command, caller: Caller, reason: Note) -> Result<(), Command> {
         if c == Command::Kill {
             self.kill.store(true, Ordering::Release);
         }
-        self.tx.try_send(c).map_err(|e| match e {
-            TrySendError::Full(c) | TrySendError::Disconnected(c) => c,
+        let e = Envelope {
+            command: c,
+            caller,
+            reason,
+        };
+        self.tx.try_send(e).map_err(|e| match e {
+            TrySendError::Full(e) | TrySendError::Disconnected(e) => e.command,
         })
     }
 }
 
 /// The loop's end: drained every tick.
 pub struct CommandReceiver {
-    rx: Receiver<Command>,
+    rx: Receiver<Envelope>,
     kill: Arc<AtomicBool>,
 }
 
 impl CommandReceiver {
     /// The next queued command, if any. Never blocks.
-    pub fn next(&self) -> Option<Command> {
+    pub fn next(&self) -> Option<Envelope> {
         self.rx.try_recv().ok()
     }
 
@@ -104,6 +194,12 @@ pub struct Status {
     /// Newest state-arrival-to-setpoint latency, µs.
     pub last_latency_us: f64,
     pub position: [f64; 3],
+    /// Stabilize's target height z_d (world ENU z, m), kept across task switches.
+    pub z_d: f64,
+    /// Track's reference velocity v_d (world ENU, m/s) while the track task is selected.
+    pub v_d: [f64; 3],
+    /// Racing's next gate, 1-based (0 when not racing).
+    pub next_gate: u16,
     /// The flight has ended (the loop exits).
     pub done: bool,
 }
@@ -120,10 +216,28 @@ mod tests {
         assert!(!rx.killed());
         assert_eq!(tx.send(Command::Kill), Err(Command::Kill));
         assert!(rx.killed(), "a kill gets through a full queue");
-        assert_eq!(rx.next(), Some(Command::Hover));
-        assert_eq!(rx.next(), Some(Command::Height(3.0)));
-        assert_eq!(rx.next(), None);
-        tx.send(Command::Kill).unwrap();
-        assert_eq!(rx.next(), Some(Command::Kill));
+        let next = || rx.next().map(|e| e.command);
+        assert_eq!(next(), Some(Command::Hover));
+        assert_eq!(next(), Some(Command::Height(3.0)));
+        assert_eq!(next(), None);
+        let who = Caller::Peer {
+            uid: 1000,
+            gid: 100,
+            pid: 42,
+        };
+        tx.send_from(Command::Kill, who, Note::new("gusts"))
+            .unwrap();
+        let e = rx.next().unwrap();
+        assert_eq!((e.command, e.caller), (Command::Kill, who));
+        assert_eq!(e.reason.as_str(), "gusts");
+    }
+
+    #[test]
+    fn a_note_is_cut_at_a_char_boundary() {
+        let long = "é".repeat(40); // 80 bytes
+        let n = Note::new(&long);
+        assert_eq!(n.as_str().len(), NOTE_BYTES);
+        assert!(long.starts_with(n.as_str()));
+        assert!(Note::new("").is_empty());
     }
 }

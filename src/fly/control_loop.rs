@@ -22,6 +22,8 @@ pub struct LoopIo {
     pub setpoints: mpsc::Sender<Setpoint>,
     pub requests: mpsc::Sender<Request>,
     pub status: latest::Writer<Status>,
+    /// The same status for the operator socket's server.
+    pub operator_status: latest::Writer<Status>,
     pub commands: CommandReceiver,
     pub log: TickSender,
 }
@@ -105,8 +107,9 @@ pub fn run(
             rec.latency_us = ((handed_t - s.t) * 1e6) as f32;
         }
         io.log.tick(rec);
-        io.status
-            .publish(pilot.status(inputs.flight_t, &autopilot, rate_hz));
+        let status = pilot.status(inputs.flight_t, &autopilot, rate_hz);
+        io.status.publish(status);
+        io.operator_status.publish(status);
         if ticker.overran(Instant::now()) {
             consecutive = consecutive.saturating_add(1);
             stats.overruns += 1;

@@ -12,8 +12,8 @@
 //! - [`io`]: the tokio task that owns the sockets; [`commander`] its acknowledged commands;
 //!   [`profile`] what PX4 and ArduPilot differ in.
 //! - [`latest`]: the lock-free hand-off of newest values between the two sides.
-//! - [`command`]: the operator seam (issue 8's socket plugs in here), [`metrics`] the task's
-//!   figures, [`config`] `[fly]`.
+//! - [`command`]: the operator seam, fed by the operator socket ([`crate::operator`], started
+//!   here when `[operator] enabled`), [`metrics`] the task's figures, [`config`] `[fly]`.
 
 pub mod clock;
 pub mod command;
@@ -203,6 +203,8 @@ fn task_controller(l: &Loaded) -> crate::Result<(Box<dyn Controller>, f64, Strin
 
 /// A running daemon's handles (for tests and the operator socket).
 pub struct Daemon {
+    /// The operator socket (`[operator] enabled`), stopped when the flight ends.
+    operator: Option<crate::operator::server::Server>,
     pub commands: CommandSender,
     pub status: latest::Reader<Status>,
     pub log_path: PathBuf,
@@ -227,6 +229,12 @@ pub struct Report {
 pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let epoch = Instant::now();
     let (task_ctl, rate_hz, what) = task_controller(&l)?;
+    // Before anything else opens: a second daemon on the same socket is refused here.
+    let operator_socket = if l.program.operator.enabled {
+        Some(crate::operator::server::bind(&l.program.operator)?)
+    } else {
+        None
+    };
     let f = l.program.fly.clone();
     let params = l.vehicle.params();
     let map = l.vehicle.action_map();
@@ -256,7 +264,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let (state_w, state_r) = latest::channel::<Option<crate::physics::QuadState>>(None);
     let (ap_w, ap_r) = latest::channel(AutopilotStatus::UNKNOWN);
     let (rep_w, rep_r) = latest::channel(pilot::CommandReport::NONE);
-    let (status_w, status_r) = latest::channel(Status {
+    let status0 = Status {
         t: 0.0,
         task: f.task,
         phase: "connecting",
@@ -267,8 +275,14 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         loop_rate_hz: 0.0,
         last_latency_us: 0.0,
         position: [0.0; 3],
+        z_d: 0.0,
+        v_d: [0.0; 3],
+        next_gate: 0,
         done: false,
-    });
+    };
+    let (status_w, status_r) = latest::channel(status0);
+    // The operator socket's own copy of the status (a triple buffer has one reader).
+    let (op_status_w, op_status_r) = latest::channel(status0);
     let (sp_tx, sp_rx) = tokio::sync::mpsc::channel(8);
     let (req_tx, req_rx) = tokio::sync::mpsc::channel(16);
     let (cmd_tx, cmd_rx) = command::channel(32);
@@ -368,6 +382,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         setpoints: sp_tx,
         requests: req_tx,
         status: status_w,
+        operator_status: op_status_w,
         commands: cmd_rx,
         log: ticks,
     };
@@ -406,7 +421,40 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
             }
             (ending, stats)
         })?;
+    let operator = match operator_socket {
+        Some(bound) => {
+            let t = &l.tasks.file.track.curriculum;
+            let setup = crate::operator::server::ServerSetup {
+                cfg: l.program.operator.clone(),
+                limits: crate::operator::protocol::Limits {
+                    velocity_max_mps: [t.max_xy_mps, t.max_xy_mps, t.max_z_mps],
+                    height_range_m: l.program.operator.height_range_m,
+                    gates: l.tasks.track.len(),
+                    max_watch_hz: l.program.operator.max_watch_hz,
+                },
+                commands: cmd_tx.clone(),
+                status: op_status_r,
+                log: log.events.clone(),
+            };
+            if bound.replaced_stale {
+                log.events.event(&format!(
+                    "operator socket: replacing the stale operator socket {} (no daemon behind it)",
+                    l.program.operator.socket
+                ));
+            }
+            let server = crate::operator::server::spawn(bound, setup)?;
+            log.events.event(&format!(
+                "operator socket {} (mode {:#o})",
+                server.path().display(),
+                l.program.operator.mode
+            ));
+            tracing::info!("operator socket {}", server.path().display());
+            Some(server)
+        }
+        None => None,
+    };
     Ok(Daemon {
+        operator,
         commands: cmd_tx,
         status: status_r,
         log_path,
@@ -436,6 +484,9 @@ impl Daemon {
             .control
             .join()
             .map_err(|_| anyhow::anyhow!("the control thread panicked"))?;
+        if let Some(op) = self.operator {
+            op.stop();
+        }
         let _ = self.stop.send(true);
         let io_stats = self
             .io
@@ -558,7 +609,7 @@ fn spawn_signal_handler(tx: CommandSender) -> crate::Result<SignalHandler> {
                     count += 1;
                     if count == 1 {
                         eprintln!("signal: hovering, then landing and disarming (signal again does not skip the landing)");
-                        let _ = tx.send(Command::Shutdown);
+                        let _ = tx.send_from(Command::Shutdown, command::Caller::Signal, command::Note::EMPTY);
                     } else {
                         eprintln!("signal: already landing");
                     }

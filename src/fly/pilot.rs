@@ -13,7 +13,7 @@
 //! Nothing here allocates, blocks or panics per tick (events are formatted into inline
 //! buffers); the control thread ([`super::control_loop`]) only adds timing around it.
 
-use super::command::{Command, CommandReceiver, Status};
+use super::command::{Command, CommandReceiver, Envelope, Status};
 use super::config::{ControllerKind, FlyConfig};
 use super::metrics::FlightMetrics;
 use super::profile::{AutopilotStatus, Profile};
@@ -217,6 +217,10 @@ pub struct Pilot {
     task: TaskContext,
     /// Reference generator of the track task (`None` when the operator set v_d).
     reference: Option<VelocityReference>,
+    /// The operator's v_d (`vel`), kept across task switches; `None`: the configured walk.
+    operator_v_d: Option<Vector3<f64>>,
+    /// Racing's first gate at the next task start (the operator's `race --gate`), 0-based.
+    race_from: usize,
     rng: StdRng,
     a_prev: [f32; 4],
     /// Start position on the ground (takeoff origin).
@@ -250,6 +254,8 @@ impl Pilot {
             phase: Phase::Connecting,
             task,
             reference: None,
+            operator_v_d: None,
+            race_from: 0,
             rng: StdRng::seed_from_u64(seed),
             a_prev: [0.0; 4],
             origin: None,
@@ -300,6 +306,12 @@ impl Pilot {
             loop_rate_hz,
             last_latency_us: self.record.latency_us as f64,
             position: self.record.p,
+            z_d: self.z_d,
+            v_d: self.task_v_d().into(),
+            next_gate: match &self.task {
+                TaskContext::Racing(rc) => (rc.next + 1) as u16,
+                _ => 0,
+            },
             done: self.phase == Phase::Done,
         }
     }
@@ -330,10 +342,16 @@ impl Pilot {
 
     fn start_task(&mut self, t: f64, state: &QuadState, log: &mut TickSender) {
         let kind = self.task.kind();
-        self.task = context_for(kind, &self.s.track, self.z_d, Vector3::zeros());
+        let v_d = self.operator_v_d.unwrap_or_else(Vector3::zeros);
+        self.task = context_for(kind, &self.s.track, self.z_d, v_d);
+        if let TaskContext::Racing(rc) = &mut self.task {
+            rc.next = self.race_from % rc.track.len().max(1);
+        }
+        self.race_from = 0;
         if kind == TaskKind::Track {
             let [xy, z] = self.s.cfg.track_speed_mps;
-            self.reference = (xy > 0.0 || z > 0.0).then(|| {
+            let walk = self.operator_v_d.is_none() && (xy > 0.0 || z > 0.0);
+            self.reference = walk.then(|| {
                 VelocityReference::new(
                     ReferenceLimits {
                         speed_xy: xy,
@@ -392,8 +410,8 @@ impl Pilot {
 
         // Operator commands and signals.
         let kill = cmds.killed();
-        while let Some(c) = cmds.next() {
-            self.operator(c, t, state.as_ref(), log);
+        while let Some(e) = cmds.next() {
+            self.operator(e, t, state.as_ref(), log);
         }
 
         let mut evidence = Evidence {
@@ -888,16 +906,20 @@ impl Pilot {
         }
     }
 
-    fn operator(&mut self, c: Command, t: f64, state: Option<&QuadState>, log: &mut TickSender) {
-        log.event(t, format_args!("operator: {c:?}"));
+    fn operator(&mut self, e: Envelope, t: f64, state: Option<&QuadState>, log: &mut TickSender) {
+        let c = e.command;
+        if e.reason.is_empty() {
+            log.event(t, format_args!("operator: {c:?} from {}", e.caller));
+        } else {
+            log.event(
+                t,
+                format_args!("operator: {c:?} from {} ({})", e.caller, e.reason.as_str()),
+            );
+        }
         match c {
-            Command::Task(kind) => {
-                self.task = context_for(kind, &self.s.track, self.z_d, self.task_v_d());
-                if matches!(self.phase, Phase::Task { .. }) {
-                    if let Some(s) = state {
-                        self.start_task(t, s, log);
-                    }
-                }
+            Command::Task(kind) => self.switch_task(kind, 0, t, state, log),
+            Command::RaceFrom(gate) => {
+                self.switch_task(TaskKind::Racing, gate as usize, t, state, log)
             }
             Command::Hover => {
                 self.s.gate.request(Authority::Hover);
@@ -932,6 +954,7 @@ impl Pilot {
             }
             Command::Velocity(v) => {
                 self.reference = None;
+                self.operator_v_d = Some(Vector3::from(v));
                 if let TaskContext::Track { v_d } = &mut self.task {
                     *v_d = Vector3::from(v);
                 }
@@ -948,6 +971,26 @@ impl Pilot {
                     self.s.gate.request(Authority::Hover);
                     self.shutdown_land_at = Some(t + self.s.cfg.shutdown_hover_s);
                 }
+            }
+        }
+    }
+
+    /// A task switch takes effect in this very tick when the task is flying (the controller
+    /// runs after the commands with the new context and the same a_prev, so the thrust moves
+    /// only as the controller moves it); otherwise when the task phase starts.
+    fn switch_task(
+        &mut self,
+        kind: TaskKind,
+        gate: usize,
+        t: f64,
+        state: Option<&QuadState>,
+        log: &mut TickSender,
+    ) {
+        self.race_from = gate;
+        self.task = context_for(kind, &self.s.track, self.z_d, self.task_v_d());
+        if matches!(self.phase, Phase::Task { .. }) {
+            if let Some(s) = state {
+                self.start_task(t, s, log);
             }
         }
     }

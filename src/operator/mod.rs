@@ -1,13 +1,17 @@
-//! Operator control over a local socket, and its client `quadpilot ctl`.
+//! Operator control of a flying daemon over a local socket, and its client `quadpilot ctl`.
+//!
+//! - [`protocol`]: the line-delimited JSON wire format as pure functions on bytes (framing,
+//!   parsing with errors that name the field and the allowed values, answers).
+//! - [`server`]: the daemon's end, a Unix domain socket on a thread of its own, bounded in every
+//!   direction, feeding the control loop's non-blocking command seam ([`crate::fly::command`]).
+//! - [`client`]: `quadpilot ctl`, a thin client of the same protocol.
+//! - [`config`]: `[operator]` of `config/quadpilot.toml`.
+//!
+//! docs/OPERATOR.md describes the protocol for users and scripts.
 
-/// Command-line arguments of `quadpilot ctl`.
-#[derive(Debug, clap::Args)]
-pub struct Args {
-    /// (not built yet)
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
-}
+pub mod client;
+pub mod config;
+pub mod protocol;
+pub mod server;
 
-pub fn run(_args: Args) -> crate::Result<()> {
-    crate::not_built("ctl", "8")
-}
+pub use client::{run, Args};

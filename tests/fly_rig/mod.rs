@@ -439,6 +439,13 @@ impl Flight {
         .set("quadpilot.toml", "fly.takeoff_settle_s", "0.5")
         .set("quadpilot.toml", "fly.hover_timeout_s", "1.0")
         .set("quadpilot.toml", "fly.handover_wait_s", "20.0");
+        // Each daemon its own operator socket (tests fly side by side).
+        let sock = cfg.path("ctl.sock");
+        cfg.set(
+            "quadpilot.toml",
+            "operator.socket",
+            &format!("\"{}\"", sock.display()),
+        );
         Flight {
             cfg,
             daemon_port,
@@ -488,6 +495,11 @@ impl Flight {
 
     pub fn log_path(&self) -> std::path::PathBuf {
         self.cfg.path("flight.csv")
+    }
+
+    /// The daemon's operator socket.
+    pub fn socket(&self) -> std::path::PathBuf {
+        self.cfg.path("ctl.sock")
     }
 
     /// Run the daemon to its end against a SITL sending straight to it; the flight log, the
