@@ -8,6 +8,7 @@
 //! - [`vehicle`]: physics plus ground contact, crash detection and airframe faults.
 //! - [`core`]: one deterministic step: setpoints in, physics, telemetry and truth log out.
 //! - [`server`]: sockets and the clock.
+//! - [`scenario`]: `quadpilot sitl run`, the regression flights of `sitl/scenarios/`.
 //!
 //! Clock. `lockstep`: simulated time advances exactly one control period (`action.
 //! control_rate_hz` of `quadrotor.toml`, 20 ms) per SET_ATTITUDE_TARGET received — a lost one
@@ -26,6 +27,7 @@
 pub mod autopilot;
 pub mod core;
 pub mod fc_control;
+pub mod scenario;
 pub mod server;
 mod settings;
 pub mod vehicle;
@@ -43,9 +45,12 @@ use std::io::Write;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-/// Command-line arguments of `quadpilot sitl`.
+/// Command-line arguments of `quadpilot sitl`: the emulator's flags, or `run` and scenarios.
 #[derive(Debug, Clone, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct Args {
+    #[command(subcommand)]
+    pub command: Option<SitlCommand>,
     /// Program file ([sitl] section).
     #[arg(long, default_value = "config/quadpilot.toml")]
     pub config: PathBuf,
@@ -89,6 +94,14 @@ pub struct Args {
     /// Stop after this many simulated seconds (the truth log is flushed).
     #[arg(long)]
     pub duration_s: Option<f64>,
+}
+
+/// What `quadpilot sitl` does besides emulating.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum SitlCommand {
+    /// Fly regression scenarios (sitl/scenarios/*.toml) with the daemon and the emulator as
+    /// real processes, and print a verdict per threshold.
+    Run(scenario::RunArgs),
 }
 
 fn parse_profile(s: &str) -> Result<AutopilotKind, String> {
@@ -194,6 +207,9 @@ fn describe_faults(f: &FaultConfig) -> String {
 }
 
 pub fn run(args: Args) -> crate::Result<()> {
+    if let Some(SitlCommand::Run(a)) = args.command {
+        return scenario::run_cli(a);
+    }
     let (cfg, vehicle_file) = resolve_config(&args)?;
     let bind: SocketAddr = cfg.bind.parse().context("sitl.bind")?;
     let peers: Vec<SocketAddr> = cfg

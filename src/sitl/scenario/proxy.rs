@@ -1,0 +1,235 @@
+//! The link between the emulator and the daemon in a scenario: a UDP relay on loopback that
+//! reads every MAVLink frame the autopilot sends (its clock, armed state and height: what the
+//! runner times injections and operator steps by, and how it sees the autopilot land after the
+//! daemon is gone) and can drop the state messages or cut the link on cue. One thread per
+//! direction, each blocked in `recv`, so the relay adds no polling delay to a lockstep step.
+//!
+//! Cues are kept in simulated time by the relay itself: a [`Cue`] takes effect on the first
+//! frame stamped at or after its time (a link change from that frame on, exactly), and the
+//! runner is told at once through a channel (for what it does itself: a kill, an operator
+//! command), so a lockstep flight that runs 30 times faster than the wall clock still gets its
+//! faults on time.
+
+use crate::link::codec::{decode_one, Step};
+use crate::link::mavlink_map::parse_heartbeat;
+use mavlink::dialects::common::MavMessage;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// What the relay does to traffic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum LinkMode {
+    Pass = 0,
+    /// Drop the autopilot's state messages (heartbeats and command answers pass).
+    DropState = 1,
+    /// Drop everything, both ways.
+    Cut = 2,
+}
+
+/// What the relay has seen of the autopilot (also while not forwarding it).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Observed {
+    /// The emulator's clock, s (SYSTEM_TIME and the telemetry's time_boot_ms).
+    pub sim_t: f64,
+    pub armed: bool,
+    /// Armed at some point.
+    pub armed_ever: bool,
+    pub heartbeats: u64,
+    /// Height, world ENU z, m.
+    pub z: f64,
+    /// Wall time of the last frame from the autopilot.
+    pub last_frame: Option<Instant>,
+}
+
+/// Something due at a simulated time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cue {
+    pub at_s: f64,
+    /// The link changes to this when the cue is due (`None`: only the runner acts).
+    pub link: Option<LinkMode>,
+    /// The runner's index for it, sent back with the simulated time it fell due at.
+    pub id: usize,
+}
+
+fn is_state(m: &MavMessage) -> bool {
+    matches!(
+        m,
+        MavMessage::ODOMETRY(_)
+            | MavMessage::LOCAL_POSITION_NED(_)
+            | MavMessage::ATTITUDE_QUATERNION(_)
+            | MavMessage::ATTITUDE(_)
+            | MavMessage::HIGHRES_IMU(_)
+    )
+}
+
+fn observe(o: &mut Observed, m: &MavMessage) {
+    let ms = match m {
+        MavMessage::HEARTBEAT(h) => {
+            if let Some(v) = parse_heartbeat(h) {
+                o.armed = v.armed;
+                o.armed_ever |= v.armed;
+                o.heartbeats += 1;
+            }
+            None
+        }
+        MavMessage::SYSTEM_TIME(s) => Some(s.time_boot_ms),
+        MavMessage::LOCAL_POSITION_NED(p) => {
+            o.z = -(p.z as f64);
+            Some(p.time_boot_ms)
+        }
+        MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),
+        _ => None,
+    };
+    if let Some(ms) = ms {
+        o.sim_t = o.sim_t.max(ms as f64 * 1e-3);
+    }
+    o.last_frame = Some(Instant::now());
+}
+
+/// The relay. The emulator sends to [`LinkProxy::sitl_side`]; the daemon listens on the port
+/// given to [`LinkProxy::start`] and is answered from the other socket.
+pub struct LinkProxy {
+    sitl_side: SocketAddr,
+    stop: Arc<AtomicBool>,
+    observed: Arc<Mutex<Observed>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl LinkProxy {
+    /// Relay to the daemon listening on `daemon`; `cues` (in any order) fall due on the
+    /// emulator's clock and are reported on the returned channel as `(id, simulated time)`.
+    pub fn start(
+        daemon: SocketAddr,
+        mut cues: Vec<Cue>,
+    ) -> std::io::Result<(LinkProxy, Receiver<(usize, f64)>)> {
+        // Latest first, so the next one due is popped off the end.
+        cues.sort_by(|a, b| b.at_s.total_cmp(&a.at_s));
+        let (due_tx, due_rx): (Sender<(usize, f64)>, _) = channel();
+        let to_sitl = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
+        let to_daemon = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
+        // The timeouts only bound how long a thread takes to notice `stop`.
+        for s in [&to_sitl, &to_daemon] {
+            s.set_read_timeout(Some(Duration::from_millis(100)))?;
+        }
+        let sitl_side = to_sitl.local_addr()?;
+        let mode = Arc::new(AtomicU8::new(LinkMode::Pass as u8));
+        let stop = Arc::new(AtomicBool::new(false));
+        let observed = Arc::new(Mutex::new(Observed::default()));
+        // The emulator's address, learned from its first datagram (it binds port 0).
+        let sitl_addr: Arc<Mutex<Option<SocketAddr>>> = Arc::new(Mutex::new(None));
+
+        let down = {
+            let (a, b) = (to_sitl.clone(), to_daemon.clone());
+            let (mode, stop, observed, sitl_addr) = (
+                mode.clone(),
+                stop.clone(),
+                observed.clone(),
+                sitl_addr.clone(),
+            );
+            std::thread::Builder::new()
+                .name("scenario-link-down".into())
+                .spawn(move || {
+                    let mut buf = vec![0u8; 65536];
+                    let mut out = Vec::with_capacity(4096);
+                    while !stop.load(Ordering::Relaxed) {
+                        let Ok((n, from)) = a.recv_from(&mut buf) else {
+                            continue;
+                        };
+                        if let Ok(mut s) = sitl_addr.lock() {
+                            s.get_or_insert(from);
+                        }
+                        let mut m = mode.load(Ordering::Relaxed);
+                        out.clear();
+                        let mut at = 0;
+                        while at < n {
+                            match decode_one(&buf[at..n]) {
+                                Step::Frame(f, used) => {
+                                    let sim_t = match observed.lock() {
+                                        Ok(mut o) => {
+                                            observe(&mut o, &f.msg);
+                                            o.sim_t
+                                        }
+                                        Err(_) => 0.0,
+                                    };
+                                    while cues.last().is_some_and(|c| sim_t >= c.at_s) {
+                                        let c = cues.pop().expect("checked");
+                                        if let Some(l) = c.link {
+                                            mode.store(l as u8, Ordering::Relaxed);
+                                            m = l as u8;
+                                        }
+                                        let _ = due_tx.send((c.id, sim_t));
+                                    }
+                                    let forward = match m {
+                                        0 => true,
+                                        1 => !is_state(&f.msg),
+                                        _ => false,
+                                    };
+                                    if forward {
+                                        out.extend_from_slice(&buf[at..at + used]);
+                                    }
+                                    at += used;
+                                }
+                                Step::Bad(_, used) => at += used.max(1),
+                                Step::NeedMore { .. } => break,
+                            }
+                        }
+                        if !out.is_empty() {
+                            let _ = b.send_to(&out, daemon);
+                        }
+                    }
+                })?
+        };
+        let up = {
+            let (a, b) = (to_sitl, to_daemon);
+            let stop = stop.clone();
+            std::thread::Builder::new()
+                .name("scenario-link-up".into())
+                .spawn(move || {
+                    let mut buf = vec![0u8; 65536];
+                    while !stop.load(Ordering::Relaxed) {
+                        let Ok(n) = b.recv(&mut buf) else {
+                            continue;
+                        };
+                        if mode.load(Ordering::Relaxed) == LinkMode::Cut as u8 {
+                            continue;
+                        }
+                        let to = sitl_addr.lock().ok().and_then(|s| *s);
+                        if let Some(to) = to {
+                            let _ = a.send_to(&buf[..n], to);
+                        }
+                    }
+                })?
+        };
+        Ok((
+            LinkProxy {
+                sitl_side,
+                stop,
+                observed,
+                threads: vec![down, up],
+            },
+            due_rx,
+        ))
+    }
+
+    /// Where the emulator should send its telemetry.
+    pub fn sitl_side(&self) -> SocketAddr {
+        self.sitl_side
+    }
+
+    pub fn observed(&self) -> Observed {
+        self.observed.lock().map(|o| *o).unwrap_or_default()
+    }
+}
+
+impl Drop for LinkProxy {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}

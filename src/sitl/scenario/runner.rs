@@ -1,0 +1,517 @@
+//! One scenario flown for real: a config folder written from the scenario, `quadpilot sitl`
+//! and `quadpilot fly` started as child processes of the given executable, the link between
+//! them relayed through [`LinkProxy`] (which also tells the runner the emulator's clock), the
+//! injections and operator steps fired at their simulated times, the autopilot watched until
+//! it has landed and disarmed, then the logs measured and the flight log plotted. Every wait
+//! has a deadline and children are killed when the runner is done with them.
+
+use super::format::{FaultKind, Outcome, ResolvedController, Scenario};
+use super::measure::{self, Check, Report, Truth};
+use super::proxy::{Cue, LinkMode, LinkProxy};
+use crate::config::ProgramFile;
+use crate::fly::clock::Trigger;
+use crate::fly::command::Command as OperatorCommand;
+use crate::fly::config::ControllerKind;
+use crate::fly::source::SourceKind;
+use crate::sitl::ClockMode;
+use anyhow::Context;
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// How the runner runs.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The `quadpilot` executable both processes are started from.
+    pub exe: PathBuf,
+    /// Each scenario writes into `out/NAME/` (emptied first).
+    pub out: PathBuf,
+    /// Draw the flight log to PNG.
+    pub plot: bool,
+}
+
+/// After the daemon is gone, how long the autopilot may take to land and disarm by itself.
+const SETTLE_LIMIT: Duration = Duration::from_secs(60);
+
+/// TODO(issue 8): send `cmd` to the daemon's operator socket at `socket` in its line-delimited
+/// JSON protocol and return the daemon's reply line. The socket is being built on the
+/// `operator` branch (src/operator/); until it is merged this refuses, and scenarios with
+/// `[[operator]]` steps are skipped by [`operator_client_ready`].
+pub fn send_operator_command(socket: &Path, cmd: &OperatorCommand) -> crate::Result<String> {
+    anyhow::bail!(
+        "cannot send {cmd:?} to {}: the operator socket is not built yet (issue 8)",
+        socket.display()
+    )
+}
+
+/// Whether `[[operator]]` steps can be flown. TODO(issue 8): return `Ok(())` once
+/// [`send_operator_command`] speaks the protocol, and set the daemon's socket path to
+/// `operator.sock` in the run's folder in [`write_config`].
+pub fn operator_client_ready() -> Result<(), String> {
+    Err("operator socket not built (issue 8); its [[operator]] steps need it".into())
+}
+
+/// A child process, SIGKILLed on drop unless it already exited.
+struct Proc {
+    child: Child,
+}
+
+impl Proc {
+    fn spawn(exe: &Path, args: &[String], out: &Path) -> crate::Result<Proc> {
+        let f =
+            std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
+        let child = std::process::Command::new(exe)
+            .args(args)
+            .env("QUADPILOT_LOG", "info")
+            // Plain text in the log files.
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(f.try_clone()?)
+            .stderr(f)
+            .spawn()
+            .with_context(|| format!("starting {} {}", exe.display(), args[0]))?;
+        Ok(Proc { child })
+    }
+
+    fn exited(&mut self) -> Option<ExitStatus> {
+        self.child.try_wait().ok().flatten()
+    }
+
+    fn kill(&mut self) -> Option<ExitStatus> {
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+
+    /// SIGTERM (the emulator flushes its truth log), then SIGKILL after `limit`.
+    fn terminate(&mut self, limit: Duration) {
+        if self.exited().is_some() {
+            return;
+        }
+        if let Ok(pid) = i32::try_from(self.child.id()) {
+            // SAFETY: kill(2) on our own child's pid; no memory is involved.
+            unsafe {
+                libc::kill(pid, libc::SIGTERM);
+            }
+        }
+        let end = Instant::now() + limit;
+        while Instant::now() < end {
+            if self.exited().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        self.kill();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.exited().is_none() {
+            self.kill();
+        }
+    }
+}
+
+/// A free UDP port on loopback (bound and released; the daemon must be told a fixed port).
+fn free_port() -> std::io::Result<u16> {
+    Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// The run's program file: the scenario's, with the runner's addresses and the scenario's own
+/// keys set.
+fn program_for_run(s: &Scenario, daemon: u16, vicon: u16, proxy: SocketAddr) -> ProgramFile {
+    let f = &s.file;
+    let mut p = s.program.clone();
+    p.link.connection = format!("udpin:127.0.0.1:{daemon}");
+    p.link.autopilot = f.sitl.profile;
+    p.link.vicon.listen = format!("127.0.0.1:{vicon}");
+    p.sitl.profile = f.sitl.profile;
+    p.sitl.clock = f.sitl.clock;
+    p.sitl.seed = f.sitl.seed;
+    p.sitl.start_xy_m = f.vehicle.start_xy_m;
+    p.sitl.start_yaw_deg = f.vehicle.start_yaw_deg;
+    p.sitl.bind = "127.0.0.1:0".into();
+    p.sitl.peers = vec![proxy.to_string()];
+    p.sitl.log_path = None;
+    if p.fly.state_source == SourceKind::Vicon {
+        p.sitl.vicon.target = format!("127.0.0.1:{vicon}");
+    } else {
+        p.sitl.vicon.rate_hz = 0.0;
+    }
+    p.fly.trigger = match f.sitl.clock {
+        ClockMode::Lockstep => Trigger::Lockstep,
+        ClockMode::Realtime => Trigger::Clock,
+    };
+    match &s.controller {
+        ResolvedController::Classical => p.fly.controller = ControllerKind::Classical,
+        ResolvedController::Policy(path) => {
+            p.fly.controller = ControllerKind::Policy;
+            p.fly.policy = path.display().to_string();
+        }
+    }
+    p.fly.task = f.flight.task;
+    p.fly.task_duration_s = f.flight.duration_s;
+    p.fly.racing_laps = f.flight.racing_laps;
+    p
+}
+
+/// Write the run's config folder (program, vehicle, tasks with the scenario's track, classical
+/// controller); returns the program file's path.
+fn write_config(s: &Scenario, dir: &Path, program: &ProgramFile) -> crate::Result<PathBuf> {
+    let cfg = dir.join("config");
+    std::fs::create_dir_all(&cfg)?;
+    let src = crate::config::default_config_dir();
+    let program_path = cfg.join("quadpilot.toml");
+    std::fs::write(
+        &program_path,
+        format!(
+            "# Written by `quadpilot sitl run` for {} (config/quadpilot.toml + the scenario).\n{}",
+            s.path.display(),
+            toml::to_string(program).context("serialising the program file")?
+        ),
+    )?;
+    std::fs::copy(&s.vehicle_path, cfg.join("quadrotor.toml"))
+        .with_context(|| format!("copying {}", s.vehicle_path.display()))?;
+    std::fs::copy(src.join("classical.toml"), cfg.join("classical.toml"))?;
+    let tasks_text = std::fs::read_to_string(src.join("tasks.toml"))?;
+    let mut tasks: toml::Table = toml::from_str(&tasks_text).context("config/tasks.toml")?;
+    let track = match &s.track_path {
+        Some(t) => t.clone(),
+        None => {
+            let named = tasks
+                .get("racing")
+                .and_then(|r| r.get("track_file"))
+                .and_then(|t| t.as_str())
+                .unwrap_or("tracks/figure8.toml");
+            src.join(named)
+        }
+    };
+    let track =
+        std::fs::canonicalize(&track).with_context(|| format!("track file {}", track.display()))?;
+    if let Some(toml::Value::Table(r)) = tasks.get_mut("racing") {
+        r.insert(
+            "track_file".into(),
+            toml::Value::String(track.display().to_string()),
+        );
+    }
+    std::fs::write(cfg.join("tasks.toml"), toml::to_string(&tasks)?)?;
+    Ok(program_path)
+}
+
+/// What happened during the flight, for the verdict.
+struct Timeline {
+    /// `(what, wanted at, done at)`, simulated seconds.
+    fired: Vec<(String, f64, Option<f64>, Option<String>)>,
+    killed: bool,
+    timed_out: bool,
+    exit: Option<ExitStatus>,
+}
+
+/// Fly one scenario and judge it.
+pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
+    let started = Instant::now();
+    let dir = opts.out.join(&s.name);
+    let mut report = Report {
+        name: s.name.clone(),
+        file: s.path.clone(),
+        controller: s.controller.describe(),
+        skipped: None,
+        outcome: None,
+        checks: Vec::new(),
+        measured: Default::default(),
+        out_dir: dir.clone(),
+        files: Vec::new(),
+        wall_s: 0.0,
+        sim_s: 0.0,
+        notes: Vec::new(),
+    };
+    if !s.file.operator.is_empty() {
+        if let Err(why) = operator_client_ready() {
+            report.skipped = Some(why);
+            return Ok(report);
+        }
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let daemon_port = free_port()?;
+    let vicon_port = free_port()?;
+    let daemon_addr: SocketAddr = format!("127.0.0.1:{daemon_port}").parse()?;
+    // The flight's timeline: injections and operator steps, due on the emulator's clock.
+    let mut steps: Vec<(f64, Step)> = s
+        .file
+        .inject
+        .iter()
+        .map(|i| (i.at_s, Step::Inject(i.fault)))
+        .chain(
+            s.file
+                .operator
+                .iter()
+                .filter_map(|o| Some((o.at_s, Step::Operator(o.command()?)))),
+        )
+        .collect();
+    steps.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let cues = steps
+        .iter()
+        .enumerate()
+        .map(|(id, (at_s, st))| Cue {
+            at_s: *at_s,
+            id,
+            link: match st {
+                Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
+                Step::Inject(FaultKind::CutLink) => Some(LinkMode::Cut),
+                Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
+                // Cut at the exact time, so the kill that follows acts then too.
+                Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
+                Step::Operator(_) => None,
+            },
+        })
+        .collect();
+    let (proxy, due) = LinkProxy::start(daemon_addr, cues).context("starting the link relay")?;
+    let program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side());
+    let program_path = write_config(s, &dir, &program)?;
+    let (flight_csv, truth_csv) = (dir.join("flight.csv"), dir.join("truth.csv"));
+    let (fly_out, sitl_out) = (dir.join("fly.log"), dir.join("sitl.log"));
+    let path = |p: &Path| p.display().to_string();
+    let mut sitl_args = vec![
+        "sitl".to_string(),
+        "--config".into(),
+        path(&program_path),
+        "--vehicle".into(),
+        path(&program_path.with_file_name("quadrotor.toml")),
+        "--truth-log".into(),
+        path(&truth_csv),
+    ];
+    if program.sitl.vicon.rate_hz <= 0.0 {
+        sitl_args.extend(["--vicon".to_string(), "off".to_string()]);
+    }
+    let mut sitl = Proc::spawn(&opts.exe, &sitl_args, &sitl_out)?;
+    let fly_args = vec![
+        "fly".to_string(),
+        "--config".into(),
+        path(&program_path),
+        "--flight-log".into(),
+        path(&flight_csv),
+    ];
+    let mut fly = Proc::spawn(&opts.exe, &fly_args, &fly_out)?;
+    let deadline = started + Duration::from_secs_f64(s.file.timeout_s);
+    let socket = dir.join("operator.sock");
+
+    // The flight: act on each step as the relay reports it due.
+    let mut tl = Timeline {
+        fired: steps
+            .iter()
+            .map(|(at, st)| (st.name(), *at, None, None))
+            .collect(),
+        killed: false,
+        timed_out: false,
+        exit: None,
+    };
+    loop {
+        if let Some(st) = fly.exited() {
+            tl.exit = Some(st);
+            break;
+        }
+        if Instant::now() > deadline {
+            tl.timed_out = true;
+            tl.exit = fly.kill();
+            break;
+        }
+        let Ok((id, sim_t)) = due.recv_timeout(Duration::from_millis(5)) else {
+            continue;
+        };
+        tl.fired[id].2 = Some(sim_t);
+        match &steps[id].1 {
+            Step::Inject(FaultKind::KillDaemon) => {
+                tl.exit = fly.kill();
+                tl.killed = true;
+                break;
+            }
+            Step::Inject(_) => {}
+            Step::Operator(c) => match send_operator_command(&socket, c) {
+                Ok(r) => tl.fired[id].3 = Some(r),
+                Err(e) => {
+                    tl.fired[id].2 = None;
+                    tl.fired[id].3 = Some(format!("{e:#}"));
+                }
+            },
+        }
+    }
+
+    // The daemon is gone: wait for the autopilot to be down and disarmed (its own failsafe
+    // may still be landing), then let the truth log record a few steps on the ground.
+    let settle_end = Instant::now() + SETTLE_LIMIT;
+    loop {
+        let o = proxy.observed();
+        if !o.armed_ever || !o.armed || tl.timed_out {
+            break;
+        }
+        if Instant::now() > settle_end {
+            report.notes.push(format!(
+                "the autopilot was still armed {:.0} s after the daemon ended",
+                SETTLE_LIMIT.as_secs_f64()
+            ));
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if proxy.observed().armed_ever && !tl.timed_out {
+        let t0 = proxy.observed().sim_t;
+        let end = Instant::now() + Duration::from_secs(3);
+        while proxy.observed().sim_t < t0 + 0.2 && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+    report.sim_s = proxy.observed().sim_t;
+    sitl.terminate(Duration::from_secs(5));
+    drop(proxy);
+
+    // The verdict.
+    let daemon_out = std::fs::read_to_string(&fly_out).unwrap_or_default();
+    let truth = Truth::parse(&std::fs::read_to_string(&truth_csv).unwrap_or_default());
+    let log = measure::read_flight_log(&flight_csv);
+    let measured = measure::measure(
+        &daemon_out,
+        log.as_ref(),
+        &truth,
+        program.fly.stabilize_height_m,
+    );
+    let armed = matches!(measured.get("armed_ever"), Some(measure::Value::Flag(true)));
+    let outcome = if tl.timed_out {
+        Outcome::TimedOut
+    } else if tl.killed {
+        Outcome::Killed
+    } else if tl.exit.is_some_and(|e| e.success()) {
+        Outcome::Clean
+    } else if armed {
+        Outcome::Failsafe
+    } else {
+        Outcome::Refused
+    };
+    report.outcome = Some(outcome);
+    let want = &s.file.expect;
+    report.checks.push(Check {
+        name: "outcome".into(),
+        pass: outcome == want.outcome,
+        detail: format!(
+            "{} (expected {}){}",
+            outcome.name(),
+            want.outcome.name(),
+            match outcome {
+                Outcome::TimedOut => format!(
+                    ": the run did not end within timeout_s = {} s",
+                    s.file.timeout_s
+                ),
+                _ => match last_line_with(&daemon_out, &["flight ended", "error:"]) {
+                    Some(l) if outcome != want.outcome => format!("; the daemon said: {l}"),
+                    _ => String::new(),
+                },
+            }
+        ),
+    });
+    if let Some(r) = &want.reason {
+        let found = daemon_out.contains(r.as_str());
+        report.checks.push(Check {
+            name: "reason".into(),
+            pass: found,
+            detail: format!(
+                "{r:?} {} the daemon's output{}",
+                if found { "in" } else { "NOT in" },
+                match last_line_with(&daemon_out, &["flight ended", "error:"]) {
+                    Some(l) if !found => format!(" (it said: {l})"),
+                    _ => String::new(),
+                }
+            ),
+        });
+    }
+    for e in &want.events {
+        let found = log
+            .as_ref()
+            .map(|l| !l.events_containing(e).is_empty())
+            .unwrap_or(false);
+        report.checks.push(Check {
+            name: "event".into(),
+            pass: found,
+            detail: format!(
+                "{e:?} {}",
+                match (&log, found) {
+                    (_, true) => "in the flight log's events",
+                    (Some(_), false) => "NOT in the flight log's events",
+                    (None, false) => "NOT found: there is no flight log",
+                }
+            ),
+        });
+    }
+    for (what, at, done, reply) in &tl.fired {
+        report.checks.push(Check {
+            name: what.clone(),
+            pass: done.is_some(),
+            detail: match (done, reply) {
+                (Some(d), None) => format!("at {d:.2} s (wanted {at:.2} s)"),
+                (Some(d), Some(r)) => format!("at {d:.2} s (wanted {at:.2} s), reply {r}"),
+                (None, Some(e)) => format!("not delivered at {at:.2} s: {e}"),
+                (None, None) => format!(
+                    "never happened: wanted at {at:.2} s, the flight ended at {:.2} s",
+                    report.sim_s
+                ),
+            },
+        });
+    }
+    for (name, th) in s.file.thresholds.set() {
+        report
+            .checks
+            .push(measure::check_threshold(name, th, &measured));
+    }
+    report.measured = measured;
+
+    if opts.plot {
+        match &log {
+            Some(l) if !l.ticks.is_empty() => {
+                let png = dir.join("flight.png");
+                if let Err(e) =
+                    crate::plot::flightlog::plot(l, &png, &crate::plot::PlotStyle::detect())
+                {
+                    report.notes.push(format!("plot failed: {e:#}"));
+                }
+            }
+            _ => report
+                .notes
+                .push("no flight log ticks, so no plot (nothing flew)".into()),
+        }
+    }
+    report.wall_s = started.elapsed().as_secs_f64();
+    let mut files: Vec<String> = std::fs::read_dir(&dir)?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    files.push("verdict.txt".into());
+    files.sort();
+    report.files = files;
+    std::fs::write(dir.join("verdict.txt"), report.describe())?;
+    Ok(report)
+}
+
+/// A step of the flight's timeline.
+enum Step {
+    Inject(FaultKind),
+    Operator(OperatorCommand),
+}
+
+impl Step {
+    fn name(&self) -> String {
+        match self {
+            Step::Inject(f) => format!("inject {}", f.name()),
+            Step::Operator(c) => format!("operator {c:?}"),
+        }
+    }
+}
+
+/// The last line of `text` containing any of `needles`, trimmed.
+fn last_line_with<'a>(text: &'a str, needles: &[&str]) -> Option<&'a str> {
+    text.lines()
+        .rev()
+        .find(|l| needles.iter().any(|n| l.contains(n)))
+        .map(str::trim)
+}
