@@ -55,23 +55,18 @@ fn every_scenario_passes() {
     let opts = options("scenarios");
     let start = Instant::now();
     let mut failed = Vec::new();
-    let mut skipped = Vec::new();
     for f in &files {
         let s = scenario::load(f).unwrap_or_else(|e| panic!("{e}"));
         let r = scenario::run(&s, &opts).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
         eprint!("{}", r.describe());
-        if let Some(why) = &r.skipped {
-            skipped.push(format!("{}: {why}", r.name));
-        } else if !r.passed() {
+        if !r.passed() {
             failed.push(r.describe());
         }
     }
     eprintln!(
-        "{} scenarios in {:.1} s wall ({} skipped: {})",
+        "{} scenarios in {:.1} s wall",
         files.len(),
-        start.elapsed().as_secs_f64(),
-        skipped.len(),
-        skipped.join("; ")
+        start.elapsed().as_secs_f64()
     );
     assert!(
         failed.is_empty(),

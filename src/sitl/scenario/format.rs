@@ -162,6 +162,8 @@ pub struct Injection {
 #[serde(rename_all = "snake_case")]
 pub enum OperatorVerb {
     Task,
+    /// Racing from gate `gate`.
+    Race,
     Vel,
     Height,
     Hover,
@@ -186,6 +188,9 @@ pub struct OperatorStep {
     /// With `command = "height"`: world ENU z, m.
     #[serde(default)]
     pub height_m: Option<f64>,
+    /// With `command = "race"`: the first gate, 1-based as `quadpilot ctl race` counts.
+    #[serde(default)]
+    pub gate: Option<u16>,
 }
 
 impl OperatorStep {
@@ -193,6 +198,7 @@ impl OperatorStep {
     pub fn command(&self) -> Option<Command> {
         Some(match self.command {
             OperatorVerb::Task => Command::Task(self.task?),
+            OperatorVerb::Race => Command::RaceFrom(self.gate?.checked_sub(1)?),
             OperatorVerb::Vel => Command::Velocity(self.velocity_mps?),
             OperatorVerb::Height => Command::Height(self.height_m?),
             OperatorVerb::Hover => Command::Hover,
@@ -300,6 +306,11 @@ metrics! {
         hover_height_error_max_m: "Flight log: largest |z - z_d| in the task phase, m (z_d = takeoff point + [fly] stabilize_height_m).",
         hover_height_error_mean_m: "Flight log: mean |z - z_d| in the task phase, m.",
         hover_drift_max_m: "Flight log: largest horizontal distance from where the task began, m.",
+        stabilize_height_error_end_m: "Flight log: mean |z - z_d| over the last second of the last stretch the stabilize task flew, m (z_d as the controller was given it).",
+        track_speed_end_mps: "Flight log: mean speed over the last second of the last stretch the track task flew, m/s.",
+        track_velocity_error_end_mps: "Flight log: mean |v - v_d| over the last second of the last stretch the track task flew, m/s (v_d as the controller was given it).",
+        hold_drift_max_m: "Flight log: largest horizontal distance from where the classical controller began holding position (authority hover: an operator hover or a failsafe), m.",
+        hold_speed_end_mps: "Flight log: mean speed over the last second of that hold, m/s.",
         max_height_m: "Truth: highest z, m.",
         max_speed_mps: "Truth: highest speed, m/s.",
         max_tilt_deg: "Truth: largest tilt, deg.",
@@ -412,7 +423,7 @@ impl Validate for ScenarioFile {
             let switches = self
                 .operator
                 .iter()
-                .any(|o| o.task == Some(TaskKind::Racing));
+                .any(|o| o.task == Some(TaskKind::Racing) || o.command == OperatorVerb::Race);
             if !switches {
                 c.fail(&f, "racing_laps", "only counts with the racing task");
             }
@@ -429,9 +440,10 @@ impl Validate for ScenarioFile {
         for (i, o) in self.operator.iter().enumerate() {
             let p = format!("{}[{i}]", join_key(prefix, "operator"));
             c.range(&p, "at_s", o.at_s, 0.0, 3600.0);
-            let (needs, has): (Option<&str>, [(&str, bool); 3]) = (
+            let (needs, has): (Option<&str>, [(&str, bool); 4]) = (
                 match o.command {
                     OperatorVerb::Task => Some("task"),
+                    OperatorVerb::Race => Some("gate"),
                     OperatorVerb::Vel => Some("velocity_mps"),
                     OperatorVerb::Height => Some("height_m"),
                     _ => None,
@@ -440,6 +452,7 @@ impl Validate for ScenarioFile {
                     ("task", o.task.is_some()),
                     ("velocity_mps", o.velocity_mps.is_some()),
                     ("height_m", o.height_m.is_some()),
+                    ("gate", o.gate.is_some()),
                 ],
             );
             for (key, present) in has {
@@ -452,7 +465,7 @@ impl Validate for ScenarioFile {
                         key,
                         format!(
                             "not used by command {:?} (task goes with \"task\", velocity_mps \
-                             with \"vel\", height_m with \"height\")",
+                             with \"vel\", height_m with \"height\", gate with \"race\")",
                             o.command
                         ),
                     );
@@ -463,6 +476,10 @@ impl Validate for ScenarioFile {
             }
             if let Some(h) = o.height_m {
                 c.range(&p, "height_m", h, 0.3, 50.0);
+            }
+            if let Some(g) = o.gate {
+                // The track's own gate count is the daemon's to check (its answer says it).
+                c.range_u(&p, "gate", u64::from(g), 1, 1000);
             }
         }
         let e = join_key(prefix, "expect");
@@ -781,6 +798,10 @@ outcome = "clean"
         assert_eq!(e.key, "operator[0].task");
         let e = err("[[operator]]\nat_s = 3.0\ncommand = \"hover\"\nheight_m = 2.0\n");
         assert_eq!(e.key, "operator[0].height_m");
+        let e = err("[[operator]]\nat_s = 3.0\ncommand = \"race\"\n");
+        assert_eq!(e.key, "operator[0].gate");
+        let e = err("[[operator]]\nat_s = 3.0\ncommand = \"race\"\ngate = 0\n");
+        assert_eq!(e.key, "operator[0].gate");
         let e = err_top("policy = \"p.onnx\"");
         assert_eq!(e.key, "policy");
         let e = err_top("controller = \"policy\"");

@@ -137,6 +137,100 @@ fn flight_log_figures(log: &Table, stabilize_height_m: f64, m: &mut BTreeMap<&'s
     }
 }
 
+/// How much of the end of a segment its "end" figures average over, s.
+const SEGMENT_END_S: f64 = 1.0;
+
+/// The last run of consecutive tick rows for which `keep` holds (indices), empty if none.
+fn last_segment(n: usize, keep: impl Fn(usize) -> bool) -> Vec<usize> {
+    let mut seg = Vec::new();
+    let mut open = false;
+    for i in 0..n {
+        if keep(i) {
+            if !open {
+                seg.clear();
+                open = true;
+            }
+            seg.push(i);
+        } else {
+            open = false;
+        }
+    }
+    seg
+}
+
+/// The mean of `f` over the rows of `seg` in its last [`SEGMENT_END_S`] (finite values only).
+fn end_mean(t: &[f64], seg: &[usize], f: impl Fn(usize) -> f64) -> Option<f64> {
+    let end = t[*seg.last()?];
+    let xs: Vec<f64> = seg
+        .iter()
+        .filter(|&&i| t[i] >= end - SEGMENT_END_S)
+        .map(|&i| f(i))
+        .filter(|x| x.is_finite())
+        .collect();
+    (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+}
+
+/// Figures of each mode a flight went through (a flight the operator switches flies several):
+/// for the last stretch of each task flown by the task controller, how it ended, judged
+/// against the targets the controller was given (read from its logged observation, so an
+/// operator's `height` or `vel` counts); and for the last stretch the classical controller
+/// held position (authority `hover`), how far it drifted and how still it ended.
+fn segment_figures(log: &Table, m: &mut BTreeMap<&'static str, Value>) {
+    let cols = (
+        log.f64s("t"),
+        log.strs("task"),
+        log.strs("phase"),
+        log.strs("authority"),
+        log.f64s("px"),
+        log.f64s("py"),
+        log.f64s("pz"),
+    );
+    let (Ok(t), Ok(task), Ok(phase), Ok(auth), Ok(px), Ok(py), Ok(pz)) = cols else {
+        return;
+    };
+    let (Ok(vx), Ok(vy), Ok(vz)) = (log.f64s("vx"), log.f64s("vy"), log.f64s("vz")) else {
+        return;
+    };
+    // Task observations after the shared 19 (tasks::observe): stabilize z_d at 22, track v_d
+    // at 19..22. A log without them has no target to judge against.
+    let obs = |k: usize| log.f64s(&format!("obs{k}")).unwrap_or_default();
+    let (o19, o20, o21, o22) = (obs(19), obs(20), obs(21), obs(22));
+    let n = t.len();
+    let speed = |i: usize| (vx[i].powi(2) + vy[i].powi(2) + vz[i].powi(2)).sqrt();
+    let flying = |i: usize, k: &str| task[i] == k && phase[i] == "task" && auth[i] == "policy";
+    let st = last_segment(n, |i| flying(i, "stabilize"));
+    if o22.len() == n {
+        if let Some(e) = end_mean(&t, &st, |i| (pz[i] - o22[i]).abs()) {
+            m.insert("stabilize_height_error_end_m", Value::Number(e));
+        }
+    }
+    let tr = last_segment(n, |i| flying(i, "track"));
+    if let Some(s) = end_mean(&t, &tr, speed) {
+        m.insert("track_speed_end_mps", Value::Number(s));
+    }
+    if [&o19, &o20, &o21].iter().all(|o| o.len() == n) {
+        let err = |i: usize| {
+            ((vx[i] - o19[i]).powi(2) + (vy[i] - o20[i]).powi(2) + (vz[i] - o21[i]).powi(2)).sqrt()
+        };
+        if let Some(e) = end_mean(&t, &tr, err) {
+            m.insert("track_velocity_error_end_mps", Value::Number(e));
+        }
+    }
+    let hold = last_segment(n, |i| auth[i] == "hover" && px[i].is_finite());
+    if let Some(&first) = hold.first() {
+        let (x0, y0) = (px[first], py[first]);
+        if let Some(d) = max_of(
+            hold.iter()
+                .map(|&i| ((px[i] - x0).powi(2) + (py[i] - y0).powi(2)).sqrt()),
+        ) {
+            m.insert("hold_drift_max_m", Value::Number(d));
+        }
+        if let Some(s) = end_mean(&t, &hold, speed) {
+            m.insert("hold_speed_end_mps", Value::Number(s));
+        }
+    }
+}
+
 /// Figures of the whole run from the emulator's truth.
 fn truth_figures(tr: &Truth, m: &mut BTreeMap<&'static str, Value>) {
     let get = |n: &str| tr.col(n).unwrap_or_default();
@@ -195,6 +289,7 @@ pub fn measure(
     daemon_figures(daemon_out, &mut m);
     if let Some(l) = log {
         flight_log_figures(l, stabilize_height_m, &mut m);
+        segment_figures(l, &mut m);
     }
     truth_figures(truth, &mut m);
     m
@@ -275,8 +370,6 @@ pub struct Report {
     pub file: PathBuf,
     /// Who flew the task.
     pub controller: String,
-    /// Why it did not run (not a pass, not a failure), e.g. a part that is not built yet.
-    pub skipped: Option<String>,
     pub outcome: Option<Outcome>,
     pub checks: Vec<Check>,
     pub measured: BTreeMap<&'static str, Value>,
@@ -297,16 +390,12 @@ impl Report {
 
     /// Ran, and every check passed.
     pub fn passed(&self) -> bool {
-        self.skipped.is_none() && self.failed().is_empty()
+        self.failed().is_empty()
     }
 
     /// The verdict as printed: a headline, one line per check, where the files are.
     pub fn describe(&self) -> String {
         let mut s = String::new();
-        if let Some(why) = &self.skipped {
-            let _ = writeln!(s, "SKIPPED {} ({}): {why}", self.name, self.file.display());
-            return s;
-        }
         let failed = self.failed().len();
         let _ = writeln!(
             s,
@@ -415,5 +504,94 @@ mod tests {
         assert_eq!(f["landed_disarmed"], Value::Flag(true));
         assert_eq!(f["crashed"], Value::Flag(false));
         assert!(matches!(f["airborne_s"], Value::Number(a) if (a - 0.04).abs() < 1e-9));
+    }
+
+    #[test]
+    fn each_mode_is_judged_at_the_end_of_its_last_stretch() {
+        // Stabilize at z_d 2 (ends 0.1 m low), track v_d (1, 0, 0) (ends at 0.8 m/s), then a
+        // hold that drifts 3 m and comes to rest; obs 19..22 as tasks::observe writes them.
+        let mut csv = String::from("kind,t,task,phase,authority,px,py,pz,vx,vy,vz");
+        for k in 0..23 {
+            csv.push_str(&format!(",obs{k}"));
+        }
+        csv.push_str(",event\n");
+        let mut row = |t: f64, task: &str, auth: &str, p: [f64; 3], v: [f64; 3], o: [f64; 4]| {
+            csv.push_str(&format!(
+                "tick,{t},{task},task,{auth},{},{},{},{},{},{}",
+                p[0], p[1], p[2], v[0], v[1], v[2]
+            ));
+            for _ in 0..19 {
+                csv.push_str(",0");
+            }
+            csv.push_str(&format!(",{},{},{},{},\n", o[0], o[1], o[2], o[3]));
+        };
+        // An earlier stabilize stretch that ended badly, within the last second, does not
+        // count: only the last stretch.
+        row(
+            1.25,
+            "stabilize",
+            "policy",
+            [0.0, 0.0, 5.0],
+            [0.0; 3],
+            [0.0, 0.0, 0.0, 2.0],
+        );
+        row(
+            1.5,
+            "track",
+            "policy",
+            [0.0, 0.0, 2.0],
+            [0.0; 3],
+            [0.0, 0.0, 0.0, 0.0],
+        );
+        for t in [1.75, 2.0] {
+            row(
+                t,
+                "stabilize",
+                "policy",
+                [0.0, 0.0, 1.9],
+                [0.0; 3],
+                [0.0, 0.0, 0.0, 2.0],
+            );
+        }
+        // Only the last second of the stretch counts: not the start at rest.
+        for (t, vx) in [(2.25, 0.0), (2.75, 0.8), (3.0, 0.8), (3.5, 0.8)] {
+            row(
+                t,
+                "track",
+                "policy",
+                [0.0; 3],
+                [vx, 0.0, 0.0],
+                [1.0, 0.0, 0.0, 0.0],
+            );
+        }
+        for (t, x, vx) in [
+            (4.0, 10.0, 3.0),
+            (4.5, 13.0, 0.0),
+            (5.0, 12.0, 0.0),
+            (5.5, 12.0, 0.0),
+        ] {
+            row(
+                t,
+                "racing",
+                "hover",
+                [x, 0.0, 2.0],
+                [vx, 0.0, 0.0],
+                [0.0; 4],
+            );
+        }
+        let log = crate::flightlog::parse(&csv).unwrap();
+        let f = measure("", Some(&log), &Truth::default(), 2.0);
+        let near = |k: &str, want: f64| match f.get(k) {
+            Some(Value::Number(x)) => (x - want).abs() < 1e-9,
+            _ => false,
+        };
+        assert!(near("stabilize_height_error_end_m", 0.1), "{f:?}");
+        assert!(near("track_speed_end_mps", 0.8), "{f:?}");
+        assert!(near("track_velocity_error_end_mps", 0.2), "{f:?}");
+        assert!(near("hold_drift_max_m", 3.0), "{f:?}");
+        assert!(near("hold_speed_end_mps", 0.0), "{f:?}");
+        // A flight that never held position has no hold figures (a threshold on them fails).
+        let none = measure("", None, &Truth::default(), 2.0);
+        assert!(!none.contains_key("hold_drift_max_m"));
     }
 }

@@ -84,19 +84,17 @@ pub fn run_cli(args: RunArgs) -> crate::Result<()> {
         out.display()
     );
     let start = std::time::Instant::now();
-    let (mut failed, mut skipped) = (Vec::new(), 0);
+    let mut failed = Vec::new();
     for s in &scenarios {
         let r = run(s, &opts).with_context(|| format!("running {}", s.path.display()))?;
         print!("{}", r.describe());
-        if r.skipped.is_some() {
-            skipped += 1;
-        } else if !r.passed() {
+        if !r.passed() {
             failed.push(r.name.clone());
         }
     }
     println!(
-        "{} passed, {} failed, {skipped} skipped in {:.1} s",
-        scenarios.len() - failed.len() - skipped,
+        "{} passed, {} failed in {:.1} s",
+        scenarios.len() - failed.len(),
         failed.len(),
         start.elapsed().as_secs_f64()
     );

@@ -1,7 +1,8 @@
 //! One scenario flown for real: a config folder written from the scenario, `quadpilot sitl`
 //! and `quadpilot fly` started as child processes of the given executable, the link between
 //! them relayed through [`LinkProxy`] (which also tells the runner the emulator's clock), the
-//! injections and operator steps fired at their simulated times, the autopilot watched until
+//! injections fired and the operator steps sent (through the daemon's own operator socket, by
+//! the `quadpilot ctl` client) at their simulated times, the autopilot watched until
 //! it has landed and disarmed, then the logs measured and the flight log plotted. Every wait
 //! has a deadline and children are killed when the runner is done with them.
 
@@ -13,6 +14,7 @@ use crate::fly::clock::Trigger;
 use crate::fly::command::Command as OperatorCommand;
 use crate::fly::config::ControllerKind;
 use crate::fly::source::SourceKind;
+use crate::operator::client::{error_text, Action, Connection};
 use crate::sitl::ClockMode;
 use anyhow::Context;
 use std::net::{SocketAddr, UdpSocket};
@@ -34,23 +36,89 @@ pub struct RunOptions {
 /// After the daemon is gone, how long the autopilot may take to land and disarm by itself.
 const SETTLE_LIMIT: Duration = Duration::from_secs(60);
 
-/// TODO(issue 8): send `cmd` to the daemon's operator socket at `socket` in its line-delimited
-/// JSON protocol and return the daemon's reply line. The socket is being built on the
-/// `operator` branch (src/operator/); until it is merged this refuses, and scenarios with
-/// `[[operator]]` steps are skipped by [`operator_client_ready`].
-pub fn send_operator_command(socket: &Path, cmd: &OperatorCommand) -> crate::Result<String> {
-    anyhow::bail!(
-        "cannot send {cmd:?} to {}: the operator socket is not built yet (issue 8)",
-        socket.display()
-    )
+/// How long an operator step may take: connecting (the daemon may still be binding its socket
+/// when the first step is due), sending, and the daemon's answer.
+const OPERATOR_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// The `quadpilot ctl` request for a daemon command (protocol v1, docs/OPERATOR.md).
+fn operator_action(cmd: &OperatorCommand) -> crate::Result<Action> {
+    Ok(match *cmd {
+        OperatorCommand::Task(k) => Action::Task {
+            task: k.to_string(),
+        },
+        // The daemon's gates are 0-based, the protocol's 1-based.
+        OperatorCommand::RaceFrom(g) => Action::Race {
+            gate: i64::from(g) + 1,
+        },
+        OperatorCommand::Velocity([vx, vy, vz]) => Action::Vel { vx, vy, vz },
+        OperatorCommand::Height(z) => Action::Height { z },
+        OperatorCommand::Hover => Action::Hover,
+        OperatorCommand::Land => Action::Land,
+        OperatorCommand::Kill => Action::Kill,
+        OperatorCommand::Resume => Action::Resume,
+        OperatorCommand::Shutdown => anyhow::bail!(
+            "Shutdown is not an operator socket command (SIGINT/SIGTERM only); allowed: task, \
+             race, vel, height, hover, land, kill, resume"
+        ),
+    })
 }
 
-/// Whether `[[operator]]` steps can be flown. TODO(issue 8): return `Ok(())` once
-/// [`send_operator_command`] speaks the protocol, and set the daemon's socket path to
-/// `operator.sock` in the run's folder in [`write_config`].
-pub fn operator_client_ready() -> Result<(), String> {
-    Err("operator socket not built (issue 8); its [[operator]] steps need it".into())
+/// Send `cmd` (with `reason`, logged by the daemon, at most 64 bytes) to the daemon's operator
+/// socket at `socket` through the `quadpilot ctl` client and return the daemon's answer line.
+/// A refusal (`{"ok":false,...}`) is an error naming the command and the daemon's error.
+pub fn send_operator_command(
+    socket: &Path,
+    cmd: &OperatorCommand,
+    reason: Option<&str>,
+) -> crate::Result<String> {
+    let mut req = operator_action(cmd)?.request();
+    if let Some(r) = reason {
+        req.insert("reason".into(), r.into());
+    }
+    let end = Instant::now() + OPERATOR_TIMEOUT;
+    // A socket that is not there yet (or not yet listening) is tried again until the deadline.
+    let mut c = loop {
+        match Connection::open(socket, OPERATOR_TIMEOUT) {
+            Ok(c) => break c,
+            Err(_) if Instant::now() < end => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => {
+                return Err(e.context(format!(
+                    "operator {cmd:?}: no daemon answered within {:.0} s",
+                    OPERATOR_TIMEOUT.as_secs_f64()
+                )))
+            }
+        }
+    };
+    let sent = c.send(&serde_json::Value::Object(req));
+    // A refused client is answered and closed at once: its send may fail, the answer is there.
+    let answer = match c.answer() {
+        Ok(a) => a,
+        Err(e) => {
+            return Err(sent
+                .err()
+                .unwrap_or(e)
+                .context(format!("operator {cmd:?} via {}", socket.display())))
+        }
+    };
+    if answer["ok"] != true {
+        anyhow::bail!("operator {cmd:?}: {}", error_text(&answer));
+    }
+    Ok(answer.to_string())
 }
+
+/// Where the run's daemon serves its operator socket: `operator.sock` in the run's folder, or,
+/// when that path is too long for a Unix socket, a file in the system's temporary directory.
+fn operator_socket_path(dir: &Path, name: &str) -> PathBuf {
+    let p = dir.join("operator.sock");
+    if p.as_os_str().len() <= MAX_SOCKET_PATH {
+        return p;
+    }
+    let short: String = name.chars().take(32).collect();
+    std::env::temp_dir().join(format!("quadpilot-{}-{short}.sock", std::process::id()))
+}
+
+/// Longest socket path `[operator] socket` allows, bytes.
+const MAX_SOCKET_PATH: usize = 100;
 
 /// A child process, SIGKILLed on drop unless it already exited.
 struct Proc {
@@ -118,9 +186,15 @@ fn free_port() -> std::io::Result<u16> {
     Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
-/// The run's program file: the scenario's, with the runner's addresses and the scenario's own
-/// keys set.
-fn program_for_run(s: &Scenario, daemon: u16, vicon: u16, proxy: SocketAddr) -> ProgramFile {
+/// The run's program file: the scenario's, with the runner's addresses (link, mocap, operator
+/// socket) and the scenario's own keys set.
+fn program_for_run(
+    s: &Scenario,
+    daemon: u16,
+    vicon: u16,
+    proxy: SocketAddr,
+    socket: &Path,
+) -> ProgramFile {
     let f = &s.file;
     let mut p = s.program.clone();
     p.link.connection = format!("udpin:127.0.0.1:{daemon}");
@@ -134,6 +208,9 @@ fn program_for_run(s: &Scenario, daemon: u16, vicon: u16, proxy: SocketAddr) -> 
     p.sitl.bind = "127.0.0.1:0".into();
     p.sitl.peers = vec![proxy.to_string()];
     p.sitl.log_path = None;
+    // Each run its own socket, so runs never meet each other's (or a real) daemon; the allowed
+    // users stay the scenario's (by default the daemon's own, which the runner is).
+    p.operator.socket = socket.display().to_string();
     if p.fly.state_source == SourceKind::Vicon {
         p.sitl.vicon.target = format!("127.0.0.1:{vicon}");
     } else {
@@ -216,7 +293,6 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         name: s.name.clone(),
         file: s.path.clone(),
         controller: s.controller.describe(),
-        skipped: None,
         outcome: None,
         checks: Vec::new(),
         measured: Default::default(),
@@ -226,12 +302,6 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         sim_s: 0.0,
         notes: Vec::new(),
     };
-    if !s.file.operator.is_empty() {
-        if let Err(why) = operator_client_ready() {
-            report.skipped = Some(why);
-            return Ok(report);
-        }
-    }
     if dir.exists() {
         std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
     }
@@ -249,7 +319,8 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
             s.file
                 .operator
                 .iter()
-                .filter_map(|o| Some((o.at_s, Step::Operator(o.command()?)))),
+                .enumerate()
+                .filter_map(|(k, o)| Some((o.at_s, Step::Operator(k, o.command()?)))),
         )
         .collect();
     steps.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -265,12 +336,13 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
                 // Cut at the exact time, so the kill that follows acts then too.
                 Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
-                Step::Operator(_) => None,
+                Step::Operator(..) => None,
             },
         })
         .collect();
     let (proxy, due) = LinkProxy::start(daemon_addr, cues).context("starting the link relay")?;
-    let program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side());
+    let socket = operator_socket_path(&dir, &s.name);
+    let program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side(), &socket);
     let program_path = write_config(s, &dir, &program)?;
     let (flight_csv, truth_csv) = (dir.join("flight.csv"), dir.join("truth.csv"));
     let (fly_out, sitl_out) = (dir.join("fly.log"), dir.join("sitl.log"));
@@ -297,7 +369,6 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
     ];
     let mut fly = Proc::spawn(&opts.exe, &fly_args, &fly_out)?;
     let deadline = started + Duration::from_secs_f64(s.file.timeout_s);
-    let socket = dir.join("operator.sock");
 
     // The flight: act on each step as the relay reports it due.
     let mut tl = Timeline {
@@ -330,13 +401,16 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 break;
             }
             Step::Inject(_) => {}
-            Step::Operator(c) => match send_operator_command(&socket, c) {
-                Ok(r) => tl.fired[id].3 = Some(r),
-                Err(e) => {
-                    tl.fired[id].2 = None;
-                    tl.fired[id].3 = Some(format!("{e:#}"));
+            // The reason names the step as errors in the file do, for the flight log.
+            Step::Operator(k, c) => {
+                match send_operator_command(&socket, c, Some(&format!("scenario operator[{k}]"))) {
+                    Ok(r) => tl.fired[id].3 = Some(r),
+                    Err(e) => {
+                        tl.fired[id].2 = None;
+                        tl.fired[id].3 = Some(format!("{e:#}"));
+                    }
                 }
-            },
+            }
         }
     }
 
@@ -496,14 +570,15 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
 /// A step of the flight's timeline.
 enum Step {
     Inject(FaultKind),
-    Operator(OperatorCommand),
+    /// Its index in the file's `[[operator]]` list, and the command.
+    Operator(usize, OperatorCommand),
 }
 
 impl Step {
     fn name(&self) -> String {
         match self {
             Step::Inject(f) => format!("inject {}", f.name()),
-            Step::Operator(c) => format!("operator {c:?}"),
+            Step::Operator(_, c) => format!("operator {c:?}"),
         }
     }
 }
@@ -514,4 +589,114 @@ fn last_line_with<'a>(text: &'a str, needles: &[&str]) -> Option<&'a str> {
         .rev()
         .find(|l| needles.iter().any(|n| l.contains(n)))
         .map(str::trim)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fly::command::{channel, Caller, Status};
+    use crate::operator::protocol::Limits;
+    use crate::operator::server::{self, ServerSetup};
+    use crate::tasks::TaskKind;
+
+    /// Every scenario command goes through the daemon's real socket server and reaches the
+    /// control loop's queue as itself, with the peer's credentials and the reason; a refusal is
+    /// an error naming the command and the daemon's words.
+    #[test]
+    fn operator_steps_reach_the_loop_through_the_real_socket() {
+        let dir = std::env::temp_dir().join(format!("qp-scenario-op-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut cfg = crate::config::ProgramFile::load_default().unwrap().operator;
+        cfg.socket = operator_socket_path(&dir, "unit").display().to_string();
+        let (tx, rx) = channel(16);
+        let status = Status {
+            t: 1.0,
+            task: TaskKind::Stabilize,
+            phase: "task",
+            authority: "policy",
+            reason: None,
+            armed: true,
+            autopilot_mode: "OFFBOARD",
+            loop_rate_hz: 50.0,
+            last_latency_us: 10.0,
+            position: [0.0, 0.0, 2.0],
+            z_d: 2.0,
+            v_d: [0.0; 3],
+            next_gate: 0,
+            done: false,
+        };
+        let (_w, r) = crate::fly::latest::channel(status);
+        let limits = Limits {
+            velocity_max_mps: [15.0, 15.0, 5.0],
+            height_range_m: cfg.height_range_m,
+            gates: 6,
+            max_watch_hz: cfg.max_watch_hz,
+        };
+        let bound = server::bind(&cfg).unwrap();
+        let srv = server::spawn(
+            bound,
+            ServerSetup {
+                cfg: cfg.clone(),
+                limits,
+                commands: tx,
+                status: r,
+                log: crate::flightlog::LogSender::disabled(),
+            },
+        )
+        .unwrap();
+        let sock = PathBuf::from(&cfg.socket);
+        for c in [
+            OperatorCommand::Task(TaskKind::Track),
+            OperatorCommand::Task(TaskKind::Racing),
+            OperatorCommand::RaceFrom(3),
+            OperatorCommand::Velocity([1.0, -0.5, 0.25]),
+            OperatorCommand::Height(3.5),
+            OperatorCommand::Hover,
+            OperatorCommand::Resume,
+            OperatorCommand::Land,
+            OperatorCommand::Kill,
+        ] {
+            let answer = send_operator_command(&sock, &c, Some("unit step")).unwrap();
+            let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
+            assert_eq!(v["ok"], true, "{c:?}: {answer}");
+            let end = Instant::now() + Duration::from_secs(2);
+            let e = loop {
+                if let Some(e) = rx.next() {
+                    break e;
+                }
+                assert!(Instant::now() < end, "{c:?} never reached the loop");
+                std::thread::sleep(Duration::from_millis(2));
+            };
+            assert_eq!(e.command, c);
+            assert_eq!(e.reason.as_str(), "unit step");
+            assert!(matches!(e.caller, Caller::Peer { .. }), "{:?}", e.caller);
+        }
+        let e = send_operator_command(&sock, &OperatorCommand::Height(40.0), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("Height(40.0)") && e.contains("0.5 ..= 15") && e.contains("out_of_range"),
+            "{e}"
+        );
+        let e = send_operator_command(&sock, &OperatorCommand::RaceFrom(6), None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("RaceFrom(6)") && e.contains("1 ..= 6"), "{e}");
+        let e = send_operator_command(&sock, &OperatorCommand::Shutdown, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not an operator socket command"), "{e}");
+        srv.stop();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_socket_path_too_long_for_unix_moves_to_the_temporary_directory() {
+        let short = operator_socket_path(Path::new("/tmp/out/hover"), "hover");
+        assert_eq!(short, Path::new("/tmp/out/hover/operator.sock"));
+        let deep = PathBuf::from("/tmp").join("d".repeat(120)).join("hover");
+        let p = operator_socket_path(&deep, "hover");
+        assert!(p.as_os_str().len() <= MAX_SOCKET_PATH && p.starts_with(std::env::temp_dir()));
+    }
 }
