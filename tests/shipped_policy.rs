@@ -65,14 +65,17 @@ fn metadata_matches_this_build_the_vehicle_and_the_model_card() {
     let tasks: Vec<TaskKind> = meta.tasks.iter().map(|t| t.task).collect();
     assert_eq!(tasks, TaskKind::LEARNED);
     assert_eq!(
-        meta.control_rate_hz,
-        setup.vehicle.action.control_rate_hz,
+        meta.control_rate_hz, setup.vehicle.action.control_rate_hz,
         "control rate"
     );
     assert_eq!(p.samples.to_string(), card_field("samples"), "samples");
     assert_eq!(p.seed.to_string(), card_field("seed"), "seed");
     assert_eq!(p.command_line, card_field("command"), "command line");
-    assert_eq!(p.code_revision, card_field("code revision"), "code revision");
+    assert_eq!(
+        p.code_revision,
+        card_field("code revision"),
+        "code revision"
+    );
 }
 
 fn evaluate(setup: &EvalSetup, kind: TaskKind, episodes: usize, seed: u64) -> TaskMetrics {
@@ -128,14 +131,20 @@ fn a_short_flight_per_task_on_fresh_starts() {
     let racing = evaluate(&setup, TaskKind::Racing, 8, 77);
     assert_eq!(racing.crash_rate, 0.0, "racing crashed: {racing:?}");
     assert!(racing.success_rate >= 0.75, "racing: {racing:?}");
-    assert!(racing.mean_gate_error_m.unwrap() < 0.5, "racing: {racing:?}");
+    assert!(
+        racing.mean_gate_error_m.unwrap() < 0.5,
+        "racing: {racing:?}"
+    );
     let stabilize = evaluate(&setup, TaskKind::Stabilize, 8, 77);
-    assert_eq!(stabilize.crash_rate, 0.0, "stabilize crashed: {stabilize:?}");
-    assert!(stabilize.t_full_s.unwrap() < 4.0, "stabilize: {stabilize:?}");
+    assert_eq!(
+        stabilize.crash_rate, 0.0,
+        "stabilize crashed: {stabilize:?}"
+    );
+    assert!(
+        stabilize.t_full_s.unwrap() < 4.0,
+        "stabilize: {stabilize:?}"
+    );
     let track = evaluate(&setup, TaskKind::Track, 8, 77);
     assert_eq!(track.crash_rate, 0.0, "track crashed: {track:?}");
-    assert!(
-        track.velocity_error_mps.unwrap() < 2.0,
-        "track: {track:?}"
-    );
+    assert!(track.velocity_error_mps.unwrap() < 2.0, "track: {track:?}");
 }

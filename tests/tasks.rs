@@ -334,7 +334,13 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
     t.file.racing.track_start_share = 1.0;
     let cfg = Arc::new(t);
     let [near, far] = cfg.file.racing.track_start_distance_m;
-    let mut train = TaskEnv::new(cfg.clone(), TaskKind::Racing, &vehicle(), 5, Protocol::Training);
+    let mut train = TaskEnv::new(
+        cfg.clone(),
+        TaskKind::Racing,
+        &vehicle(),
+        5,
+        Protocol::Training,
+    );
     let mut seen = vec![false; cfg.track.gates.len()];
     for _ in 0..64 {
         let s = train.reset();
@@ -345,19 +351,35 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
         seen[rc.next] = true;
         let d = g.centre - s.p;
         let along = d.dot(&g.normal);
-        assert!(along >= near - 1e-9 && along <= far + 1e-9, "{along} m before the gate");
+        assert!(
+            along >= near - 1e-9 && along <= far + 1e-9,
+            "{along} m before the gate"
+        );
         assert!((d - along * g.normal).norm() < 1e-9, "on the centre line");
         let speed = s.v.norm();
         assert!(speed <= cfg.file.racing.track_start_speed_mps + 1e-9);
-        assert!((s.v - speed * g.normal).norm() < 1e-9, "moving through the gate");
+        assert!(
+            (s.v - speed * g.normal).norm() < 1e-9,
+            "moving through the gate"
+        );
         assert_eq!(rc.passed, 0);
     }
     assert!(seen.iter().all(|&x| x), "every gate is a start: {seen:?}");
-    let mut eval = TaskEnv::new(cfg.clone(), TaskKind::Racing, &vehicle(), 5, Protocol::Evaluation);
+    let mut eval = TaskEnv::new(
+        cfg.clone(),
+        TaskKind::Racing,
+        &vehicle(),
+        5,
+        Protocol::Evaluation,
+    );
     let (c, h) = (cfg.track.start_centre, cfg.track.start_half_extent);
     for _ in 0..16 {
         let s = eval.reset();
-        assert!((0..3).all(|k| (s.p[k] - c[k]).abs() <= h[k] + 1e-9), "{:?}", s.p);
+        assert!(
+            (0..3).all(|k| (s.p[k] - c[k]).abs() <= h[k] + 1e-9),
+            "{:?}",
+            s.p
+        );
         assert_eq!(s.v.norm(), 0.0);
         let TaskContext::Racing(rc) = eval.context() else {
             panic!("racing context")

@@ -178,16 +178,20 @@ mod tests {
         let period = Duration::from_millis(2);
         let start = Instant::now();
         let mut t = Ticker::new(start, period, Duration::from_micros(200), Trigger::Clock);
-        let mut last = None;
-        for k in 0..50 {
+        let mut next_index = 0;
+        for _ in 0..50 {
             let tick = t.wait();
-            assert_eq!(tick.index, k);
+            // A wake-up later than a whole period (a loaded host) skips ticks instead of
+            // bursting; either way every deadline is the start plus a whole number of periods.
+            assert_eq!(tick.index, next_index + tick.skipped, "{tick:?}");
+            assert_eq!(
+                tick.scheduled - start,
+                period * tick.index as u32,
+                "{tick:?}"
+            );
             assert!(tick.started >= tick.scheduled);
-            last = Some(tick);
+            next_index = tick.index + 1;
         }
-        // 50 ticks take 49 periods from the first deadline, however late each wake-up was.
-        let elapsed = last.unwrap().scheduled - start;
-        assert_eq!(elapsed, period * 49);
     }
 
     #[test]

@@ -207,7 +207,13 @@ impl Validate for TasksFile {
                 ),
             );
         }
-        c.range(&p, "track_start_speed_mps", r.track_start_speed_mps, 0.0, 50.0);
+        c.range(
+            &p,
+            "track_start_speed_mps",
+            r.track_start_speed_mps,
+            0.0,
+            50.0,
+        );
         if r.gate_outer_m < r.gate_opening_m {
             c.fail(
                 &p,
