@@ -424,7 +424,9 @@ fn train_config_loads_and_bad_values_name_their_key() {
     let cfg = config();
     assert_eq!(cfg.rollout_size() % cfg.minibatch_size, 0);
     let text = std::fs::read_to_string(config::default_config_dir().join("train.toml")).unwrap();
-    let bad = text.replace("minibatch_size = 8192", "minibatch_size = 5000");
+    let line = format!("minibatch_size = {}", cfg.minibatch_size);
+    assert!(text.contains(&line), "train.toml has `{line}`");
+    let bad = text.replace(&line, "minibatch_size = 5000");
     let e: ConfigError = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert_eq!(e.key, "minibatch_size");
     assert!(e.message.contains("does not divide"), "{e}");
@@ -465,9 +467,14 @@ fn sampled_actions_carry_their_log_prob_and_the_critic_value() {
             .map(|(x, y)| ((x - y) as f64).abs())
             .sum::<f64>();
     }
-    // Exploration noise is there (std exp(-0.5) = 0.61, mean |deviation| about 0.48).
+    // Exploration noise is there: mean |deviation| = std sqrt(2 / pi) of a Gaussian.
+    let std = (config().init_log_std).exp();
+    let expected = std * (2.0 / std::f64::consts::PI).sqrt();
     let mean_dev = total_dev / (n * ACTION_DIM) as f64;
-    assert!((0.35..0.65).contains(&mean_dev), "{mean_dev}");
+    assert!(
+        (0.75 * expected..1.25 * expected).contains(&mean_dev),
+        "{mean_dev} (expected about {expected})"
+    );
     // Same generator state, same actions.
     let mut a2 = vec![0.0f32; n * ACTION_DIM];
     l.sample_actions(&obs, &mut Rng::new(1), &mut a2, &mut lp, &mut v);

@@ -7,7 +7,7 @@ use quadpilot::physics::QuadrotorFile;
 use quadpilot::policy::network::{pack_input, INPUT_WIDTH};
 use quadpilot::policy::{Expectations, OnnxPolicy};
 use quadpilot::tasks::TaskKind;
-use quadpilot::train::run::{evaluated_return, new_learner, train, Args, Setup};
+use quadpilot::train::run::{evaluate_deterministic, new_learner, train, Args, Setup};
 use std::path::PathBuf;
 
 #[test]
@@ -34,17 +34,27 @@ fn stabilize_training_improves_the_evaluated_return() {
     setup.ppo.rollout_steps = 64;
     setup.ppo.minibatch_size = 4096;
     setup.ppo.checkpoint_interval = 0;
+    setup.ppo.eval_interval = 0;
+    // More exploration than the long runs' default: 400k samples is a short run.
+    setup.ppo.init_log_std = -0.5;
+    // The paper's stabilize coefficients: on this short run they teach levelling out and
+    // braking sooner than the shipped ones, which are tuned for the 40M-sample runs.
+    setup.tasks_cfg.file.stabilize.height = -2e-3;
+    setup.tasks_cfg.file.stabilize.velocity = -4e-5;
     // The easy start distribution is the curriculum's first levels (2 m/s at 0 samples, 2.9 m/s
     // at 400k).
     let mut untrained = new_learner(args.arch, &setup).unwrap();
-    let before = evaluated_return(&mut untrained, &setup, TaskKind::Stabilize, 64, 400, 11);
+    let before =
+        evaluate_deterministic(&mut untrained, &setup, TaskKind::Stabilize, 64, 400, 11, 0);
     let outcome = train(&args, &[TaskKind::Stabilize], &setup, "test").unwrap();
     let mut learner = outcome.learner;
-    let after = evaluated_return(&mut learner, &setup, TaskKind::Stabilize, 64, 400, 11);
-    eprintln!("evaluated return: untrained {before:.2}, trained {after:.2}");
+    let after = evaluate_deterministic(&mut learner, &setup, TaskKind::Stabilize, 64, 400, 11, 0);
+    eprintln!("deterministic policy on 64 easy starts: untrained {before:?}, trained {after:?}");
+    // The untrained policy crashes from most of these starts (-10); training must earn
+    // clearly more (hovering pays +10 a step).
     assert!(
-        after > before + 5.0,
-        "training did not improve the evaluated return enough: {before:.2} -> {after:.2}"
+        after.mean_return > before.mean_return + 5.0,
+        "training did not improve the evaluated return enough: {before:?} -> {after:?}"
     );
 
     // The exported file flies like the engine.
