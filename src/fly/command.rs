@@ -204,6 +204,28 @@ pub struct Status {
     pub done: bool,
 }
 
+impl Status {
+    /// What is known before the loop's first tick: flying `task`, still connecting.
+    pub const fn connecting(task: TaskKind) -> Self {
+        Self {
+            t: 0.0,
+            task,
+            phase: "connecting",
+            authority: "policy",
+            reason: None,
+            armed: false,
+            autopilot_mode: "unknown",
+            loop_rate_hz: 0.0,
+            last_latency_us: 0.0,
+            position: [0.0; 3],
+            z_d: 0.0,
+            v_d: [0.0; 3],
+            next_gate: 0,
+            done: false,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

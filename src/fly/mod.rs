@@ -264,22 +264,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let (state_w, state_r) = latest::channel::<Option<crate::physics::QuadState>>(None);
     let (ap_w, ap_r) = latest::channel(AutopilotStatus::UNKNOWN);
     let (rep_w, rep_r) = latest::channel(pilot::CommandReport::NONE);
-    let status0 = Status {
-        t: 0.0,
-        task: f.task,
-        phase: "connecting",
-        authority: "policy",
-        reason: None,
-        armed: false,
-        autopilot_mode: "unknown",
-        loop_rate_hz: 0.0,
-        last_latency_us: 0.0,
-        position: [0.0; 3],
-        z_d: 0.0,
-        v_d: [0.0; 3],
-        next_gate: 0,
-        done: false,
-    };
+    let status0 = Status::connecting(f.task);
     let (status_w, status_r) = latest::channel(status0);
     // The operator socket's own copy of the status (a triple buffer has one reader).
     let (op_status_w, op_status_r) = latest::channel(status0);

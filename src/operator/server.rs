@@ -504,22 +504,7 @@ fn describe(c: &Command) -> String {
 }
 
 /// What `status` says before the loop's first tick.
-const EMPTY_STATUS: Status = Status {
-    t: 0.0,
-    task: crate::tasks::TaskKind::Stabilize,
-    phase: "connecting",
-    authority: "policy",
-    reason: None,
-    armed: false,
-    autopilot_mode: "unknown",
-    loop_rate_hz: 0.0,
-    last_latency_us: 0.0,
-    position: [0.0; 3],
-    z_d: 0.0,
-    v_d: [0.0; 3],
-    next_gate: 0,
-    done: false,
-};
+const EMPTY_STATUS: Status = Status::connecting(crate::tasks::TaskKind::Stabilize);
 
 #[cfg(test)]
 mod tests {
