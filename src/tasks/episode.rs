@@ -147,11 +147,7 @@ impl TaskEnv {
         };
         let a_reset = vehicle.action_map().action(&hover);
         let dt = vehicle.control_dt();
-        let episode_s = match kind {
-            TaskKind::Racing => cfg.file.racing.episode_s,
-            TaskKind::Stabilize => cfg.file.stabilize.episode_s,
-            TaskKind::Track => cfg.file.track.episode_s,
-        };
+        let episode_s = cfg.episode_s(kind);
         let ctx = match kind {
             TaskKind::Racing => TaskContext::racing(cfg.track.clone()),
             TaskKind::Stabilize => TaskContext::Stabilize { z_d: 0.0 },

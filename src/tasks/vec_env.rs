@@ -193,12 +193,8 @@ impl VecEnv {
 
     /// Start a fresh episode in every environment (drawn at the current curriculum level).
     pub fn reset_all(&mut self) {
-        let params = self.sim.params.clone();
         for i in 0..self.envs.len() {
-            let s0 = self.envs[i].reset();
-            self.sim.set(i, &initial_body(&s0, &params));
-            self.states[i] = self.sim.quad_state(i, 0.0);
-            self.pending_reset[i] = false;
+            self.reset_one(i);
         }
     }
 
@@ -292,12 +288,11 @@ impl VecEnv {
         }
 
         // Resets write into the simulator, so they run after the parallel section.
-        let params = self.sim.params.clone();
         for i in 0..n {
             if !self.pending_reset[i] {
                 continue;
             }
-            let env = &mut self.envs[i];
+            let env = &self.envs[i];
             out.finished.push(FinishedEpisode {
                 env: i,
                 task: env.kind(),
@@ -307,10 +302,15 @@ impl VecEnv {
                 crashed: out.terminated[i],
                 crash: env.last_crash(),
             });
-            let s0 = env.reset();
-            self.sim.set(i, &initial_body(&s0, &params));
-            self.states[i] = self.sim.quad_state(i, 0.0);
-            self.pending_reset[i] = false;
+            self.reset_one(i);
         }
+    }
+
+    /// A fresh episode in environment `i`, written into the simulator.
+    fn reset_one(&mut self, i: usize) {
+        let s0 = self.envs[i].reset();
+        self.sim.set(i, &initial_body(&s0, &self.sim.params));
+        self.states[i] = self.sim.quad_state(i, 0.0);
+        self.pending_reset[i] = false;
     }
 }
