@@ -718,7 +718,9 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
         let mut s = UnixStream::connect(&sock).unwrap();
         s.set_read_timeout(Some(Duration::from_millis(300)))
             .unwrap();
-        s.write_all(b"{\"cmd\":\"status\"}\n").unwrap();
+        // A refused client is answered and hung up at once, so this write may meet a closed
+        // socket (EPIPE); the answer is still there to read.
+        let _ = s.write_all(b"{\"cmd\":\"status\"}\n");
         let mut r = std::io::BufReader::new(s);
         let mut l = String::new();
         let _ = std::io::BufRead::read_line(&mut r, &mut l);
