@@ -167,12 +167,12 @@ fn rotation_columns_are_column_major_for_a_yaw() {
 fn racing_reward_terms_for_fixed_states() {
     // The formulas with the paper's coefficients (the shipped file tunes some of them).
     let mut cfg = tasks().file.racing;
-    cfg.perception = 0.025;
+    (cfg.perception, cfg.gate_centre) = (0.025, 0.0);
     let target = Vector3::new(5.0, 0.0, 2.0);
     let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0));
     s.omega = Vector3::new(3.0, 4.0, 0.0);
     let a = [0.3f32, 0.4, 0.0, 0.0];
-    let t = reward::racing_terms(&cfg, 5.0, 4.6, &s, &target, &a, &[0.0; 4], true, false);
+    let t = reward::racing_terms(&cfg, 5.0, 4.6, &s, &target, &a, &[0.0; 4], Some(0.0), false);
     assert!(close(t.progress, 0.2, 1e-9), "{t:?}");
     assert!(
         close(t.perception, 0.025, 1e-12),
@@ -182,10 +182,24 @@ fn racing_reward_terms_for_fixed_states() {
     assert!(close(t.body_rate, -2.5e-3, 1e-12), "{t:?}");
     assert_eq!(t.pass, 5.0);
     assert_eq!(t.crash, 0.0);
+    // The centring bonus (ours, not the paper's): full at the centre, half at half the
+    // half-opening, none at the edge.
+    cfg.gate_centre = 4.0;
+    let half = 0.5 * cfg.gate_opening_m;
+    for (e, bonus) in [
+        (0.0, 4.0),
+        (0.5 * half, 2.0),
+        (half, 0.0),
+        (2.0 * half, 0.0),
+    ] {
+        let t = reward::racing_terms(&cfg, 5.0, 4.6, &s, &target, &a, &[0.0; 4], Some(e), false);
+        assert!(close(t.pass, 5.0 + bonus, 1e-12), "error {e}: {t:?}");
+    }
+    cfg.gate_centre = 0.0;
     // Camera 90° off the gate: 0.025 exp(-(pi/2)^4) = 5.6745e-5.
     s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, PI / 2.0);
     assert!(close(camera_angle(&s, &target), PI / 2.0, 1e-12));
-    let t = reward::racing_terms(&cfg, 5.0, 5.0, &s, &target, &a, &a, false, true);
+    let t = reward::racing_terms(&cfg, 5.0, 5.0, &s, &target, &a, &a, None, true);
     assert!(close(t.perception, 5.6745e-5, 1e-8), "{t:?}");
     assert_eq!(t.progress, 0.0);
     assert_eq!(t.action_change, 0.0);
@@ -341,14 +355,24 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
         5,
         Protocol::Training,
     );
-    let mut seen = vec![false; cfg.track.gates.len()];
-    for _ in 0..64 {
+    // Every gate of every training track is a start.
+    let mut seen: Vec<Vec<bool>> = cfg
+        .training_tracks
+        .iter()
+        .map(|t| vec![false; t.gates.len()])
+        .collect();
+    for _ in 0..256 {
         let s = train.reset();
         let TaskContext::Racing(rc) = train.context() else {
             panic!("racing context")
         };
-        let g = &cfg.track.gates[rc.next];
-        seen[rc.next] = true;
+        let g = &rc.track.gates[rc.next];
+        let which = cfg
+            .training_tracks
+            .iter()
+            .position(|t| Arc::ptr_eq(t, &rc.track))
+            .expect("a training track");
+        seen[which][rc.next] = true;
         let d = g.centre - s.p;
         let along = d.dot(&g.normal);
         assert!(
@@ -364,7 +388,14 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
         );
         assert_eq!(rc.passed, 0);
     }
-    assert!(seen.iter().all(|&x| x), "every gate is a start: {seen:?}");
+    assert!(
+        cfg.training_tracks.len() >= 2,
+        "the shipped tasks.toml trains on more than one track"
+    );
+    assert!(
+        seen.iter().flatten().all(|&x| x),
+        "every gate is a start: {seen:?}"
+    );
     let mut eval = TaskEnv::new(
         cfg.clone(),
         TaskKind::Racing,
@@ -385,6 +416,10 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
             panic!("racing context")
         };
         assert_eq!(rc.next, 0);
+        assert!(
+            Arc::ptr_eq(&rc.track, &cfg.track),
+            "evaluation flies track_file"
+        );
     }
 }
 
@@ -392,6 +427,7 @@ fn racing_training_starts_in_front_of_gates_and_evaluation_in_the_box() {
 fn racing_episode_counts_passes_and_crashes_on_frames() {
     let mut t = tasks();
     t.file.racing.track_start_share = 0.0; // start box: gate 0 is next
+    t.training_tracks.truncate(1); // of track_file
     let cfg = Arc::new(t);
     let mut env = TaskEnv::new(
         cfg.clone(),

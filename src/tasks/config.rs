@@ -52,6 +52,15 @@ pub struct RacingConfig {
     /// through it at up to `track_start_speed_mps`.
     pub track_start_distance_m: [f64; 2],
     pub track_start_speed_mps: f64,
+    /// Training only: further track files (relative like `track_file`); each racing training
+    /// episode flies one of `track_file` and these, uniformly. Evaluation flies `track_file`
+    /// (or `eval --track`). Empty: only `track_file`.
+    #[serde(default)]
+    pub training_tracks: Vec<String>,
+    /// Centring bonus on a gate pass: `gate_centre * (1 - e / (gate_opening_m / 2))`, e the
+    /// pass's distance from the gate centre (not in the paper; 0 = the paper's reward).
+    #[serde(default)]
+    pub gate_centre: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -194,6 +203,15 @@ impl Validate for TasksFile {
         c.range(&p, "gate_opening_m", r.gate_opening_m, 0.1, 20.0);
         c.range(&p, "gate_outer_m", r.gate_outer_m, 0.1, 30.0);
         c.range(&p, "track_start_share", r.track_start_share, 0.0, 1.0);
+        for (i, t) in r.training_tracks.iter().enumerate() {
+            if t.trim().is_empty() {
+                c.fail(
+                    &p,
+                    &format!("training_tracks[{i}]"),
+                    "must name a track file",
+                );
+            }
+        }
         for (i, d) in r.track_start_distance_m.iter().enumerate() {
             c.range(&p, &format!("track_start_distance_m[{i}]"), *d, 0.0, 100.0);
         }
@@ -231,6 +249,7 @@ impl Validate for TasksFile {
             ("action_change", r.action_change),
             ("body_rate", r.body_rate),
             ("gate_pass", r.gate_pass),
+            ("gate_centre", r.gate_centre),
             ("crash", r.crash),
         ] {
             c.range(&p, k, v, -1e4, 1e4);
@@ -348,7 +367,11 @@ impl Validate for TasksFile {
 #[derive(Debug, Clone)]
 pub struct TasksConfig {
     pub file: TasksFile,
+    /// The track evaluation and flight fly (`racing.track_file`, or the one asked for).
     pub track: Arc<Track>,
+    /// The tracks racing training episodes draw from: `track` first, then
+    /// `racing.training_tracks` (only `track` when loaded by [`Self::with_track`]).
+    pub training_tracks: Vec<Arc<Track>>,
     /// Where the track came from (for messages and plots).
     pub track_path: PathBuf,
 }
@@ -368,7 +391,22 @@ impl TasksConfig {
         let file: TasksFile = config::load(path)?;
         let dir = path.parent().unwrap_or(Path::new("."));
         let track_path = dir.join(&file.racing.track_file);
-        Self::with_track(file, &track_path)
+        let extra: Vec<PathBuf> = file
+            .racing
+            .training_tracks
+            .iter()
+            .map(|t| dir.join(t))
+            .collect();
+        let mut cfg = Self::with_track(file, &track_path)?;
+        for p in &extra {
+            let t = Track::load(
+                p,
+                cfg.file.racing.gate_opening_m,
+                cfg.file.racing.gate_outer_m,
+            )?;
+            cfg.training_tracks.push(Arc::new(t));
+        }
+        Ok(cfg)
     }
 
     /// `config/tasks.toml` from the default config directory.
@@ -383,9 +421,11 @@ impl TasksConfig {
             file.racing.gate_opening_m,
             file.racing.gate_outer_m,
         )?;
+        let track = Arc::new(track);
         Ok(Self {
             file,
-            track: Arc::new(track),
+            training_tracks: vec![track.clone()],
+            track,
             track_path: track_path.to_path_buf(),
         })
     }

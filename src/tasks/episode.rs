@@ -13,7 +13,7 @@ use super::config::TasksConfig;
 use super::curriculum::{self, SpeedLimits};
 use super::reference::{ReferenceLimits, VelocityReference};
 use super::reward;
-use super::track::Crossing;
+use super::track::{Crossing, Track};
 use super::{observe, RacingContext, TaskContext, TaskKind};
 use crate::physics::model::{self, Actuation};
 use crate::physics::{Command, QuadState, QuadrotorFile, RigidBody, VehicleParams};
@@ -117,6 +117,8 @@ pub struct TaskEnv {
     cfg: Arc<TasksConfig>,
     protocol: Protocol,
     ctx: TaskContext,
+    /// The track this episode flies (racing; `cfg.track` outside training).
+    track: Arc<Track>,
     rng: StdRng,
     reference: VelocityReference,
     params: VehicleParams,
@@ -163,6 +165,7 @@ impl TaskEnv {
             kind,
             protocol,
             ctx,
+            track: cfg.track.clone(),
             rng: StdRng::seed_from_u64(seed),
             reference,
             params,
@@ -266,13 +269,21 @@ impl TaskEnv {
         let cfg = self.cfg.clone();
         let f = &cfg.file;
         let rng = &mut self.rng;
+        if self.kind == TaskKind::Racing {
+            self.track = match (self.protocol, cfg.training_tracks.len()) {
+                (Protocol::Training, n) if n > 1 => {
+                    cfg.training_tracks[rng.random_range(0..n)].clone()
+                }
+                _ => cfg.track.clone(),
+            };
+        }
         match self.kind {
             TaskKind::Racing
                 if self.protocol == Protocol::Training
-                    && !cfg.track.gates.is_empty()
+                    && !self.track.gates.is_empty()
                     && rng.random::<f64>() < f.racing.track_start_share =>
             {
-                let tr = &cfg.track;
+                let tr = &self.track;
                 let r = &f.racing;
                 let k = rng.random_range(0..tr.gates.len());
                 let g = &tr.gates[k];
@@ -292,7 +303,7 @@ impl TaskEnv {
                 s
             }
             TaskKind::Racing => {
-                let tr = &cfg.track;
+                let tr = &self.track;
                 let mut p = tr.start_centre;
                 for k in 0..3 {
                     let h = tr.start_half_extent[k];
@@ -371,7 +382,7 @@ impl TaskEnv {
         let in_box =
             |min: &[f64; 3], max: &[f64; 3]| (0..3).all(|k| s.p[k] > min[k] && s.p[k] < max[k]);
         let inside = match self.kind {
-            TaskKind::Racing => self.cfg.track.in_arena(&s.p),
+            TaskKind::Racing => self.track.in_arena(&s.p),
             TaskKind::Stabilize => in_box(&f.stabilize.arena_min_m, &f.stabilize.arena_max_m),
             TaskKind::Track => in_box(&f.track.arena_min_m, &f.track.arena_max_m),
         };
@@ -396,8 +407,8 @@ impl TaskEnv {
         let f = &self.cfg.file;
         let reward = match &mut self.ctx {
             TaskContext::Racing(rc) => {
-                // A TaskEnv's racing context always flies the configured track.
-                let track = &self.cfg.track;
+                // The context flies this episode's track (`self.track`).
+                let track = &self.track;
                 let next_gate = rc.next % track.len();
                 let gate = &track.gates[next_gate];
                 let d_prev = (prev.p - gate.centre).norm();
@@ -430,7 +441,7 @@ impl TaskEnv {
                     &target,
                     action,
                     &self.a_prev,
-                    pass.is_some(),
+                    pass.map(|p| p.error),
                     crash.is_some(),
                 )
                 .total()

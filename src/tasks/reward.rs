@@ -69,7 +69,7 @@ pub fn racing_terms(
     target: &Vector3<f64>,
     action: &[f32; 4],
     a_prev: &[f32; 4],
-    passed: bool,
+    pass_error: Option<f64>,
     crashed: bool,
 ) -> RacingTerms {
     let delta = camera_angle(state, target);
@@ -78,7 +78,13 @@ pub fn racing_terms(
         perception: c.perception * (c.perception_exp * delta.powi(4)).exp(),
         action_change: c.action_change * action_change(action, a_prev),
         body_rate: c.body_rate * state.omega.norm(),
-        pass: if passed { c.gate_pass } else { 0.0 },
+        pass: match pass_error {
+            Some(e) => {
+                let half = 0.5 * c.gate_opening_m;
+                c.gate_pass + c.gate_centre * (1.0 - e / half).clamp(0.0, 1.0)
+            }
+            None => 0.0,
+        },
         crash: if crashed { c.crash } else { 0.0 },
     }
 }
