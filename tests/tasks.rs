@@ -790,3 +790,20 @@ fn vec_env_curriculum_follows_the_sample_count() {
     ));
     assert_eq!(env.curriculum_level(TaskKind::Track), 11.0);
 }
+
+#[test]
+fn the_one_track_experiment_config_is_the_shipped_one_but_for_its_two_keys() {
+    // docs/RESULTS.md's architecture comparison trains with config/experiments/one-track:
+    // it must not drift from config/tasks.toml in anything but the keys it exists to change.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let shipped = TasksConfig::load(&dir.join("tasks.toml")).unwrap();
+    let one = TasksConfig::load(&dir.join("experiments/one-track/tasks.toml")).unwrap();
+    assert_eq!(one.training_tracks.len(), 1);
+    assert_eq!(one.file.racing.gate_centre, 0.0);
+    assert_eq!(*one.track, *shipped.track, "the same track");
+    let mut patched = shipped.file.clone();
+    patched.racing.training_tracks.clear();
+    patched.racing.gate_centre = 0.0;
+    patched.racing.track_file = one.file.racing.track_file.clone();
+    assert_eq!(one.file, patched);
+}
