@@ -280,6 +280,18 @@ pub fn evaluate_learned(
         if info.crash.is_some() {
             crashes += 1;
         }
+        tracing::debug!(
+            task = task.name(),
+            episode = ep,
+            start_speed_mps = v0,
+            start_height_m = s0.p.z,
+            end_t_s = env.time(),
+            crash = ?info.crash,
+            hovering = info.hovering,
+            t_half_s = ?t_half,
+            gates = passes,
+            "evaluation episode"
+        );
         match kind {
             TaskKind::Racing => {
                 gates_passed.push(passes as f64);
