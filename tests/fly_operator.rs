@@ -96,9 +96,9 @@ fn task_switch_velocity_hover_resume_and_land_through_the_seam() {
             events(&log)
         );
     }
-    let truth = Truth::read(&f.cfg.path("truth.csv"));
-    assert_eq!(truth.last("armed"), "0");
-    assert_eq!(truth.last("crashed"), "0");
+    let truth = truth_log(&f.cfg.path("truth.csv"));
+    assert_eq!(truth.last("armed"), Some(0.0));
+    assert_eq!(truth.last("crashed"), Some(0.0));
 }
 
 #[test]
@@ -129,6 +129,6 @@ fn operator_kill_stops_the_motors_in_flight() {
         "{}",
         events(&log)
     );
-    let truth = Truth::read(&f.cfg.path("truth.csv"));
-    assert_eq!(truth.last("armed"), "0", "motors stopped");
+    let truth = truth_log(&f.cfg.path("truth.csv"));
+    assert_eq!(truth.last("armed"), Some(0.0), "motors stopped");
 }

@@ -12,6 +12,7 @@
 mod fly_rig;
 
 use fly_rig::*;
+use quadpilot::sitl::scenario::proxy::{Cue, Due, LinkMode};
 use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(60);
@@ -202,26 +203,29 @@ fn assert_failsafe(o: &Outcome, reason: &str) {
         "not landed and disarmed\n{}",
         o.context()
     );
-    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+    assert_eq!(o.truth.last("crashed"), Some(0.0), "{}", o.context());
 }
 
-fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool, sitl_args: &[&str]) -> Outcome {
-    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
-    proxy.when_above(1.5, mode);
-    let mut sitl = f.sitl(sitl_args, proxy.sitl_side);
+fn run_with_proxy(f: &Flight, mode: LinkMode, wait_disarm: bool, sitl_args: &[&str]) -> Outcome {
+    let (proxy, due) = f.relay(vec![Cue {
+        when: Due::Above(1.5),
+        link: Some(mode),
+        id: 0,
+    }]);
+    let mut sitl = f.sitl(sitl_args, proxy.sitl_side().port());
     let mut fly = f.fly(&[]);
     let status = fly.wait(LIMIT);
     if wait_disarm {
         // The autopilot's own failsafe lands on its own clock: watch its heartbeats.
         let end = std::time::Instant::now() + Duration::from_secs(30);
-        while proxy.seen().armed && std::time::Instant::now() < end {
+        while proxy.observed().armed && std::time::Instant::now() < end {
             std::thread::sleep(Duration::from_millis(50));
         }
         // ... and let the truth log record a few steps on the ground.
         std::thread::sleep(Duration::from_millis(300));
     }
     sitl.terminate(Duration::from_secs(5));
-    assert_ne!(proxy.mode(), ProxyMode::Pass, "the proxy never triggered");
+    assert!(due.try_recv().is_ok(), "the proxy never triggered");
     f.outcome(status, &fly, &sitl)
 }
 
@@ -229,7 +233,7 @@ fn run_with_proxy(f: &Flight, mode: ProxyMode, wait_disarm: bool, sitl_args: &[&
 fn failsafe_state_stale_hands_over_and_the_autopilot_lands() {
     let f = Flight::new("fs-stale");
     f.set("fly.task_duration_s", "30.0");
-    let o = run_with_proxy(&f, ProxyMode::DropState, false, &["--lockstep"]);
+    let o = run_with_proxy(&f, LinkMode::DropState, false, &["--lockstep"]);
     assert_failsafe(&o, "state stale");
     o.assert_event("requesting AUTO.LAND");
     o.assert_event("the autopilot landed and disarmed");
@@ -247,7 +251,7 @@ fn failsafe_link_lost_hands_over_and_the_autopilot_lands() {
         .set("fly.trigger", "\"clock\"")
         .set("fly.state_source", "\"vicon\"");
     let vicon = format!("--vicon=127.0.0.1:{}", f.vicon_port);
-    let o = run_with_proxy(&f, ProxyMode::Cut, true, &["--realtime", &vicon]);
+    let o = run_with_proxy(&f, LinkMode::Cut, true, &["--realtime", &vicon]);
     assert_failsafe(&o, "autopilot link lost");
 }
 
@@ -309,11 +313,11 @@ fn sigint_hovers_lands_and_disarms() {
     let f = Flight::new("sigint");
     f.set("fly.task_duration_s", "60.0")
         .set("fly.trigger", "\"clock\"");
-    let proxy = Proxy::start(f.sitl_port, f.daemon_port);
-    let mut sitl = f.sitl(&["--realtime"], proxy.sitl_side);
+    let (proxy, _) = f.relay(vec![]);
+    let mut sitl = f.sitl(&["--realtime"], proxy.sitl_side().port());
     let mut fly = f.fly(&[]);
     let end = std::time::Instant::now() + Duration::from_secs(30);
-    while proxy.seen().z < 1.9 && std::time::Instant::now() < end {
+    while proxy.observed().z < 1.9 && std::time::Instant::now() < end {
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(300));

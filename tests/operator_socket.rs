@@ -397,7 +397,7 @@ fn one_flight_switches_every_task_over_the_socket() {
     assert!(o.ok, "{}", o.context());
     o.assert_event("landed and disarmed");
     assert!(o.landed_and_disarmed(), "{}", o.context());
-    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+    assert_eq!(o.truth.last("crashed"), Some(0.0), "{}", o.context());
     // Logged with the caller and the reason, in the flight log and through tracing.
     o.assert_event("operator: Task(Track) from uid 0");
     o.assert_event("(track check)");
@@ -751,7 +751,7 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
     o.assert_event("killed: motors stopped and disarmed");
     assert_eq!(
         o.truth.last("armed"),
-        "0",
+        Some(0.0),
         "motors stopped\n{}",
         o.context()
     );

@@ -1,19 +1,17 @@
 //! The test rig for `quadpilot fly` against `quadpilot sitl`: real processes, real UDP on
-//! loopback, a config directory per test, an optional MAVLink proxy in between that can drop
-//! the state messages or cut the link on cue, and readers for the flight log and the SITL's
-//! truth log. Every wait has a deadline; children are killed when the rig is dropped.
+//! loopback, a config directory per test, an optional MAVLink relay in between that can drop
+//! the state messages or cut the link on cue (the scenario runner's `LinkProxy`), and readers
+//! for the flight log and the SITL's truth log (the runner's `Truth`). Every wait has a deadline; children are killed when the rig is dropped.
 
 #![allow(dead_code)]
 
-use mavlink::dialects::common::MavMessage;
 use quadpilot::flightlog::{self, Table};
-use quadpilot::link::codec::{decode_one, Step};
-use quadpilot::link::mavlink_map::parse_heartbeat;
-use std::net::UdpSocket;
+use quadpilot::sitl::scenario::measure::Truth;
+use quadpilot::sitl::scenario::proxy::{Cue, LinkProxy};
+use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc::Receiver;
 use std::time::{Duration, Instant};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_quadpilot");
@@ -178,204 +176,11 @@ impl Drop for ConfigDir {
     }
 }
 
-/// What the proxy does to traffic.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum ProxyMode {
-    Pass = 0,
-    /// Drop the state messages from the autopilot (heartbeats and the rest pass).
-    DropState = 1,
-    /// Drop everything, both ways.
-    Cut = 2,
-}
-
-/// What the proxy has seen of the autopilot's own telemetry (even while not forwarding it).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Seen {
-    pub armed: bool,
-    pub z: f64,
-    pub heartbeats: u64,
-}
-
-/// A UDP relay between the SITL and the daemon with a switch.
-pub struct Proxy {
-    /// Where the SITL should send telemetry.
-    pub sitl_side: u16,
-    mode: Arc<AtomicU8>,
-    stop: Arc<AtomicBool>,
-    pub seen: Arc<Mutex<Seen>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-    /// Switch to this mode once the autopilot reports z above this height (ENU).
-    trigger: Arc<Mutex<Option<(f64, ProxyMode)>>>,
-}
-
-fn is_state(m: &MavMessage) -> bool {
-    matches!(
-        m,
-        MavMessage::ODOMETRY(_)
-            | MavMessage::LOCAL_POSITION_NED(_)
-            | MavMessage::ATTITUDE_QUATERNION(_)
-            | MavMessage::ATTITUDE(_)
-            | MavMessage::HIGHRES_IMU(_)
-    )
-}
-
-impl Proxy {
-    /// Relay between the SITL at `sitl` (its bind port) and the daemon listening on `daemon`.
-    pub fn start(sitl: u16, daemon: u16) -> Proxy {
-        let a = UdpSocket::bind("127.0.0.1:0").expect("proxy a");
-        let b = UdpSocket::bind("127.0.0.1:0").expect("proxy b");
-        a.set_read_timeout(Some(Duration::from_millis(2))).unwrap();
-        b.set_read_timeout(Some(Duration::from_millis(2))).unwrap();
-        let sitl_side = a.local_addr().unwrap().port();
-        let mode = Arc::new(AtomicU8::new(ProxyMode::Pass as u8));
-        let stop = Arc::new(AtomicBool::new(false));
-        let seen = Arc::new(Mutex::new(Seen::default()));
-        let trigger: Arc<Mutex<Option<(f64, ProxyMode)>>> = Arc::new(Mutex::new(None));
-        let (m, s, sn, tr) = (mode.clone(), stop.clone(), seen.clone(), trigger.clone());
-        let thread = std::thread::spawn(move || {
-            let mut buf = [0u8; 4096];
-            let sitl_addr = format!("127.0.0.1:{sitl}");
-            let daemon_addr = format!("127.0.0.1:{daemon}");
-            while !s.load(Ordering::Relaxed) {
-                // SITL -> daemon, filtering frame by frame (the SITL packs a burst into one
-                // datagram).
-                if let Ok(n) = a.recv(&mut buf) {
-                    let mut out: Vec<u8> = Vec::with_capacity(n);
-                    let mut at = 0;
-                    while at < n {
-                        match decode_one(&buf[at..n]) {
-                            Step::Frame(f, used) => {
-                                let mut seen = sn.lock().unwrap();
-                                match &f.msg {
-                                    MavMessage::HEARTBEAT(h) => {
-                                        if let Some(v) = parse_heartbeat(h) {
-                                            seen.armed = v.armed;
-                                            seen.heartbeats += 1;
-                                        }
-                                    }
-                                    MavMessage::LOCAL_POSITION_NED(p) => seen.z = -(p.z as f64),
-                                    _ => {}
-                                }
-                                let z = seen.z;
-                                drop(seen);
-                                if let Some((h, next)) = *tr.lock().unwrap() {
-                                    if z > h && m.load(Ordering::Relaxed) == ProxyMode::Pass as u8 {
-                                        m.store(next as u8, Ordering::Relaxed);
-                                    }
-                                }
-                                let forward = match m.load(Ordering::Relaxed) {
-                                    0 => true,
-                                    1 => !is_state(&f.msg),
-                                    _ => false,
-                                };
-                                if forward {
-                                    out.extend_from_slice(&buf[at..at + used]);
-                                }
-                                at += used;
-                            }
-                            Step::Bad(_, used) => at += used.max(1),
-                            Step::NeedMore { .. } => break,
-                        }
-                    }
-                    if !out.is_empty() {
-                        let _ = b.send_to(&out, &daemon_addr);
-                    }
-                }
-                // daemon -> SITL.
-                if let Ok(n) = b.recv(&mut buf) {
-                    if m.load(Ordering::Relaxed) != ProxyMode::Cut as u8 {
-                        let _ = a.send_to(&buf[..n], &sitl_addr);
-                    }
-                }
-            }
-        });
-        Proxy {
-            sitl_side,
-            mode,
-            stop,
-            seen,
-            thread: Some(thread),
-            trigger,
-        }
-    }
-
-    /// Switch to `mode` once the autopilot reports a height above `z` m.
-    pub fn when_above(&self, z: f64, mode: ProxyMode) {
-        *self.trigger.lock().unwrap() = Some((z, mode));
-    }
-
-    pub fn mode(&self) -> ProxyMode {
-        match self.mode.load(Ordering::Relaxed) {
-            0 => ProxyMode::Pass,
-            1 => ProxyMode::DropState,
-            _ => ProxyMode::Cut,
-        }
-    }
-
-    pub fn seen(&self) -> Seen {
-        *self.seen.lock().unwrap()
-    }
-}
-
-impl Drop for Proxy {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-/// The SITL's truth log (one row per step).
-pub struct Truth {
-    pub rows: Vec<Vec<String>>,
-    pub cols: Vec<String>,
-}
-
-impl Truth {
-    pub fn read(path: &Path) -> Truth {
-        let text = std::fs::read_to_string(path)
-            .unwrap_or_else(|e| panic!("truth log {}: {e}", path.display()));
-        let mut lines = text.lines();
-        let cols: Vec<String> = lines
-            .next()
-            .unwrap_or_default()
-            .split(',')
-            .map(String::from)
-            .collect();
-        let rows = lines
-            .filter(|l| !l.is_empty())
-            .map(|l| l.split(',').map(String::from).collect())
-            .collect();
-        Truth { rows, cols }
-    }
-
-    pub fn last(&self, col: &str) -> String {
-        let i = self
-            .cols
-            .iter()
-            .position(|c| c == col)
-            .expect("truth column");
-        self.rows.last().expect("truth rows")[i].clone()
-    }
-
-    pub fn last_f(&self, col: &str) -> f64 {
-        self.last(col).parse().expect("number")
-    }
-
-    /// Largest value of a column.
-    pub fn max_f(&self, col: &str) -> f64 {
-        let i = self
-            .cols
-            .iter()
-            .position(|c| c == col)
-            .expect("truth column");
-        self.rows
-            .iter()
-            .filter_map(|r| r[i].parse::<f64>().ok())
-            .fold(f64::NEG_INFINITY, f64::max)
-    }
+/// Read the SITL's truth log.
+pub fn truth_log(path: &Path) -> Truth {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("truth log {}: {e}", path.display()));
+    Truth::parse(&text)
 }
 
 /// Read the daemon's flight log.
@@ -459,6 +264,13 @@ impl Flight {
         self
     }
 
+    /// A relay (the library's, as scenarios use it) to this flight's daemon; the SITL sends to
+    /// its `sitl_side()`, and `cues` fall due as [`LinkProxy::start`] says.
+    pub fn relay(&self, cues: Vec<Cue>) -> (LinkProxy, Receiver<(usize, f64)>) {
+        let daemon = SocketAddr::from(([127, 0, 0, 1], self.daemon_port));
+        LinkProxy::start(daemon, cues).expect("starting the link relay")
+    }
+
     pub fn sitl(&self, extra: &[&str], peer: u16) -> Proc {
         let mut args: Vec<String> = vec![
             "sitl".into(),
@@ -518,7 +330,7 @@ impl Flight {
             fly_out: fly.output(),
             sitl_out: sitl.output(),
             log: flight_log(&self.log_path()),
-            truth: Truth::read(&self.cfg.path("truth.csv")),
+            truth: truth_log(&self.cfg.path("truth.csv")),
         }
     }
 }
@@ -547,7 +359,7 @@ impl Outcome {
 
     /// The vehicle ended disarmed on the ground (SITL truth).
     pub fn landed_and_disarmed(&self) -> bool {
-        self.truth.last("armed") == "0" && self.truth.last("on_ground") == "1"
+        self.truth.last("armed") == Some(0.0) && self.truth.last("on_ground") == Some(1.0)
     }
 
     pub fn assert_event(&self, needle: &str) {
@@ -580,5 +392,5 @@ pub fn assert_clean_hover(o: &Outcome) {
         "SITL truth does not end landed and disarmed\n{}",
         o.context()
     );
-    assert_eq!(o.truth.last("crashed"), "0", "{}", o.context());
+    assert_eq!(o.truth.last("crashed"), Some(0.0), "{}", o.context());
 }

@@ -45,6 +45,12 @@ impl Truth {
         Truth { columns, rows }
     }
 
+    /// A column's value in the last row (`None`: no such column, or no rows).
+    pub fn last(&self, name: &str) -> Option<f64> {
+        let i = self.columns.iter().position(|c| c == name)?;
+        Some(self.rows.last()?[i])
+    }
+
     fn col(&self, name: &str) -> Option<Vec<f64>> {
         let i = self.columns.iter().position(|c| c == name)?;
         Some(self.rows.iter().map(|r| r[i]).collect())

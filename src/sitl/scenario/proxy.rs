@@ -4,11 +4,12 @@
 //! daemon is gone) and can drop the state messages or cut the link on cue. One thread per
 //! direction, each blocked in `recv`, so the relay adds no polling delay to a lockstep step.
 //!
-//! Cues are kept in simulated time by the relay itself: a [`Cue`] takes effect on the first
-//! frame stamped at or after its time (a link change from that frame on, exactly), and the
-//! runner is told at once through a channel (for what it does itself: a kill, an operator
-//! command), so a lockstep flight that runs 30 times faster than the wall clock still gets its
-//! faults on time.
+//! Cues are kept by the relay itself, on what the autopilot reports: a [`Cue`] takes effect on
+//! the first frame stamped at or after its simulated time, or on the first that puts the
+//! vehicle above its height (a link change from that frame on, exactly), and the caller is
+//! told at once through a channel (for what it does itself: a kill, an operator command), so a
+//! lockstep flight that runs 30 times faster than the wall clock still gets its faults on
+//! time, and a test can cut the link mid-climb.
 
 use crate::link::codec::{decode_one, Step};
 use crate::link::mavlink_map::parse_heartbeat;
@@ -45,13 +46,31 @@ pub struct Observed {
     pub last_frame: Option<Instant>,
 }
 
-/// Something due at a simulated time.
+/// When a [`Cue`] falls due.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Due {
+    /// The emulator's clock reaches this, s.
+    At(f64),
+    /// The autopilot reports a height (world ENU z) above this, m.
+    Above(f64),
+}
+
+impl Due {
+    fn met(self, o: &Observed) -> bool {
+        match self {
+            Due::At(t) => o.sim_t >= t,
+            Due::Above(z) => o.z > z,
+        }
+    }
+}
+
+/// Something due once, on what the autopilot reports.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cue {
-    pub at_s: f64,
-    /// The link changes to this when the cue is due (`None`: only the runner acts).
+    pub when: Due,
+    /// The link changes to this when the cue is due (`None`: only the caller acts).
     pub link: Option<LinkMode>,
-    /// The runner's index for it, sent back with the simulated time it fell due at.
+    /// The caller's index for it, sent back with the simulated time it fell due at.
     pub id: usize,
 }
 
@@ -100,14 +119,13 @@ pub struct LinkProxy {
 }
 
 impl LinkProxy {
-    /// Relay to the daemon listening on `daemon`; `cues` (in any order) fall due on the
-    /// emulator's clock and are reported on the returned channel as `(id, simulated time)`.
+    /// Relay to the daemon listening on `daemon`; each of `cues` falls due once and is
+    /// reported on the returned channel as `(id, simulated time)`. Cues due on the same frame
+    /// act, and are reported, in the order given (give timed ones in time order).
     pub fn start(
         daemon: SocketAddr,
         mut cues: Vec<Cue>,
     ) -> std::io::Result<(LinkProxy, Receiver<(usize, f64)>)> {
-        // Latest first, so the next one due is popped off the end.
-        cues.sort_by(|a, b| b.at_s.total_cmp(&a.at_s));
         let (due_tx, due_rx): (Sender<(usize, f64)>, _) = channel();
         let to_sitl = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
         let to_daemon = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
@@ -148,21 +166,24 @@ impl LinkProxy {
                         while at < n {
                             match decode_one(&buf[at..n]) {
                                 Step::Frame(f, used) => {
-                                    let sim_t = match observed.lock() {
+                                    let o = match observed.lock() {
                                         Ok(mut o) => {
                                             observe(&mut o, &f.msg);
-                                            o.sim_t
+                                            *o
                                         }
-                                        Err(_) => 0.0,
+                                        Err(_) => Observed::default(),
                                     };
-                                    while cues.last().is_some_and(|c| sim_t >= c.at_s) {
-                                        let c = cues.pop().expect("checked");
+                                    cues.retain(|c| {
+                                        if !c.when.met(&o) {
+                                            return true;
+                                        }
                                         if let Some(l) = c.link {
                                             mode.store(l as u8, Ordering::Relaxed);
                                             m = l as u8;
                                         }
-                                        let _ = due_tx.send((c.id, sim_t));
-                                    }
+                                        let _ = due_tx.send((c.id, o.sim_t));
+                                        false
+                                    });
                                     let forward = match m {
                                         0 => true,
                                         1 => !is_state(&f.msg),

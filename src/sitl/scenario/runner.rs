@@ -8,7 +8,7 @@
 
 use super::format::{FaultKind, Outcome, ResolvedController, Scenario};
 use super::measure::{self, Check, Report, Truth};
-use super::proxy::{Cue, LinkMode, LinkProxy};
+use super::proxy::{Cue, Due, LinkMode, LinkProxy};
 use crate::config::ProgramFile;
 use crate::fly::clock::Trigger;
 use crate::fly::command::Command as OperatorCommand;
@@ -328,7 +328,7 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         .iter()
         .enumerate()
         .map(|(id, (at_s, st))| Cue {
-            at_s: *at_s,
+            when: Due::At(*at_s),
             id,
             link: match st {
                 Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
