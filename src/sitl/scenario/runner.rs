@@ -271,6 +271,16 @@ fn write_config(s: &Scenario, dir: &Path, program: &ProgramFile) -> crate::Resul
             "track_file".into(),
             toml::Value::String(track.display().to_string()),
         );
+        // Training tracks are named relative to config/; the copy lives elsewhere.
+        if let Some(toml::Value::Array(ts)) = r.get_mut("training_tracks") {
+            for t in ts.iter_mut() {
+                if let Some(name) = t.as_str() {
+                    let p =
+                        std::fs::canonicalize(src.join(name)).unwrap_or_else(|_| src.join(name));
+                    *t = toml::Value::String(p.display().to_string());
+                }
+            }
+        }
     }
     std::fs::write(cfg.join("tasks.toml"), toml::to_string(&tasks)?)?;
     Ok(program_path)
