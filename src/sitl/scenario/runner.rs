@@ -8,7 +8,7 @@
 
 use super::format::{FaultKind, Outcome, ResolvedController, Scenario};
 use super::measure::{self, Check, Report, Truth};
-use super::proxy::{Cue, LinkMode, LinkProxy};
+use super::proxy::{Cue, Due, LinkMode, LinkProxy};
 use crate::config::ProgramFile;
 use crate::fly::clock::Trigger;
 use crate::fly::command::Command as OperatorCommand;
@@ -271,6 +271,16 @@ fn write_config(s: &Scenario, dir: &Path, program: &ProgramFile) -> crate::Resul
             "track_file".into(),
             toml::Value::String(track.display().to_string()),
         );
+        // Training tracks are named relative to config/; the copy lives elsewhere.
+        if let Some(toml::Value::Array(ts)) = r.get_mut("training_tracks") {
+            for t in ts.iter_mut() {
+                if let Some(name) = t.as_str() {
+                    let p =
+                        std::fs::canonicalize(src.join(name)).unwrap_or_else(|_| src.join(name));
+                    *t = toml::Value::String(p.display().to_string());
+                }
+            }
+        }
     }
     std::fs::write(cfg.join("tasks.toml"), toml::to_string(&tasks)?)?;
     Ok(program_path)
@@ -328,7 +338,7 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         .iter()
         .enumerate()
         .map(|(id, (at_s, st))| Cue {
-            at_s: *at_s,
+            when: Due::At(*at_s),
             id,
             link: match st {
                 Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
