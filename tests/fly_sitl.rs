@@ -211,6 +211,7 @@ fn run_with_proxy(f: &Flight, mode: LinkMode, wait_disarm: bool, sitl_args: &[&s
         when: Due::Above(1.5),
         link: Some(mode),
         id: 0,
+        hold: false,
     }]);
     let mut sitl = f.sitl(sitl_args, proxy.sitl_side().port());
     let mut fly = f.fly(&[]);
@@ -288,7 +289,8 @@ fn failsafe_tilt_hovers_then_lands() {
     let f = Flight::new("fs-tilt");
     f.set("fly.stabilize_entry_s", "1.0")
         .set("fly.stabilize_entry_velocity_mps", "[3.0, 0.0, 0.0]")
-        .set("safety.tilt_max_deg", "12.0");
+        .set("safety.tilt_max_deg", "12.0")
+        .set("safety.agile_tilt_max_deg", "12.0");
     let o = f.run(&["--lockstep"], &[], LIMIT);
     assert_failsafe(&o, "tilt");
     o.assert_event("authority policy -> hover");

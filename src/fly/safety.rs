@@ -130,6 +130,9 @@ pub struct Evidence {
     pub position: Vector3<f64>,
     /// Angle between body z and world z, rad.
     pub tilt_rad: f64,
+    /// An agile task (racing, stabilize) is flying: `agile_tilt_max_deg` bounds the tilt
+    /// instead of `tilt_max_deg`.
+    pub agile: bool,
     /// The operator asked for a kill.
     pub operator_kill: bool,
 }
@@ -145,6 +148,7 @@ impl Evidence {
             consecutive_overruns: 0,
             position: p,
             tilt_rad: 0.0,
+            agile: false,
             operator_kill: false,
         }
     }
@@ -167,8 +171,17 @@ pub struct SafetyConfig {
     pub geofence_min_m: [f64; 3],
     pub geofence_max_m: [f64; 3],
     pub geofence_action: FailsafeAction,
+    /// Tilt limit of hover, land, track and the handshake phases, deg.
     pub tilt_max_deg: f64,
+    /// Tilt limit while racing or stabilize flies (their policies bank past 90 deg through
+    /// turns and hard braking by design), deg. At least `tilt_max_deg`.
+    #[serde(default = "default_agile_tilt_max_deg")]
+    pub agile_tilt_max_deg: f64,
     pub tilt_action: FailsafeAction,
+}
+
+fn default_agile_tilt_max_deg() -> f64 {
+    120.0
 }
 
 impl Default for SafetyConfig {
@@ -184,6 +197,7 @@ impl Default for SafetyConfig {
             geofence_max_m: [30.0, 30.0, 20.0],
             geofence_action: FailsafeAction::Land,
             tilt_max_deg: 80.0,
+            agile_tilt_max_deg: default_agile_tilt_max_deg(),
             tilt_action: FailsafeAction::Hover,
         }
     }
@@ -207,6 +221,23 @@ impl Validate for SafetyConfig {
             1000,
         );
         c.range(prefix, "tilt_max_deg", self.tilt_max_deg, 5.0, 180.0);
+        c.range(
+            prefix,
+            "agile_tilt_max_deg",
+            self.agile_tilt_max_deg,
+            5.0,
+            180.0,
+        );
+        if self.agile_tilt_max_deg < self.tilt_max_deg {
+            c.fail(
+                prefix,
+                "agile_tilt_max_deg",
+                format!(
+                    "{} deg is below tilt_max_deg {} deg; allowed: >= tilt_max_deg",
+                    self.agile_tilt_max_deg, self.tilt_max_deg
+                ),
+            );
+        }
         c.range_all(
             prefix,
             "geofence_min_m",
@@ -321,7 +352,12 @@ impl SafetyGate {
                 },
             ));
         }
-        if !(e.tilt_rad.to_degrees() <= c.tilt_max_deg) {
+        let tilt_max = if e.agile {
+            c.agile_tilt_max_deg
+        } else {
+            c.tilt_max_deg
+        };
+        if !(e.tilt_rad.to_degrees() <= tilt_max) {
             return Some((
                 authority_of(c.tilt_action),
                 Reason::Tilt {
@@ -479,6 +515,23 @@ mod tests {
         e.tilt_rad = 79f64.to_radians();
         e.position = Vector3::new(29.9, -29.9, 19.9);
         assert_eq!(gate().assess(&e), Verdict::NOMINAL);
+    }
+
+    #[test]
+    fn agile_tasks_have_their_own_tilt_limit() {
+        let mut e = healthy();
+        e.tilt_rad = 100f64.to_radians();
+        assert_eq!(gate().assess(&e).authority, Authority::Hover, "hover limit");
+        e.agile = true;
+        assert_eq!(
+            gate().assess(&e),
+            Verdict::NOMINAL,
+            "racing banks at 100 deg"
+        );
+        e.tilt_rad = 121f64.to_radians();
+        let v = gate().assess(&e);
+        assert_eq!(v.authority, Authority::Hover);
+        assert!(v.describe().contains("tilt 121.0 deg"), "{}", v.describe());
     }
 
     #[test]
