@@ -38,6 +38,14 @@ pub struct Gains {
     pub position_per_s: [f64; 3],
     pub velocity_per_s: [f64; 3],
     pub attitude_per_s: f64,
+    /// Yaw-rate command per radian of heading error, while a heading is held
+    /// ([`ClassicalController::set_heading`]); otherwise the yaw rate is zero.
+    #[serde(default = "default_heading_per_s")]
+    pub heading_per_s: f64,
+}
+
+fn default_heading_per_s() -> f64 {
+    2.0
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -82,6 +90,7 @@ impl Validate for ClassicalConfig {
         c.range_all(&p, "position_per_s", &self.gains.position_per_s, 0.0, 20.0);
         c.range_all(&p, "velocity_per_s", &self.gains.velocity_per_s, 0.0, 50.0);
         c.range(&p, "attitude_per_s", self.gains.attitude_per_s, 0.1, 50.0);
+        c.range(&p, "heading_per_s", self.gains.heading_per_s, 0.0, 20.0);
         let p = join_key(prefix, "limits");
         let l = &self.limits;
         c.range(&p, "max_tilt_deg", l.max_tilt_deg, 1.0, 85.0);
@@ -144,6 +153,17 @@ pub enum ClassicalMode {
     Land,
 }
 
+/// ENU yaw of the body x axis projected on the horizontal plane, rad.
+fn yaw_of(s: &QuadState) -> f64 {
+    let x = s.q * Vector3::x();
+    x.y.atan2(x.x)
+}
+
+fn wrap_angle(a: f64) -> f64 {
+    let w = (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI);
+    w - std::f64::consts::PI
+}
+
 /// The classical controller.
 #[derive(Debug, Clone)]
 pub struct ClassicalController {
@@ -165,6 +185,8 @@ pub struct ClassicalController {
     landed: bool,
     /// The last velocity reference and its time: its change is fed forward as acceleration.
     last_reference: Option<(f64, Vector3<f64>)>,
+    /// Heading to turn to and hold (ENU yaw, rad); `None`: yaw rate zero.
+    heading: Option<f64>,
 }
 
 impl ClassicalController {
@@ -196,7 +218,19 @@ impl ClassicalController {
             stall_since: None,
             landed: false,
             last_reference: None,
+            heading: None,
         }
+    }
+
+    /// Turn to and hold this heading (ENU yaw, rad) in every mode, or (`None`) command zero
+    /// yaw rate. Kept across [`Self::set_mode`]: the daemon lines up before racing with it.
+    pub fn set_heading(&mut self, yaw: Option<f64>) {
+        self.heading = yaw.filter(|y| y.is_finite());
+    }
+
+    /// The heading error (wrapped to [-pi, pi], rad) of `s` from the held heading, if any.
+    pub fn heading_error(&self, s: &QuadState) -> Option<f64> {
+        self.heading.map(|h| wrap_angle(h - yaw_of(s)))
     }
 
     pub fn mode(&self) -> ClassicalMode {
@@ -388,12 +422,17 @@ impl ClassicalController {
         };
         let k = self.cfg.gains.attitude_per_s * angle;
         let rm = self.map.rate_max;
+        // Heading: body z rate towards the held yaw (tilt-prioritised: it only turns the
+        // vehicle about its own z, which changes no force).
+        let yaw_rate = self.heading_error(s).map_or(0.0, |e| {
+            (self.cfg.gains.heading_per_s * e).clamp(-rm[2], rm[2])
+        });
         Command {
             thrust,
             rates: [
                 (k * axis.x).clamp(-rm[0], rm[0]),
                 (k * axis.y).clamp(-rm[1], rm[1]),
-                0.0,
+                yaw_rate,
             ],
         }
     }

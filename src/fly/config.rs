@@ -56,6 +56,11 @@ pub struct FlyConfig {
     pub takeoff_speed_mps: f64,
     /// ...for this long, s.
     pub takeoff_settle_s: f64,
+    /// Racing starts lined up: the classical controller turns to face the next gate (every
+    /// racing training episode starts so) until the heading is within this, deg, after
+    /// takeoff and on a switch into racing.
+    #[serde(default = "default_lineup_tolerance_deg")]
+    pub racing_lineup_tolerance_deg: f64,
     /// Stream setpoints this long before requesting the offboard mode (PX4 wants a stream).
     pub stream_before_mode_s: f64,
     /// Each handshake step (mode, arm) must succeed within this, s.
@@ -129,6 +134,7 @@ impl Default for FlyConfig {
             takeoff_tolerance_m: 0.2,
             takeoff_speed_mps: 0.3,
             takeoff_settle_s: 1.0,
+            racing_lineup_tolerance_deg: default_lineup_tolerance_deg(),
             stream_before_mode_s: 1.0,
             handshake_timeout_s: 10.0,
             ardupilot_mode: ArdupilotGuidedMode::GuidedNogps,
@@ -191,6 +197,13 @@ impl Validate for FlyConfig {
             2.0,
         );
         c.range(prefix, "takeoff_settle_s", self.takeoff_settle_s, 0.0, 30.0);
+        c.range(
+            prefix,
+            "racing_lineup_tolerance_deg",
+            self.racing_lineup_tolerance_deg,
+            0.5,
+            180.0,
+        );
         c.range(
             prefix,
             "stream_before_mode_s",
@@ -304,4 +317,8 @@ mod tests {
             "fly.fault_injection.tick_delay_ms"
         );
     }
+}
+
+fn default_lineup_tolerance_deg() -> f64 {
+    5.0
 }

@@ -139,6 +139,11 @@ pub enum Phase {
     Entry {
         since: f64,
     },
+    /// Racing only: the classical controller flies to a racing start and faces the next gate.
+    LineUp {
+        since: f64,
+        target: [f64; 3],
+    },
     Task {
         since: f64,
     },
@@ -164,6 +169,7 @@ impl Phase {
             Phase::Arming { .. } => "arming",
             Phase::Takeoff { .. } => "takeoff",
             Phase::Entry { .. } => "entry",
+            Phase::LineUp { .. } => "line_up",
             Phase::Task { .. } => "task",
             Phase::Landing => "landing",
             Phase::Disarming { .. } => "disarming",
@@ -177,7 +183,11 @@ impl Phase {
     fn airborne(&self) -> bool {
         matches!(
             self,
-            Phase::Takeoff { .. } | Phase::Entry { .. } | Phase::Task { .. } | Phase::Landing
+            Phase::Takeoff { .. }
+                | Phase::Entry { .. }
+                | Phase::LineUp { .. }
+                | Phase::Task { .. }
+                | Phase::Landing
         )
     }
 }
@@ -191,6 +201,15 @@ fn authority_name(a: Authority) -> &'static str {
         Authority::Killed => "killed",
     }
 }
+
+/// A line-up that has not converged by then starts racing anyway, s (the classical position
+/// hold flies at up to 3 m/s and the heading loop turns 180 deg in about 2 s; this only bounds
+/// a vehicle that cannot get there).
+pub const LINEUP_TIMEOUT_S: f64 = 15.0;
+
+/// Line-ups away from the start box end this far before the next gate on its centre line, m
+/// (inside the training starts' `racing.track_start_distance_m`, [1.5, 4]).
+pub const LINEUP_DISTANCE_M: f64 = 3.0;
 
 /// Everything fixed for the flight.
 pub struct PilotSetup {
@@ -340,7 +359,75 @@ impl Pilot {
         }
     }
 
+    /// Racing: where and facing where the task starts, as racing training episodes do: from
+    /// inside the track's start box facing gate 0 when gate 0 is next, else on the next gate's
+    /// centre line `LINEUP_DISTANCE_M` before it, facing through it. Other tasks: none.
+    fn lineup_pose(&self, p: &Vector3<f64>) -> Option<(Vector3<f64>, f64)> {
+        let tr = &self.s.track;
+        if self.task.kind() != TaskKind::Racing || tr.gates.is_empty() {
+            return None;
+        }
+        let k = self.race_from % tr.len();
+        let g = &tr.gates[k];
+        let in_box = (0..3).all(|i| (p[i] - tr.start_centre[i]).abs() <= tr.start_half_extent[i]);
+        if k == 0 && in_box {
+            let to = g.centre - p;
+            return Some((*p, to.y.atan2(to.x)));
+        }
+        Some((g.centre - g.normal * LINEUP_DISTANCE_M, g.yaw))
+    }
+
+    /// The held heading, if any, is within `racing_lineup_tolerance_deg`.
+    fn lined_up(&self, s: &QuadState) -> bool {
+        let tol = self.s.cfg.racing_lineup_tolerance_deg.to_radians();
+        self.s
+            .fallback
+            .heading_error(s)
+            .is_none_or(|e| e.abs() <= tol)
+    }
+
+    /// Start the task now, or, racing away from a racing start, line up first (the classical
+    /// controller flies there and turns; `advance_phase` then starts the task).
+    fn begin_task(&mut self, t: f64, s: &QuadState, log: &mut TickSender) {
+        let Some((target, heading)) = self.lineup_pose(&s.p) else {
+            self.s.fallback.set_heading(None);
+            return self.start_task(t, s, log);
+        };
+        self.s.fallback.set_mode(ClassicalMode::Hover(Some(target)));
+        self.s.fallback.set_heading(Some(heading));
+        if self.at_lineup(s, &target) {
+            self.start_task(t, s, log);
+        } else {
+            log.event(
+                t,
+                format_args!(
+                    "lining up for racing at ({:.2}, {:.2}, {:.2}), heading {:.0} deg",
+                    target.x,
+                    target.y,
+                    target.z,
+                    heading.to_degrees()
+                ),
+            );
+            self.set_phase(
+                Phase::LineUp {
+                    since: t,
+                    target: target.into(),
+                },
+                t,
+                log,
+            );
+        }
+    }
+
+    /// At the line-up pose: within the takeoff tolerances of `target`, slow, heading right.
+    fn at_lineup(&self, s: &QuadState, target: &Vector3<f64>) -> bool {
+        (s.p - target).norm() < self.s.cfg.takeoff_tolerance_m
+            && s.v.norm() < self.s.cfg.takeoff_speed_mps
+            && self.lined_up(s)
+    }
+
     fn start_task(&mut self, t: f64, state: &QuadState, log: &mut TickSender) {
+        self.s.fallback.set_heading(None);
         let kind = self.task.kind();
         let v_d = self.operator_v_d.unwrap_or_else(Vector3::zeros);
         self.task = context_for(kind, &self.s.track, self.z_d, v_d);
@@ -422,6 +509,8 @@ impl Pilot {
             consecutive_overruns: inp.consecutive_overruns,
             position: state.map_or(Vector3::zeros(), |s| s.p),
             tilt_rad: state.map_or(0.0, |s| s.tilt()),
+            agile: matches!(self.phase, Phase::Task { .. })
+                && matches!(self.task.kind(), TaskKind::Racing | TaskKind::Stabilize),
             operator_kill: kill,
         };
 
@@ -516,6 +605,8 @@ impl Pilot {
                         self.origin = Some(s.p);
                         self.z_d = s.p.z + self.s.cfg.stabilize_height_m;
                         self.s.fallback.set_mode(ClassicalMode::Hover(Some(target)));
+                        let heading = self.lineup_pose(&target).map(|(_, h)| h);
+                        self.s.fallback.set_heading(heading);
                         log.event(
                             t,
                             format_args!(
@@ -697,12 +788,27 @@ impl Pilot {
                         self.s.fallback.set_mode(ClassicalMode::Velocity(v));
                         self.set_phase(Phase::Entry { since: t }, t, log);
                     } else {
-                        self.start_task(t, s, log);
+                        self.begin_task(t, s, log);
                     }
                 }
             }
             Phase::Entry { since } if t - since >= self.s.cfg.stabilize_entry_s => {
                 self.start_task(t, s, log);
+            }
+            Phase::LineUp { since, target } => {
+                if self.at_lineup(s, &Vector3::from(target)) {
+                    self.start_task(t, s, log);
+                } else if t - since >= LINEUP_TIMEOUT_S {
+                    log.event(
+                        t,
+                        format_args!(
+                            "line-up not done in {LINEUP_TIMEOUT_S} s ({:.2} m away, heading error {:.1} deg); racing anyway",
+                            (s.p - Vector3::from(target)).norm(),
+                            self.s.fallback.heading_error(s).unwrap_or(0.0).to_degrees()
+                        ),
+                    );
+                    self.start_task(t, s, log);
+                }
             }
             _ => {}
         }
@@ -937,6 +1043,7 @@ impl Pilot {
                     consecutive_overruns: 0,
                     position: state.map_or(Vector3::zeros(), |s| s.p),
                     tilt_rad: state.map_or(0.0, |s| s.tilt()),
+                    agile: false,
                     operator_kill: false,
                 };
                 match self.s.gate.reset(&e) {
@@ -988,9 +1095,9 @@ impl Pilot {
     ) {
         self.race_from = gate;
         self.task = context_for(kind, &self.s.track, self.z_d, self.task_v_d());
-        if matches!(self.phase, Phase::Task { .. }) {
+        if matches!(self.phase, Phase::Task { .. } | Phase::LineUp { .. }) {
             if let Some(s) = state {
-                self.start_task(t, s, log);
+                self.begin_task(t, s, log);
             }
         }
     }

@@ -311,6 +311,8 @@ metrics! {
         track_velocity_error_end_mps: "Flight log: mean |v - v_d| over the last second of the last stretch the track task flew, m/s (v_d as the controller was given it).",
         hold_drift_max_m: "Flight log: largest horizontal distance from where the classical controller began holding position (authority hover: an operator hover or a failsafe), m.",
         hold_speed_end_mps: "Flight log: mean speed over the last second of that hold, m/s.",
+        hold_height_error_max_m: "Flight log: largest height change from where that hold began, m.",
+        hold_time_s: "Flight log: how long that hold lasted, s.",
         max_height_m: "Truth: highest z, m.",
         max_speed_mps: "Truth: highest speed, m/s.",
         max_tilt_deg: "Truth: largest tilt, deg.",

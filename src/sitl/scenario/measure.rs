@@ -234,6 +234,13 @@ fn segment_figures(log: &Table, m: &mut BTreeMap<&'static str, Value>) {
         if let Some(s) = end_mean(&t, &hold, speed) {
             m.insert("hold_speed_end_mps", Value::Number(s));
         }
+        let z0 = pz[first];
+        if let Some(e) = max_of(hold.iter().map(|&i| (pz[i] - z0).abs())) {
+            m.insert("hold_height_error_max_m", Value::Number(e));
+        }
+        if let Some(&last) = hold.last() {
+            m.insert("hold_time_s", Value::Number(t[last] - t[first]));
+        }
     }
 }
 
@@ -596,6 +603,8 @@ mod tests {
         assert!(near("track_velocity_error_end_mps", 0.2), "{f:?}");
         assert!(near("hold_drift_max_m", 3.0), "{f:?}");
         assert!(near("hold_speed_end_mps", 0.0), "{f:?}");
+        assert!(near("hold_height_error_max_m", 0.0), "{f:?}");
+        assert!(f.contains_key("hold_time_s"), "{f:?}");
         // A flight that never held position has no hold figures (a threshold on them fails).
         let none = measure("", None, &Truth::default(), 2.0);
         assert!(!none.contains_key("hold_drift_max_m"));

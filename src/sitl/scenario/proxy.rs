@@ -72,7 +72,14 @@ pub struct Cue {
     pub link: Option<LinkMode>,
     /// The caller's index for it, sent back with the simulated time it fell due at.
     pub id: usize,
+    /// Hold the frame it fell due on (and so, in lockstep, the emulator's clock) until the
+    /// caller calls [`LinkProxy::release`] (at most [`HOLD_LIMIT`]): what the caller does at
+    /// that time (an operator command) then lands on that tick however loaded the machine is.
+    pub hold: bool,
 }
+
+/// Longest a held cue waits for [`LinkProxy::release`].
+pub const HOLD_LIMIT: Duration = Duration::from_secs(5);
 
 fn is_state(m: &MavMessage) -> bool {
     matches!(
@@ -113,6 +120,7 @@ fn observe(o: &mut Observed, m: &MavMessage) {
 /// given to [`LinkProxy::start`] and is answered from the other socket.
 pub struct LinkProxy {
     sitl_side: SocketAddr,
+    release: Sender<()>,
     stop: Arc<AtomicBool>,
     observed: Arc<Mutex<Observed>>,
     threads: Vec<std::thread::JoinHandle<()>>,
@@ -127,6 +135,7 @@ impl LinkProxy {
         mut cues: Vec<Cue>,
     ) -> std::io::Result<(LinkProxy, Receiver<(usize, f64)>)> {
         let (due_tx, due_rx): (Sender<(usize, f64)>, _) = channel();
+        let (release_tx, release_rx) = channel::<()>();
         let to_sitl = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
         let to_daemon = Arc::new(UdpSocket::bind("127.0.0.1:0")?);
         // The timeouts only bound how long a thread takes to notice `stop`.
@@ -173,6 +182,7 @@ impl LinkProxy {
                                         }
                                         Err(_) => Observed::default(),
                                     };
+                                    let mut held = 0;
                                     cues.retain(|c| {
                                         if !c.when.met(&o) {
                                             return true;
@@ -181,9 +191,13 @@ impl LinkProxy {
                                             mode.store(l as u8, Ordering::Relaxed);
                                             m = l as u8;
                                         }
+                                        held += usize::from(c.hold);
                                         let _ = due_tx.send((c.id, o.sim_t));
                                         false
                                     });
+                                    for _ in 0..held {
+                                        let _ = release_rx.recv_timeout(HOLD_LIMIT);
+                                    }
                                     let forward = match m {
                                         0 => true,
                                         1 => !is_state(&f.msg),
@@ -228,12 +242,18 @@ impl LinkProxy {
         Ok((
             LinkProxy {
                 sitl_side,
+                release: release_tx,
                 stop,
                 observed,
                 threads: vec![down, up],
             },
             due_rx,
         ))
+    }
+
+    /// Let a held cue's frame go on (see [`Cue::hold`]).
+    pub fn release(&self) {
+        let _ = self.release.send(());
     }
 
     /// Where the emulator should send its telemetry.

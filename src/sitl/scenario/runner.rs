@@ -348,6 +348,8 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
                 Step::Operator(..) => None,
             },
+            // An operator step lands on its tick: the relay holds the clock until it is sent.
+            hold: matches!(st, Step::Operator(..)),
         })
         .collect();
     let (proxy, due) = LinkProxy::start(daemon_addr, cues).context("starting the link relay")?;
@@ -413,7 +415,10 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
             Step::Inject(_) => {}
             // The reason names the step as errors in the file do, for the flight log.
             Step::Operator(k, c) => {
-                match send_operator_command(&socket, c, Some(&format!("scenario operator[{k}]"))) {
+                let sent =
+                    send_operator_command(&socket, c, Some(&format!("scenario operator[{k}]")));
+                proxy.release();
+                match sent {
                     Ok(r) => tl.fired[id].3 = Some(r),
                     Err(e) => {
                         tl.fired[id].2 = None;
