@@ -242,6 +242,31 @@ fn check_switch(log: &Log, needle: &str, task: &str, task_ctl: &str) -> (usize, 
     (j, step(j))
 }
 
+/// A switch into racing: the first tick after the server queued `needle` flies racing's
+/// line-up (the classical controller takes the vehicle to a racing start, facing the next
+/// gate, as every racing training episode starts); returns that tick and the first tick the
+/// task controller flies racing after it.
+fn check_lineup(log: &Log, needle: &str, task_ctl: &str) -> (usize, usize) {
+    let w = log.wall_of(needle);
+    let i = log.first_tick_after(w);
+    let (tasks, ctls, phase) = (log.strs("task"), log.strs("controller"), log.strs("phase"));
+    assert_eq!(
+        (tasks[i].as_str(), phase[i].as_str(), ctls[i].as_str()),
+        ("racing", "line_up", "classical"),
+        "the first tick after {needle:?} (wall {w:.6}) does not line up for racing"
+    );
+    let ticks = log.col("tick");
+    assert_eq!(
+        ticks[i],
+        ticks[i - 1] + 1.0,
+        "ticks missing around the switch"
+    );
+    let flies = (i..tasks.len())
+        .find(|&k| ctls[k] == task_ctl && phase[k] == "task")
+        .expect("racing flown after the line-up");
+    (i, flies)
+}
+
 fn mtrl() -> Option<std::path::PathBuf> {
     let p = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("policies/mtrl.onnx");
     p.is_file().then_some(p)
@@ -434,12 +459,7 @@ fn one_flight_switches_every_task_over_the_socket() {
     assert!((z_end - 3.0).abs() < 0.15, "z {z_end} after `height 3`");
 
     // Track: e_v = mean |v - v_d| over the task (v_d as the observation carried it).
-    let (race0, dv_race) = check_switch(
-        &log,
-        "operator socket: race from gate 3",
-        "racing",
-        task_ctl,
-    );
+    let (race0, _) = check_lineup(&log, "operator socket: race from gate 3", task_ctl);
     let (vd, v) = (
         [log.col("obs19"), log.col("obs20"), log.col("obs21")],
         [log.col("vx"), log.col("vy"), log.col("vz")],
@@ -477,9 +497,33 @@ fn one_flight_switches_every_task_over_the_socket() {
             .unwrap()
             + 1
     };
-    assert_eq!(aim(race0), 3, "racing from gate 3");
-    let one = log.first_tick_after(log.wall_of("operator socket: race from gate 1"));
-    assert_eq!(aim(one), 1, "then from gate 1");
+    // From gate 3: the line-up aims 3 m before gate 3 on its centre line.
+    let w3 = log.wall_of("operator socket: race from gate 3");
+    let lineup = log
+        .events
+        .iter()
+        .find(|(_, w, e)| *w >= w3 && e.contains("lining up for racing at ("))
+        .expect("a line-up event");
+    let xyz: Vec<f64> = lineup
+        .2
+        .split(['(', ')'])
+        .nth(1)
+        .unwrap()
+        .split(", ")
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let want = gates[2].centre - gates[2].normal * 3.0;
+    assert!(
+        (0..3).all(|k| (xyz[k] - want[k]).abs() < 0.01),
+        "racing from gate 3 lines up at {xyz:?}, not 3 m before gate 3 ({want:?})"
+    );
+    assert!(race0 > 0);
+    let (one, racing0) = check_lineup(&log, "operator socket: race from gate 1", task_ctl);
+    assert_eq!(aim(racing0), 1, "then from gate 1");
+    println!(
+        "racing: lined up in {:.2} s, then flown by {task_ctl}",
+        t[racing0] - t[one]
+    );
     let hover0 = log.first_tick_after(log.wall_of("operator socket: hover"));
     let passes: Vec<&(f64, f64, String)> = log
         .events
@@ -509,7 +553,7 @@ fn one_flight_switches_every_task_over_the_socket() {
         assert!(log.speed(i) < 0.3, "hovering at {} m/s", log.speed(i));
     }
     let drift = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
-    println!("hover: {drift:.3} m drift over the last second; thrust steps at the switches {dv_track:.2} N, {dv_race:.2} N");
+    println!("hover: {drift:.3} m drift over the last second; thrust step at the switch to track {dv_track:.2} N");
     assert!(drift < 0.1, "hover drift {drift} m");
 }
 
