@@ -418,13 +418,28 @@ fn mtrl() -> Option<std::path::PathBuf> {
 
 fn fly_task_with_policy(task: &str) -> Option<Outcome> {
     let policy = mtrl()?;
-    let f = Flight::new(&format!("policy-{task}"));
-    f.set("fly.controller", "\"policy\"")
-        .set("fly.policy", &format!("{:?}", policy.display().to_string()))
+    Some(fly_task(task, "policy", Some(&policy), &[]))
+}
+
+/// One lockstep flight of `task` flown by `controller`, with extra `[key, value]` settings.
+fn fly_task(
+    task: &str,
+    controller: &str,
+    policy: Option<&std::path::Path>,
+    extra: &[(&str, &str)],
+) -> Outcome {
+    let f = Flight::new(&format!("{controller}-{task}"));
+    f.set("fly.controller", &format!("{controller:?}"))
         .set("fly.task", &format!("\"{task}\""))
         .set("fly.task_duration_s", "12.0")
         .set("fly.stabilize_entry_s", "1.0");
-    Some(f.run(&["--lockstep"], &[], LIMIT))
+    if let Some(p) = policy {
+        f.set("fly.policy", &format!("{:?}", p.display().to_string()));
+    }
+    for (k, v) in extra {
+        f.set(k, v);
+    }
+    f.run(&["--lockstep"], &[], LIMIT)
 }
 
 fn metric(o: &Outcome, key: &str) -> f64 {
@@ -437,6 +452,8 @@ fn metric(o: &Outcome, key: &str) -> f64 {
     v[key].as_f64().unwrap_or(f64::NAN)
 }
 
+/// Issue 5's racing bounds on one SITL flight: a lap (the daemon lines up first), mean gate
+/// error at most 0.25 m, no frame touched.
 #[test]
 fn learned_policy_races_a_lap() {
     let Some(o) = fly_task_with_policy("racing") else {
@@ -444,16 +461,43 @@ fn learned_policy_races_a_lap() {
     };
     assert!(o.ok, "{}", o.context());
     assert!(metric(&o, "laps") >= 1.0, "{}", o.context());
-    assert!(metric(&o, "mean_gate_error_m") < 0.5, "{}", o.context());
+    assert!(metric(&o, "mean_gate_error_m") <= 0.25, "{}", o.context());
+    assert_eq!(metric(&o, "gate_frame_hits"), 0.0, "{}", o.context());
 }
 
+/// Issue 5's stabilize bounds on one SITL flight from 20 m/s: it reaches a hover, t_full
+/// under 4 s, and t_half and t_full no worse than the classical controller's on the same
+/// flight (same emulator seed, same entry).
 #[test]
-fn learned_policy_stabilizes() {
-    let Some(o) = fly_task_with_policy("stabilize") else {
+fn learned_policy_stabilizes_from_20_mps_no_slower_than_the_classical_controller() {
+    let Some(policy) = mtrl() else {
         return;
     };
-    assert!(o.ok, "{}", o.context());
-    assert!(metric(&o, "t_full_s") < 4.0, "{}", o.context());
+    let fast = [
+        ("sitl.start_xy_m", "[-25.0, 0.0]"),
+        ("fly.stabilize_entry_velocity_mps", "[20.0, 0.0, 0.0]"),
+        ("fly.stabilize_entry_s", "1.6"),
+        ("fly.task_duration_s", "8.0"),
+    ];
+    let learned = fly_task("stabilize", "policy", Some(&policy), &fast);
+    let classical = fly_task("stabilize", "classical", None, &fast);
+    for o in [&learned, &classical] {
+        assert!(o.ok, "{}", o.context());
+        assert!(metric(o, "initial_speed_mps") > 18.0, "{}", o.context());
+    }
+    let (h, f) = (metric(&learned, "t_half_s"), metric(&learned, "t_full_s"));
+    let (ch, cf) = (
+        metric(&classical, "t_half_s"),
+        metric(&classical, "t_full_s"),
+    );
+    println!(
+        "from 20 m/s: policy t_half {h:.2} s, t_full {f:.2} s; classical {ch:.2} s, {cf:.2} s"
+    );
+    assert!(f < 4.0, "t_full {f}\n{}", learned.context());
+    assert!(
+        h <= ch && f <= cf,
+        "policy {h} / {f} s vs classical {ch} / {cf} s"
+    );
 }
 
 #[test]

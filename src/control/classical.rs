@@ -40,12 +40,7 @@ pub struct Gains {
     pub attitude_per_s: f64,
     /// Yaw-rate command per radian of heading error, while a heading is held
     /// ([`ClassicalController::set_heading`]); otherwise the yaw rate is zero.
-    #[serde(default = "default_heading_per_s")]
     pub heading_per_s: f64,
-}
-
-fn default_heading_per_s() -> f64 {
-    2.0
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]

@@ -59,7 +59,6 @@ pub struct FlyConfig {
     /// Racing starts lined up: the classical controller turns to face the next gate (every
     /// racing training episode starts so) until the heading is within this, deg, after
     /// takeoff and on a switch into racing.
-    #[serde(default = "default_lineup_tolerance_deg")]
     pub racing_lineup_tolerance_deg: f64,
     /// Stream setpoints this long before requesting the offboard mode (PX4 wants a stream).
     pub stream_before_mode_s: f64,
@@ -134,7 +133,7 @@ impl Default for FlyConfig {
             takeoff_tolerance_m: 0.2,
             takeoff_speed_mps: 0.3,
             takeoff_settle_s: 1.0,
-            racing_lineup_tolerance_deg: default_lineup_tolerance_deg(),
+            racing_lineup_tolerance_deg: 5.0,
             stream_before_mode_s: 1.0,
             handshake_timeout_s: 10.0,
             ardupilot_mode: ArdupilotGuidedMode::GuidedNogps,
@@ -317,8 +316,4 @@ mod tests {
             "fly.fault_injection.tick_delay_ms"
         );
     }
-}
-
-fn default_lineup_tolerance_deg() -> f64 {
-    5.0
 }

@@ -175,13 +175,8 @@ pub struct SafetyConfig {
     pub tilt_max_deg: f64,
     /// Tilt limit while racing or stabilize flies (their policies bank past 90 deg through
     /// turns and hard braking by design), deg. At least `tilt_max_deg`.
-    #[serde(default = "default_agile_tilt_max_deg")]
     pub agile_tilt_max_deg: f64,
     pub tilt_action: FailsafeAction,
-}
-
-fn default_agile_tilt_max_deg() -> f64 {
-    120.0
 }
 
 impl Default for SafetyConfig {
@@ -197,7 +192,7 @@ impl Default for SafetyConfig {
             geofence_max_m: [30.0, 30.0, 20.0],
             geofence_action: FailsafeAction::Land,
             tilt_max_deg: 80.0,
-            agile_tilt_max_deg: default_agile_tilt_max_deg(),
+            agile_tilt_max_deg: 120.0,
             tilt_action: FailsafeAction::Hover,
         }
     }

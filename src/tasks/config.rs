@@ -55,11 +55,9 @@ pub struct RacingConfig {
     /// Training only: further track files (relative like `track_file`); each racing training
     /// episode flies one of `track_file` and these, uniformly. Evaluation flies `track_file`
     /// (or `eval --track`). Empty: only `track_file`.
-    #[serde(default)]
     pub training_tracks: Vec<String>,
     /// Centring bonus on a gate pass: `gate_centre * (1 - e / (gate_opening_m / 2))`, e the
     /// pass's distance from the gate centre (not in the paper; 0 = the paper's reward).
-    #[serde(default)]
     pub gate_centre: f64,
 }
 
