@@ -413,7 +413,8 @@ fn one_flight_switches_every_task_over_the_socket() {
     // Hover where it is, then land.
     send(&mut c, json!({"cmd": "hover", "reason": "hold"}));
     wait_for(&mut c, "the hover", limit, |s| s["authority"] == "hover");
-    fly_for(&mut c, 3.0);
+    // Long enough to brake from the learned racer's speed (up to ~13 m/s) and settle.
+    fly_for(&mut c, 6.0);
     ctl_ok(&sock, &["land"]);
     drop(c);
     let code = fly.wait(Duration::from_secs(60));
