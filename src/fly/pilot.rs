@@ -509,8 +509,10 @@ impl Pilot {
             consecutive_overruns: inp.consecutive_overruns,
             position: state.map_or(Vector3::zeros(), |s| s.p),
             tilt_rad: state.map_or(0.0, |s| s.tilt()),
-            agile: matches!(self.phase, Phase::Task { .. })
-                && matches!(self.task.kind(), TaskKind::Racing | TaskKind::Stabilize),
+            // A line-up may begin mid-manoeuvre (a switch while racing): still agile.
+            agile: matches!(self.phase, Phase::LineUp { .. })
+                || matches!(self.phase, Phase::Task { .. })
+                    && matches!(self.task.kind(), TaskKind::Racing | TaskKind::Stabilize),
             operator_kill: kill,
         };
 
