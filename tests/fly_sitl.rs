@@ -467,7 +467,7 @@ fn learned_policy_races_a_lap() {
 
 /// Issue 5's stabilize bounds on one SITL flight from 20 m/s: it reaches a hover, t_full
 /// under 4 s, and t_half and t_full no worse than the classical controller's on the same
-/// flight (same emulator seed, same entry).
+/// flight (same emulator seed, same entry), to the metric's resolution of one control period.
 #[test]
 fn learned_policy_stabilizes_from_20_mps_no_slower_than_the_classical_controller() {
     let Some(policy) = mtrl() else {
@@ -494,8 +494,11 @@ fn learned_policy_stabilizes_from_20_mps_no_slower_than_the_classical_controller
         "from 20 m/s: policy t_half {h:.2} s, t_full {f:.2} s; classical {ch:.2} s, {cf:.2} s"
     );
     assert!(f < 4.0, "t_full {f}\n{}", learned.context());
+    // Times are whole control periods (20 ms) and the SITL handshake runs on the wall clock,
+    // so a flight's times move by a tick from run to run: no worse means within one tick.
+    let tick = 0.02 + 1e-9;
     assert!(
-        h <= ch && f <= cf,
+        h <= ch + tick && f <= cf + tick,
         "policy {h} / {f} s vs classical {ch} / {cf} s"
     );
 }
