@@ -117,6 +117,7 @@ fn setup(rate_hz: f64, trigger: &str, prio: i64, port: u16) -> PathBuf {
             // The random policy's actions are wild; the fake state does not move, but keep the
             // gate from reading anything into it.
             ("safety.tilt_max_deg", Float(180.0)),
+            ("safety.agile_tilt_max_deg", Float(180.0)),
         ],
     );
     dir
