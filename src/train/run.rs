@@ -224,10 +224,11 @@ pub fn run(args: Args) -> crate::Result<()> {
     let command_line = std::env::args().collect::<Vec<_>>().join(" ");
     let outcome = train(&args, &tasks, &setup, &command_line)?;
     eprintln!(
-        "trained {} samples in {:.0} s ({:.0} samples/s); policy: {}",
+        "trained {} samples ({} in this run) in {:.0} s ({:.0} samples/s); policy: {}",
         outcome.samples,
+        outcome.samples_this_run,
         outcome.wall_s,
-        outcome.samples as f64 / outcome.wall_s.max(1e-9),
+        outcome.samples_this_run as f64 / outcome.wall_s.max(1e-9),
         outcome.policy.display()
     );
     Ok(())
@@ -235,7 +236,10 @@ pub fn run(args: Args) -> crate::Result<()> {
 
 /// What a finished run produced.
 pub struct Outcome {
+    /// Samples the run has in all (a resumed run counts its earlier ones too).
     pub samples: u64,
+    /// Of those, collected by this invocation (the rate's numerator).
+    pub samples_this_run: u64,
     pub wall_s: f64,
     pub policy: PathBuf,
     pub learner: Learner,
@@ -457,6 +461,7 @@ pub fn train(
     )?;
     Ok(Outcome {
         samples,
+        samples_this_run: samples - start_samples,
         wall_s: start.elapsed().as_secs_f64(),
         policy,
         learner,
