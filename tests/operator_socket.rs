@@ -198,6 +198,20 @@ impl Log {
     }
 }
 
+/// The first tick of a switch found at tick `i`: this one or the one before (a command
+/// queued while that tick was already draining), the run of ticks where `new` holds; no tick
+/// missing before it.
+fn switch_tick(log: &Log, i: usize, new: impl Fn(usize) -> bool) -> usize {
+    let j = (0..=i).rev().take_while(|&k| new(k)).last().unwrap();
+    let ticks = log.col("tick");
+    assert_eq!(
+        ticks[j],
+        ticks[j - 1] + 1.0,
+        "ticks missing around the switch"
+    );
+    j
+}
+
 /// Check one switch: the first tick starting after the server queued `needle` flies the new
 /// task (`flies(i)`), and the hand-over between the task controller's ticks has no gap and no
 /// other controller. Returns the index of the first tick of the new task and the thrust step.
@@ -212,19 +226,7 @@ fn check_switch(log: &Log, needle: &str, task: &str, task_ctl: &str) -> (usize, 
         "the first tick after {needle:?} (wall {w:.6}, tick at {:.6}) does not fly {task}",
         log.col("wall_t")[i]
     );
-    // The first tick of the new task may be this one or the one before (a command queued
-    // while that tick was already draining).
-    let j = (0..=i)
-        .rev()
-        .take_while(|&k| tasks[k] == task)
-        .last()
-        .unwrap();
-    let ticks = log.col("tick");
-    assert_eq!(
-        ticks[j],
-        ticks[j - 1] + 1.0,
-        "ticks missing around the switch"
-    );
+    let j = switch_tick(log, i, |k| tasks[k] == task);
     assert_eq!(ctls[j - 1], task_ctl, "the old task's last tick");
     // No step at the switch beyond the controller's own: the new task's first tick may move
     // the thrust no more than the controller moves it in the ticks that follow.
@@ -255,19 +257,7 @@ fn check_lineup(log: &Log, needle: &str, task_ctl: &str) -> (usize, usize) {
         ("racing", "line_up", "classical"),
         "the first tick after {needle:?} (wall {w:.6}) does not line up for racing"
     );
-    // The first line-up tick may be this one or the one before (a command queued while that
-    // tick was already draining).
-    let j = (0..=i)
-        .rev()
-        .take_while(|&k| tasks[k] == "racing" && phase[k] == "line_up")
-        .last()
-        .unwrap();
-    let ticks = log.col("tick");
-    assert_eq!(
-        ticks[j],
-        ticks[j - 1] + 1.0,
-        "ticks missing around the switch"
-    );
+    let j = switch_tick(log, i, |k| tasks[k] == "racing" && phase[k] == "line_up");
     let flies = (j..tasks.len())
         .find(|&k| ctls[k] == task_ctl && phase[k] == "task")
         .expect("racing flown after the line-up");

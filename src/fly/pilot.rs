@@ -368,13 +368,10 @@ impl Pilot {
             return None;
         }
         let k = self.race_from % tr.len();
-        let g = &tr.gates[k];
-        let in_box = (0..3).all(|i| (p[i] - tr.start_centre[i]).abs() <= tr.start_half_extent[i]);
-        if k == 0 && in_box {
-            let to = g.centre - p;
-            return Some((*p, to.y.atan2(to.x)));
+        if k == 0 && tr.in_start_box(p) {
+            return Some((*p, tr.heading_to_gate(0, p)));
         }
-        Some((g.centre - g.normal * LINEUP_DISTANCE_M, g.yaw))
+        Some(tr.centre_line_start(k, LINEUP_DISTANCE_M))
     }
 
     /// The held heading, if any, is within `racing_lineup_tolerance_deg`.

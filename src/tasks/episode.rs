@@ -286,10 +286,9 @@ impl TaskEnv {
                 let tr = &self.track;
                 let r = &f.racing;
                 let k = rng.random_range(0..tr.gates.len());
-                let g = &tr.gates[k];
                 let [near, far] = r.track_start_distance_m;
-                let back = uniform(rng, near, far);
-                let p = g.centre - g.normal * back;
+                let (p, yaw) = tr.centre_line_start(k, uniform(rng, near, far));
+                let normal = tr.gates[k].normal;
                 let speed = uniform(rng, 0.0, r.track_start_speed_mps);
                 // laps count from this gate on (`passed` starts at 0)
                 self.ctx = TaskContext::Racing(RacingContext {
@@ -298,8 +297,8 @@ impl TaskEnv {
                     passed: 0,
                 });
                 let mut s = QuadState::at_rest(p);
-                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, g.yaw);
-                s.v = g.normal * speed;
+                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+                s.v = normal * speed;
                 s
             }
             TaskKind::Racing => {
@@ -310,8 +309,7 @@ impl TaskEnv {
                     p[k] += uniform(rng, -h, h);
                 }
                 // Level, at rest, facing the first gate.
-                let to = tr.gates[0].centre - p;
-                let yaw = to.y.atan2(to.x);
+                let yaw = tr.heading_to_gate(0, &p);
                 self.ctx = TaskContext::racing(tr.clone());
                 let mut s = QuadState::at_rest(p);
                 s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);

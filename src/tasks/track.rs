@@ -263,6 +263,25 @@ impl Track {
         self.gates.is_empty()
     }
 
+    /// Racing starts (training resets and the daemon's line-up share them): the heading from
+    /// `p` to gate `k`'s centre (ENU yaw, rad), as a start-box start faces gate 0.
+    pub fn heading_to_gate(&self, k: usize, p: &Vector3<f64>) -> f64 {
+        let to = self.gates[k].centre - p;
+        to.y.atan2(to.x)
+    }
+
+    /// `p` inside the start box.
+    pub fn in_start_box(&self, p: &Vector3<f64>) -> bool {
+        (0..3).all(|i| (p[i] - self.start_centre[i]).abs() <= self.start_half_extent[i])
+    }
+
+    /// The on-track racing start `distance` m before gate `k` on its centre line, facing
+    /// through it: position and heading (ENU yaw, rad).
+    pub fn centre_line_start(&self, k: usize, distance: f64) -> (Vector3<f64>, f64) {
+        let g = &self.gates[k];
+        (g.centre - g.normal * distance, g.yaw)
+    }
+
     /// Index of the gate after `i` (laps wrap).
     pub fn after(&self, i: usize) -> usize {
         (i + 1) % self.gates.len().max(1)
