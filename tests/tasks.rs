@@ -215,7 +215,7 @@ fn stabilize_reward_terms_for_fixed_states() {
     s.q = UnitQuaternion::from_euler_angles(0.5, 0.0, 1.0);
     s.v = Vector3::new(3.0, 4.0, 0.0);
     s.omega = Vector3::new(0.0, 3.0, 4.0);
-    let t = reward::stabilize_terms(&cfg, &s, 2.0, &[0.6, 0.8, 0.0, 0.0], &[0.0; 4], false);
+    let t = reward::stabilize_terms(&cfg, 0.0, &s, 2.0, &[0.6, 0.8, 0.0, 0.0], &[0.0; 4], false);
     assert!(close(t.height, -2e-3, 1e-12), "{t:?}");
     assert!(close(t.attitude, -1e-4, 1e-12), "tilt 0.5 rad: {t:?}");
     assert!(close(t.velocity, -2e-4, 1e-12), "{t:?}");
@@ -226,22 +226,37 @@ fn stabilize_reward_terms_for_fixed_states() {
     // Hovering: slow and near z_d.
     let mut h = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.1));
     h.v = Vector3::new(0.3, 0.0, 0.0);
-    let t = reward::stabilize_terms(&cfg, &h, 2.0, &[0.0; 4], &[0.0; 4], false);
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.0, &[0.0; 4], &[0.0; 4], false);
     assert_eq!(t.success, 10.0);
     h.v.x = 0.6;
     assert_eq!(
-        reward::stabilize_terms(&cfg, &h, 2.0, &[0.0; 4], &[0.0; 4], false).success,
+        reward::stabilize_terms(&cfg, 0.0, &h, 2.0, &[0.0; 4], &[0.0; 4], false).success,
         0.0
     );
     h.v.x = 0.3;
     h.p.z = 2.4;
     assert_eq!(
-        reward::stabilize_terms(&cfg, &h, 2.0, &[0.0; 4], &[0.0; 4], false).success,
+        reward::stabilize_terms(&cfg, 0.0, &h, 2.0, &[0.0; 4], &[0.0; 4], false).success,
         0.0
     );
-    let t = reward::stabilize_terms(&cfg, &h, 2.4, &[0.0; 4], &[0.0; 4], true);
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.4, &[0.0; 4], &[0.0; 4], true);
     assert_eq!(t.crash, -10.0);
     assert_eq!(t.success, 0.0, "no success on a crash");
+    // Ground approach: the descent speed, weighted 1 at the ground to 0 at its height.
+    (cfg.ground_approach, cfg.ground_approach_height_m) = (-1.0, 2.0);
+    let mut d = QuadState::at_rest(Vector3::new(0.0, 0.0, 0.5));
+    d.v = Vector3::new(5.0, 0.0, -4.0);
+    let t = reward::stabilize_terms(&cfg, 0.0, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert!(close(t.ground_approach, -3.0, 1e-12), "{t:?}");
+    let t = reward::stabilize_terms(&cfg, 0.5, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert!(close(t.ground_approach, -4.0, 1e-12), "at a raised ground plane: {t:?}");
+    d.v.z = 4.0;
+    let t = reward::stabilize_terms(&cfg, 0.0, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert_eq!(t.ground_approach, 0.0, "climbing costs nothing");
+    d.v.z = -4.0;
+    d.p.z = 2.5;
+    let t = reward::stabilize_terms(&cfg, 0.0, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert_eq!(t.ground_approach, 0.0, "above its height");
 }
 
 #[test]
@@ -792,7 +807,7 @@ fn vec_env_curriculum_follows_the_sample_count() {
 }
 
 #[test]
-fn the_one_track_experiment_config_is_the_shipped_one_but_for_its_two_keys() {
+fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_off() {
     // docs/RESULTS.md's architecture comparison trains with config/experiments/one-track:
     // it must not drift from config/tasks.toml in anything but the keys it exists to change.
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
@@ -801,9 +816,13 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_its_two_keys() {
     assert_eq!(one.training_tracks.len(), 1);
     assert_eq!(one.file.racing.gate_centre, 0.0);
     assert_eq!(*one.track, *shipped.track, "the same track");
+    assert_eq!(one.file.stabilize.ground_approach, 0.0);
+    assert_eq!(one.file.training_link.share, 0.0);
     let mut patched = shipped.file.clone();
     patched.racing.training_tracks.clear();
     patched.racing.gate_centre = 0.0;
+    patched.stabilize.ground_approach = 0.0;
+    patched.training_link = one.file.training_link.clone();
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);
 }

@@ -20,6 +20,20 @@ pub struct TasksFile {
     pub track: TrackTaskConfig,
     pub hover: HoverScenarioConfig,
     pub land: LandScenarioConfig,
+    pub training_link: TrainingLinkConfig,
+}
+
+/// Training only: the setpoint channel between policy and vehicle ([`super::channel`]). A
+/// `share` of training episodes (drawn per episode, every task) flies over a degraded link:
+/// the action reaches the vehicle `delay_steps` control steps late (uniform in the range) and
+/// each step's setpoint is lost with `hold_probability` (the vehicle keeps the last one).
+/// Evaluation always flies a perfect link (the paper's protocol).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingLinkConfig {
+    pub share: f64,
+    pub delay_steps: [u32; 2],
+    pub hold_probability: f64,
 }
 
 /// Terminations shared by every task (each task has its own crash penalty).
@@ -72,6 +86,11 @@ pub struct StabilizeConfig {
     pub action_change: f64,
     pub success: f64,
     pub crash: f64,
+    /// Not in the paper: `ground_approach * max(0, -v_z) * max(0, 1 - h / ground_approach_height_m)`,
+    /// h the height above the ground plane: descending fast close to the ground costs before
+    /// the crash does (0 = the paper's reward).
+    pub ground_approach: f64,
+    pub ground_approach_height_m: f64,
     pub hover_speed_mps: f64,
     pub hover_height_tol_m: f64,
     pub z_d_range_m: [f64; 2],
@@ -264,9 +283,17 @@ impl Validate for TasksFile {
             ("action_change", s.action_change),
             ("success", s.success),
             ("crash", s.crash),
+            ("ground_approach", s.ground_approach),
         ] {
             c.range(&p, k, v, -1e4, 1e4);
         }
+        c.range(
+            &p,
+            "ground_approach_height_m",
+            s.ground_approach_height_m,
+            0.01,
+            100.0,
+        );
         c.range(&p, "hover_speed_mps", s.hover_speed_mps, 0.01, 10.0);
         c.range(&p, "hover_height_tol_m", s.hover_height_tol_m, 0.01, 10.0);
         check_interval(c, &p, "z_d_range_m", s.z_d_range_m, 0.1, 1000.0);
@@ -358,6 +385,25 @@ impl Validate for TasksFile {
         );
         c.range(&p, "start_xy_m", l.start_xy_m, 0.0, 1000.0);
         check_interval(c, &p, "start_z_range_m", l.start_z_range_m, 0.1, 1000.0);
+
+        let p = join_key(prefix, "training_link");
+        let k = &self.training_link;
+        c.range(&p, "share", k.share, 0.0, 1.0);
+        let max = super::channel::MAX_DELAY_STEPS as u64;
+        for (i, d) in k.delay_steps.iter().enumerate() {
+            c.range_u(&p, &format!("delay_steps[{i}]"), *d as u64, 0, max);
+        }
+        if k.delay_steps[0] > k.delay_steps[1] {
+            c.fail(
+                &p,
+                "delay_steps",
+                format!(
+                    "{:?} is not [low, high]; allowed: low <= high",
+                    k.delay_steps
+                ),
+            );
+        }
+        c.range(&p, "hold_probability", k.hold_probability, 0.0, 0.9);
     }
 }
 

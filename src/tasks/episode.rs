@@ -448,6 +448,7 @@ impl TaskEnv {
                 hovering = crash.is_none() && reward::is_hovering(&f.stabilize, next, *z_d);
                 reward::stabilize_terms(
                     &f.stabilize,
+                    f.termination.ground_z_m,
                     next,
                     *z_d,
                     action,

@@ -106,6 +106,8 @@ pub struct StabilizeTerms {
     pub success: f64,
     /// The crash penalty on a termination.
     pub crash: f64,
+    /// Not in the paper: descending close to the ground ([`ground_approach`]).
+    pub ground_approach: f64,
 }
 
 impl StabilizeTerms {
@@ -117,7 +119,15 @@ impl StabilizeTerms {
             + self.action_change
             + self.success
             + self.crash
+            + self.ground_approach
     }
+}
+
+/// `max(0, -v_z) * max(0, 1 - h / height)`: the descent speed, weighted from 1 at the ground
+/// plane to 0 at `height` above it (h = `z - ground_z`).
+pub fn ground_approach(state: &QuadState, ground_z: f64, height: f64) -> f64 {
+    let h = state.p.z - ground_z;
+    (-state.v.z).max(0.0) * (1.0 - h / height).max(0.0)
 }
 
 /// Hovering: ‖v‖ below `hover_speed_mps` and within `hover_height_tol_m` of z_d.
@@ -127,6 +137,7 @@ pub fn is_hovering(c: &StabilizeConfig, state: &QuadState, z_d: f64) -> bool {
 
 pub fn stabilize_terms(
     c: &StabilizeConfig,
+    ground_z: f64,
     state: &QuadState,
     z_d: f64,
     action: &[f32; 4],
@@ -145,6 +156,8 @@ pub fn stabilize_terms(
             0.0
         },
         crash: if crashed { c.crash } else { 0.0 },
+        ground_approach: c.ground_approach
+            * ground_approach(state, ground_z, c.ground_approach_height_m),
     }
 }
 

@@ -4,8 +4,11 @@
 //! Environment `i` runs task `tasks[i % tasks.len()]` for its whole life, so every batch holds
 //! the tasks in equal shares. Each environment has its own RNG seeded from (seed, i), so a run
 //! is reproducible for a seed whatever the thread count. Policy input rows are built only with
-//! [`super::observe`] and [`pack_input`], exactly as evaluation and flight build them.
+//! [`super::observe`] and [`pack_input`], exactly as evaluation and flight build them. Each
+//! environment's actions reach its vehicle through a [`CommandChannel`] (`[training_link]`:
+//! per-episode delay and lost setpoints; a perfect link where the config says so).
 
+use super::channel::CommandChannel;
 use super::config::TasksConfig;
 use super::episode::{initial_body, Crash, Protocol, TaskEnv};
 use super::{derive_seed, TaskKind, MAX_OBS_LEN};
@@ -82,7 +85,11 @@ pub struct VecEnv {
     /// One environment per task, for curriculum queries.
     task_probe: [Option<usize>; N_TASKS],
     pending_reset: Vec<bool>,
+    channels: Vec<CommandChannel>,
 }
+
+/// Seed stream of the channels, apart from the environments' own.
+const CHANNEL_SEED: u64 = 0x11A4_C0DE_5EED_0001;
 
 impl VecEnv {
     /// `n_envs` environments; env `i` runs `tasks[i % tasks.len()]`; `threads` workers for the
@@ -117,10 +124,17 @@ impl VecEnv {
             .collect();
         let mut sim = BatchSim::new(params.clone(), n_envs, threads);
         let mut states = Vec::with_capacity(n_envs);
+        let mut channels = Vec::with_capacity(n_envs);
         for (i, env) in envs.iter_mut().enumerate() {
             let s0 = env.reset();
             sim.set(i, &initial_body(&s0, &params));
             states.push(sim.quad_state(i, 0.0));
+            let mut ch = CommandChannel::new(
+                &cfg.file.training_link,
+                derive_seed(seed ^ CHANNEL_SEED, i as u64),
+            );
+            ch.reset(env.a_prev());
+            channels.push(ch);
         }
         let mut task_probe = [None; N_TASKS];
         for (i, env) in envs.iter().enumerate() {
@@ -137,6 +151,7 @@ impl VecEnv {
             total_samples: 0,
             task_probe,
             pending_reset: vec![false; n_envs],
+            channels,
         }
     }
 
@@ -156,6 +171,11 @@ impl VecEnv {
     /// The state environment `i` is in now.
     pub fn state(&self, i: usize) -> &QuadState {
         &self.states[i]
+    }
+
+    /// The setpoint channel of environment `i` (this episode's delay and loss).
+    pub fn channel(&self, i: usize) -> &CommandChannel {
+        &self.channels[i]
     }
 
     /// Environment `i` (its task context, a_prev, episode counters).
@@ -219,7 +239,8 @@ impl VecEnv {
         assert_eq!(actions.len(), n, "one action per environment");
         assert_eq!(out.rewards.len(), n, "StepOut sized for this VecEnv");
         for (i, a) in actions.iter().enumerate() {
-            self.sim.set_command(i, &self.map.command(a));
+            let flown = self.channels[i].transmit(a);
+            self.sim.set_command(i, &self.map.command(&flown));
         }
         self.sim.advance(self.substeps);
         out.finished.clear();
@@ -311,6 +332,7 @@ impl VecEnv {
         let s0 = self.envs[i].reset();
         self.sim.set(i, &initial_body(&s0, &self.sim.params));
         self.states[i] = self.sim.quad_state(i, 0.0);
+        self.channels[i].reset(self.envs[i].a_prev());
         self.pending_reset[i] = false;
     }
 }

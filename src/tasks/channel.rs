@@ -1,0 +1,152 @@
+//! The setpoint channel between a policy and the vehicle in training: a delay of whole control
+//! steps and lost setpoints, drawn per episode (`tasks.toml` `[training_link]`).
+//!
+//! In flight the loop's latency (state telemetry to the companion computer, inference, the
+//! setpoint back to the autopilot) and the radio's losses are real; a policy trained on a
+//! perfect link oscillates at 30 ms each way (docs/RESULTS.md). The channel models the whole
+//! round trip as one delay on the action, which for a memoryless policy is the same closed loop
+//! as the same total split between observation and action. A lost setpoint leaves the vehicle
+//! on the last one it received, as PX4 and ArduPilot do with SET_ATTITUDE_TARGET.
+//!
+//! The policy's own output stays what the task sees: its a_prev and the action-change reward
+//! are the commanded action, as in `fly`, which only knows what it sent.
+
+use super::config::TrainingLinkConfig;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// Most control steps of delay a channel can hold.
+pub const MAX_DELAY_STEPS: u32 = 8;
+const RING: usize = MAX_DELAY_STEPS as usize + 1;
+
+/// One environment's channel: the actions sent, the one the vehicle flies, this episode's draw.
+#[derive(Debug, Clone)]
+pub struct CommandChannel {
+    cfg: TrainingLinkConfig,
+    rng: StdRng,
+    sent: [[f32; 4]; RING],
+    head: usize,
+    applied: [f32; 4],
+    delay: usize,
+    hold_probability: f64,
+}
+
+impl CommandChannel {
+    /// A perfect channel until the first [`Self::reset`].
+    pub fn new(cfg: &TrainingLinkConfig, seed: u64) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            rng: StdRng::seed_from_u64(seed),
+            sent: [[0.0; 4]; RING],
+            head: 0,
+            applied: [0.0; 4],
+            delay: 0,
+            hold_probability: 0.0,
+        }
+    }
+
+    /// A new episode starting on `a_reset` (what the vehicle flies before the first action
+    /// arrives): draws whether this episode's link is degraded, its delay and its loss.
+    pub fn reset(&mut self, a_reset: &[f32; 4]) {
+        self.sent = [*a_reset; RING];
+        self.head = 0;
+        self.applied = *a_reset;
+        let degraded = self.cfg.share > 0.0 && self.rng.random::<f64>() < self.cfg.share;
+        if degraded {
+            let [lo, hi] = self.cfg.delay_steps;
+            self.delay = self.rng.random_range(lo..=hi).min(MAX_DELAY_STEPS) as usize;
+            self.hold_probability = self.cfg.hold_probability;
+        } else {
+            self.delay = 0;
+            self.hold_probability = 0.0;
+        }
+    }
+
+    /// Send `action`; returns the action the vehicle flies this step.
+    pub fn transmit(&mut self, action: &[f32; 4]) -> [f32; 4] {
+        self.head = (self.head + 1) % RING;
+        self.sent[self.head] = *action;
+        let arriving = self.sent[(self.head + RING - self.delay) % RING];
+        if self.hold_probability == 0.0 || self.rng.random::<f64>() >= self.hold_probability {
+            self.applied = arriving;
+        }
+        self.applied
+    }
+
+    /// This episode's delay, control steps.
+    pub fn delay_steps(&self) -> u32 {
+        self.delay as u32
+    }
+
+    /// This episode's chance that a setpoint is lost.
+    pub fn hold_probability(&self) -> f64 {
+        self.hold_probability
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(share: f64, delay: [u32; 2], hold: f64) -> TrainingLinkConfig {
+        TrainingLinkConfig {
+            share,
+            delay_steps: delay,
+            hold_probability: hold,
+        }
+    }
+
+    #[test]
+    fn a_perfect_channel_passes_every_action_through() {
+        let mut ch = CommandChannel::new(&cfg(0.0, [3, 3], 0.5), 7);
+        ch.reset(&[0.1; 4]);
+        for k in 0..20 {
+            let a = [k as f32; 4];
+            assert_eq!(ch.transmit(&a), a);
+        }
+    }
+
+    #[test]
+    fn a_delayed_channel_flies_the_reset_action_then_each_action_delay_steps_late() {
+        let mut ch = CommandChannel::new(&cfg(1.0, [3, 3], 0.0), 7);
+        ch.reset(&[-0.5; 4]);
+        assert_eq!(ch.delay_steps(), 3);
+        let out: Vec<f32> = (0..8).map(|k| ch.transmit(&[k as f32; 4])[0]).collect();
+        assert_eq!(out, vec![-0.5, -0.5, -0.5, 0.0, 1.0, 2.0, 3.0, 4.0]);
+        // A new episode forgets the old one's actions.
+        ch.reset(&[0.25; 4]);
+        assert_eq!(ch.transmit(&[9.0; 4])[0], 0.25);
+    }
+
+    #[test]
+    fn lost_setpoints_hold_the_last_one_at_about_the_configured_rate() {
+        let mut ch = CommandChannel::new(&cfg(1.0, [0, 0], 0.2), 11);
+        ch.reset(&[0.0; 4]);
+        let n = 20_000;
+        let held = (1..=n)
+            .filter(|k| ch.transmit(&[*k as f32; 4])[0] != *k as f32)
+            .count();
+        let rate = held as f64 / n as f64;
+        assert!((rate - 0.2).abs() < 0.015, "held {rate}");
+    }
+
+    #[test]
+    fn the_share_of_degraded_episodes_and_the_delays_follow_the_config() {
+        let mut ch = CommandChannel::new(&cfg(0.5, [1, 4], 0.1), 3);
+        let mut degraded = 0;
+        let mut seen = [false; 5];
+        for _ in 0..4000 {
+            ch.reset(&[0.0; 4]);
+            if ch.hold_probability() > 0.0 {
+                degraded += 1;
+                let d = ch.delay_steps();
+                assert!((1..=4).contains(&d), "delay {d}");
+                seen[d as usize] = true;
+            } else {
+                assert_eq!(ch.delay_steps(), 0);
+            }
+        }
+        assert!((degraded as f64 / 4000.0 - 0.5).abs() < 0.04, "{degraded}");
+        assert_eq!(seen, [false, true, true, true, true]);
+    }
+}
