@@ -53,6 +53,20 @@ fn stabilize_protocol_ends_hovering_in_every_episode() {
 }
 
 #[test]
+fn a_degraded_link_slows_the_classical_stabilize_but_it_still_hovers() {
+    // The eval link is live: 3 steps (60 ms) late and 20 % lost costs time to hover, and the
+    // failsafe's controller still ends every episode hovering through it.
+    let (mut s, mut ctrl) = classical();
+    let clean = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 16, 1, None);
+    s.link = EvalSetup::degraded_link(3, 0.2);
+    let bad = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 16, 1, None);
+    assert_eq!(bad.success_rate, 1.0, "{bad:?}");
+    assert_eq!(bad.crash_rate, 0.0, "{bad:?}");
+    let (tc, tb) = (clean.t_full_s.unwrap(), bad.t_full_s.unwrap());
+    assert!(tb > tc, "t_full clean {tc}, degraded {tb}");
+}
+
+#[test]
 fn landing_touches_down_below_half_a_metre_per_second() {
     let (s, mut ctrl) = classical();
     let m = eval::evaluate_land(&s, &mut ctrl, 16, 1, None);
@@ -373,6 +387,10 @@ fn eval_refuses_bad_input_with_clear_errors() {
         "/nonexistent",
     ]);
     assert!(e.contains("/nonexistent"), "{e}");
+    let e = run(&["eval", "--controller", "classical", "--link-delay-steps", "9"]);
+    assert!(e.contains("--link-delay-steps 9") && e.contains("0 ..= 8"), "{e}");
+    let e = run(&["eval", "--controller", "classical", "--link-loss", "0.95"]);
+    assert!(e.contains("--link-loss 0.95") && e.contains("0 ..= 0.9"), "{e}");
 }
 
 #[test]
@@ -386,6 +404,7 @@ fn another_track_file_flies() {
     let s = EvalSetup {
         vehicle: s.vehicle,
         tasks: Arc::new(tasks),
+        link: EvalSetup::PERFECT_LINK,
     };
     let mut ctrl = ClassicalController::new(c, &s.vehicle);
     let mut trace = FlightTrace::new("racing", None);

@@ -63,11 +63,19 @@ pub struct Args {
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,
     /// Directory holding quadrotor.toml, tasks.toml and classical.toml.
-    #[arg(long, value_name = "DIR")]
+    #[arg(long, value_name = "DIR", visible_alias = "config-dir")]
     pub config: Option<PathBuf>,
     /// Race this track file instead of the one tasks.toml names.
     #[arg(long, value_name = "FILE")]
     pub track: Option<PathBuf>,
+    /// Deliver every setpoint this many control steps late (0 ..= 8; 1 step = 1 / control
+    /// rate), the loop's round trip over a slow link. Default 0: the paper's protocol.
+    #[arg(long, value_name = "STEPS", default_value_t = 0)]
+    pub link_delay_steps: u32,
+    /// Lose each setpoint with this probability (0 ..= 0.9); the vehicle keeps the last one
+    /// it received. Default 0.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub link_loss: f64,
 }
 
 /// THE place where `--policy FILE` becomes a controller: the production loader checks the
@@ -102,6 +110,7 @@ pub fn load_setup(
         EvalSetup {
             vehicle,
             tasks: Arc::new(tasks),
+            link: EvalSetup::PERFECT_LINK,
         },
         classical,
     ))
@@ -111,7 +120,21 @@ pub fn run(args: Args) -> crate::Result<()> {
     if args.episodes == 0 || args.episodes > 100_000 {
         bail!("--episodes {}: allowed 1 ..= 100000", args.episodes);
     }
-    let (setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
+    let max_delay = crate::tasks::channel::MAX_DELAY_STEPS;
+    if args.link_delay_steps > max_delay {
+        bail!(
+            "--link-delay-steps {}: allowed 0 ..= {max_delay}",
+            args.link_delay_steps
+        );
+    }
+    if !(0.0..=0.9).contains(&args.link_loss) {
+        bail!("--link-loss {}: allowed 0 ..= 0.9", args.link_loss);
+    }
+    let (mut setup, classical_cfg) =
+        load_setup(args.config.as_deref(), args.track.as_deref())?;
+    if args.link_delay_steps > 0 || args.link_loss > 0.0 {
+        setup.link = EvalSetup::degraded_link(args.link_delay_steps, args.link_loss);
+    }
     let mut classical = ClassicalController::new(classical_cfg, &setup.vehicle);
     let mut policy = match &args.policy {
         Some(p) => Some(load_policy_controller(p, &setup.vehicle)?),

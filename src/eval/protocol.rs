@@ -20,6 +20,8 @@ use super::trace::{FlightTrace, TraceRow};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::physics::sensors::SensorModel;
 use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile};
+use crate::tasks::channel::CommandChannel;
+use crate::tasks::config::TrainingLinkConfig;
 use crate::tasks::episode::initial_body;
 use crate::tasks::{derive_seed, Protocol, TaskContext, TaskEnv, TaskKind, TasksConfig};
 use nalgebra::Vector3;
@@ -128,6 +130,28 @@ fn mean(xs: &[f64]) -> Option<f64> {
 pub struct EvalSetup {
     pub vehicle: QuadrotorFile,
     pub tasks: Arc<TasksConfig>,
+    /// The setpoint link every episode flies ([`EvalSetup::PERFECT_LINK`] for the paper's
+    /// protocol; `eval --link-delay-steps/--link-loss` degrade it).
+    pub link: TrainingLinkConfig,
+}
+
+impl EvalSetup {
+    /// No delay, no loss: the paper's protocol.
+    pub const PERFECT_LINK: TrainingLinkConfig = TrainingLinkConfig {
+        share: 0.0,
+        delay_steps: [0, 0],
+        hold_probability: 0.0,
+    };
+
+    /// Every episode's setpoints arrive `delay_steps` control steps late and each is lost with
+    /// `loss` (the vehicle keeps the last one).
+    pub fn degraded_link(delay_steps: u32, loss: f64) -> TrainingLinkConfig {
+        TrainingLinkConfig {
+            share: 1.0,
+            delay_steps: [delay_steps, delay_steps],
+            hold_probability: loss,
+        }
+    }
 }
 
 /// One simulated vehicle with its sensor model.
@@ -227,6 +251,8 @@ pub fn evaluate_learned(
         );
         let s0 = env.reset();
         let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
+        let mut link = CommandChannel::new(&setup.link, derive_seed(ep_seed, 2));
+        link.reset(env.a_prev());
         controller.reset();
         let record = ep == 0 && trace.is_some();
         if record {
@@ -247,7 +273,7 @@ pub fn evaluate_learned(
                 task: env.context(),
                 a_prev: *env.a_prev(),
             });
-            let next = sim.step(&a);
+            let next = sim.step(&link.transmit(&a));
             let info = env.step(&s, &next, &a);
             let t = next.t;
             let speed = next.v.norm();
