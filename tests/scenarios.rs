@@ -28,7 +28,7 @@ const REQUIRED: &[&str] = &[
     "stabilize-20mps",
     "track-random",
     "racing-figure8",
-    "racing-splits",
+    "racing-circuit",
     "mode-switching",
     "state-loss",
     "link-loss",

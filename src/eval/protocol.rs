@@ -138,6 +138,7 @@ pub struct EvalSetup {
 impl EvalSetup {
     /// No delay, no loss: the paper's protocol.
     pub const PERFECT_LINK: TrainingLinkConfig = TrainingLinkConfig {
+        tasks: Vec::new(),
         share: 0.0,
         delay_steps: [0, 0],
         hold_probability: 0.0,
@@ -147,6 +148,7 @@ impl EvalSetup {
     /// `loss` (the vehicle keeps the last one).
     pub fn degraded_link(delay_steps: u32, loss: f64) -> TrainingLinkConfig {
         TrainingLinkConfig {
+            tasks: TaskKind::LEARNED.to_vec(),
             share: 1.0,
             delay_steps: [delay_steps, delay_steps],
             hold_probability: loss,

@@ -32,7 +32,8 @@ pub struct CommandChannel {
 }
 
 impl CommandChannel {
-    /// A perfect channel until the first [`Self::reset`].
+    /// A perfect channel until the first [`Self::reset`]; degraded episodes as `cfg` says
+    /// (`cfg.tasks` is the caller's to apply: see [`Self::for_task`]).
     pub fn new(cfg: &TrainingLinkConfig, seed: u64) -> Self {
         Self {
             cfg: cfg.clone(),
@@ -43,6 +44,15 @@ impl CommandChannel {
             delay: 0,
             hold_probability: 0.0,
         }
+    }
+
+    /// The channel of an environment of `task`: always perfect unless `cfg.tasks` names it.
+    pub fn for_task(cfg: &TrainingLinkConfig, task: super::TaskKind, seed: u64) -> Self {
+        let mut cfg = cfg.clone();
+        if !cfg.tasks.contains(&task) {
+            cfg.share = 0.0;
+        }
+        Self::new(&cfg, seed)
     }
 
     /// A new episode starting on `a_reset` (what the vehicle flies before the first action
@@ -90,10 +100,23 @@ mod tests {
 
     fn cfg(share: f64, delay: [u32; 2], hold: f64) -> TrainingLinkConfig {
         TrainingLinkConfig {
+            tasks: crate::tasks::TaskKind::LEARNED.to_vec(),
             share,
             delay_steps: delay,
             hold_probability: hold,
         }
+    }
+
+    #[test]
+    fn a_task_the_config_does_not_name_flies_a_perfect_link() {
+        let mut c = cfg(1.0, [4, 4], 0.5);
+        c.tasks = vec![crate::tasks::TaskKind::Stabilize];
+        let mut racing = CommandChannel::for_task(&c, crate::tasks::TaskKind::Racing, 1);
+        let mut stab = CommandChannel::for_task(&c, crate::tasks::TaskKind::Stabilize, 1);
+        racing.reset(&[0.0; 4]);
+        stab.reset(&[0.0; 4]);
+        assert_eq!((racing.delay_steps(), racing.hold_probability()), (0, 0.0));
+        assert_eq!((stab.delay_steps(), stab.hold_probability()), (4, 0.5));
     }
 
     #[test]

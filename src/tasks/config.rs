@@ -24,13 +24,15 @@ pub struct TasksFile {
 }
 
 /// Training only: the setpoint channel between policy and vehicle ([`super::channel`]). A
-/// `share` of training episodes (drawn per episode, every task) flies over a degraded link:
+/// `share` of the training episodes of `tasks` (drawn per episode) flies over a degraded link:
 /// the action reaches the vehicle `delay_steps` control steps late (uniform in the range) and
 /// each step's setpoint is lost with `hold_probability` (the vehicle keeps the last one).
 /// Evaluation always flies a perfect link (the paper's protocol).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainingLinkConfig {
+    /// The tasks whose episodes may fly a degraded link (the others always fly a perfect one).
+    pub tasks: Vec<TaskKind>,
     pub share: f64,
     pub delay_steps: [u32; 2],
     pub hold_probability: f64,

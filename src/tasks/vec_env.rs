@@ -129,8 +129,9 @@ impl VecEnv {
             let s0 = env.reset();
             sim.set(i, &initial_body(&s0, &params));
             states.push(sim.quad_state(i, 0.0));
-            let mut ch = CommandChannel::new(
+            let mut ch = CommandChannel::for_task(
                 &cfg.file.training_link,
+                env.kind(),
                 derive_seed(seed ^ CHANNEL_SEED, i as u64),
             );
             ch.reset(env.a_prev());
