@@ -826,3 +826,22 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);
 }
+
+#[test]
+fn vec_env_delays_the_actions_of_the_tasks_the_training_link_names() {
+    // Every stabilize episode 2 steps late, racing and track on a perfect link (the channel's
+    // own timing is unit-tested in src/tasks/channel.rs).
+    let mut cfg = tasks();
+    cfg.file.training_link.tasks = vec![TaskKind::Stabilize];
+    (cfg.file.training_link.share, cfg.file.training_link.delay_steps) = (1.0, [2, 2]);
+    cfg.file.training_link.hold_probability = 0.0;
+    let env = VecEnv::new(&cfg, &vehicle(), &TaskKind::LEARNED, 6, 3, 1);
+    for i in 0..6 {
+        let want = if env.task_of(i) == TaskKind::Stabilize { 2 } else { 0 };
+        assert_eq!(env.channel(i).delay_steps(), want, "env {i} ({})", env.task_of(i));
+    }
+    // The shipped config degrades stabilize and track only.
+    let shipped = tasks().file.training_link;
+    assert!(!shipped.tasks.contains(&TaskKind::Racing), "{shipped:?}");
+    assert!(shipped.share > 0.0 && shipped.delay_steps[1] >= 3, "{shipped:?}");
+}
