@@ -207,6 +207,12 @@ fn authority_name(a: Authority) -> &'static str {
 /// a vehicle that cannot get there).
 pub const LINEUP_TIMEOUT_S: f64 = 15.0;
 
+/// After an agile phase ends (a race completes banked at 87 deg, a switch out of racing), its
+/// tilt limit (`[safety] agile_tilt_max_deg`) holds this long while the classical controller
+/// levels the vehicle, s; then `tilt_max_deg` applies again. Levelling from 90 deg takes it
+/// about 0.3 s.
+pub const AGILE_TILT_GRACE_S: f64 = 1.0;
+
 /// Line-ups away from the start box end this far before the next gate on its centre line, m
 /// (inside the training starts' `racing.track_start_distance_m`, [1.5, 4]).
 pub const LINEUP_DISTANCE_M: f64 = 3.0;
@@ -246,6 +252,8 @@ pub struct Pilot {
     origin: Option<Vector3<f64>>,
     z_d: f64,
     hover_since: Option<f64>,
+    /// Flight time until which the agile tilt limit still applies ([`AGILE_TILT_GRACE_S`]).
+    agile_until: f64,
     shutdown_land_at: Option<f64>,
     shutting_down: bool,
     last_report_seq: u64,
@@ -280,6 +288,7 @@ impl Pilot {
             origin: None,
             z_d: 0.0,
             hover_since: None,
+            agile_until: f64::NEG_INFINITY,
             shutdown_land_at: None,
             shutting_down: false,
             last_report_seq: 0,
@@ -506,10 +515,7 @@ impl Pilot {
             consecutive_overruns: inp.consecutive_overruns,
             position: state.map_or(Vector3::zeros(), |s| s.p),
             tilt_rad: state.map_or(0.0, |s| s.tilt()),
-            // A line-up may begin mid-manoeuvre (a switch while racing): still agile.
-            agile: matches!(self.phase, Phase::LineUp { .. })
-                || matches!(self.phase, Phase::Task { .. })
-                    && matches!(self.task.kind(), TaskKind::Racing | TaskKind::Stabilize),
+            agile: self.agile_tilt(t),
             operator_kill: kill,
         };
 
@@ -813,6 +819,19 @@ impl Pilot {
         }
     }
 
+    /// Whether the agile tilt limit applies now: an agile task is flying, a line-up is (it may
+    /// begin mid-manoeuvre, a switch while racing), or one of them ended under
+    /// [`AGILE_TILT_GRACE_S`] ago.
+    fn agile_tilt(&mut self, t: f64) -> bool {
+        let agile_now = matches!(self.phase, Phase::LineUp { .. })
+            || matches!(self.phase, Phase::Task { .. })
+                && matches!(self.task.kind(), TaskKind::Racing | TaskKind::Stabilize);
+        if agile_now {
+            self.agile_until = t + AGILE_TILT_GRACE_S;
+        }
+        agile_now || t <= self.agile_until
+    }
+
     /// A hover that lasts too long lands; a shutdown's hover lands after its pause. Neither
     /// asks the gate (the failsafe's reason stays the reason the flight ends with): the
     /// classical controller simply switches from holding to landing.
@@ -996,6 +1015,9 @@ impl Pilot {
                 ),
             );
             match v.authority {
+                // Already landing: the land controller levels the vehicle as the hover would,
+                // and a hover here would never end (hover timeouts do not run while landing).
+                Authority::Hover if self.phase == Phase::Landing => {}
                 Authority::Hover => {
                     self.hover_since = None;
                     self.s.fallback.set_mode(ClassicalMode::Hover(None));
