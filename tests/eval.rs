@@ -387,10 +387,22 @@ fn eval_refuses_bad_input_with_clear_errors() {
         "/nonexistent",
     ]);
     assert!(e.contains("/nonexistent"), "{e}");
-    let e = run(&["eval", "--controller", "classical", "--link-delay-steps", "9"]);
-    assert!(e.contains("--link-delay-steps 9") && e.contains("0 ..= 8"), "{e}");
+    let e = run(&[
+        "eval",
+        "--controller",
+        "classical",
+        "--link-delay-steps",
+        "9",
+    ]);
+    assert!(
+        e.contains("--link-delay-steps 9") && e.contains("0 ..= 8"),
+        "{e}"
+    );
     let e = run(&["eval", "--controller", "classical", "--link-loss", "0.95"]);
-    assert!(e.contains("--link-loss 0.95") && e.contains("0 ..= 0.9"), "{e}");
+    assert!(
+        e.contains("--link-loss 0.95") && e.contains("0 ..= 0.9"),
+        "{e}"
+    );
 }
 
 #[test]

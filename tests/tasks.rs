@@ -249,7 +249,10 @@ fn stabilize_reward_terms_for_fixed_states() {
     let t = reward::stabilize_terms(&cfg, 0.0, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
     assert!(close(t.ground_approach, -3.0, 1e-12), "{t:?}");
     let t = reward::stabilize_terms(&cfg, 0.5, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
-    assert!(close(t.ground_approach, -4.0, 1e-12), "at a raised ground plane: {t:?}");
+    assert!(
+        close(t.ground_approach, -4.0, 1e-12),
+        "at a raised ground plane: {t:?}"
+    );
     d.v.z = 4.0;
     let t = reward::stabilize_terms(&cfg, 0.0, &d, 2.0, &[0.0; 4], &[0.0; 4], false);
     assert_eq!(t.ground_approach, 0.0, "climbing costs nothing");
@@ -833,15 +836,30 @@ fn vec_env_delays_the_actions_of_the_tasks_the_training_link_names() {
     // own timing is unit-tested in src/tasks/channel.rs).
     let mut cfg = tasks();
     cfg.file.training_link.tasks = vec![TaskKind::Stabilize];
-    (cfg.file.training_link.share, cfg.file.training_link.delay_steps) = (1.0, [2, 2]);
+    (
+        cfg.file.training_link.share,
+        cfg.file.training_link.delay_steps,
+    ) = (1.0, [2, 2]);
     cfg.file.training_link.hold_probability = 0.0;
     let env = VecEnv::new(&cfg, &vehicle(), &TaskKind::LEARNED, 6, 3, 1);
     for i in 0..6 {
-        let want = if env.task_of(i) == TaskKind::Stabilize { 2 } else { 0 };
-        assert_eq!(env.channel(i).delay_steps(), want, "env {i} ({})", env.task_of(i));
+        let want = if env.task_of(i) == TaskKind::Stabilize {
+            2
+        } else {
+            0
+        };
+        assert_eq!(
+            env.channel(i).delay_steps(),
+            want,
+            "env {i} ({})",
+            env.task_of(i)
+        );
     }
     // The shipped config degrades stabilize and track only.
     let shipped = tasks().file.training_link;
     assert!(!shipped.tasks.contains(&TaskKind::Racing), "{shipped:?}");
-    assert!(shipped.share > 0.0 && shipped.delay_steps[1] >= 3, "{shipped:?}");
+    assert!(
+        shipped.share > 0.0 && shipped.delay_steps[1] >= 3,
+        "{shipped:?}"
+    );
 }

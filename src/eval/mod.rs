@@ -130,8 +130,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     if !(0.0..=0.9).contains(&args.link_loss) {
         bail!("--link-loss {}: allowed 0 ..= 0.9", args.link_loss);
     }
-    let (mut setup, classical_cfg) =
-        load_setup(args.config.as_deref(), args.track.as_deref())?;
+    let (mut setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
     if args.link_delay_steps > 0 || args.link_loss > 0.0 {
         setup.link = EvalSetup::degraded_link(args.link_delay_steps, args.link_loss);
     }
