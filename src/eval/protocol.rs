@@ -253,7 +253,7 @@ pub fn evaluate_learned(
         );
         let s0 = env.reset();
         let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
-        let mut link = CommandChannel::new(&setup.link, derive_seed(ep_seed, 2));
+        let mut link = CommandChannel::new(&setup.link, kind, derive_seed(ep_seed, 2));
         link.reset(env.a_prev());
         controller.reset();
         let record = ep == 0 && trace.is_some();

@@ -22,7 +22,10 @@ const RING: usize = MAX_DELAY_STEPS as usize + 1;
 /// One environment's channel: the actions sent, the one the vehicle flies, this episode's draw.
 #[derive(Debug, Clone)]
 pub struct CommandChannel {
-    cfg: TrainingLinkConfig,
+    /// This environment's chance of a degraded episode (0 when `tasks` does not name its task).
+    share: f64,
+    delay_range: [u32; 2],
+    loss: f64,
     rng: StdRng,
     sent: [[f32; 4]; RING],
     head: usize,
@@ -32,11 +35,17 @@ pub struct CommandChannel {
 }
 
 impl CommandChannel {
-    /// A perfect channel until the first [`Self::reset`]; degraded episodes as `cfg` says
-    /// (`cfg.tasks` is the caller's to apply: see [`Self::for_task`]).
-    pub fn new(cfg: &TrainingLinkConfig, seed: u64) -> Self {
+    /// The channel of an environment of `task`, perfect until the first [`Self::reset`]; its
+    /// episodes are degraded as `cfg` says when `cfg.tasks` names `task`, never otherwise.
+    pub fn new(cfg: &TrainingLinkConfig, task: super::TaskKind, seed: u64) -> Self {
         Self {
-            cfg: cfg.clone(),
+            share: if cfg.tasks.contains(&task) {
+                cfg.share
+            } else {
+                0.0
+            },
+            delay_range: cfg.delay_steps,
+            loss: cfg.hold_probability,
             rng: StdRng::seed_from_u64(seed),
             sent: [[0.0; 4]; RING],
             head: 0,
@@ -46,26 +55,17 @@ impl CommandChannel {
         }
     }
 
-    /// The channel of an environment of `task`: always perfect unless `cfg.tasks` names it.
-    pub fn for_task(cfg: &TrainingLinkConfig, task: super::TaskKind, seed: u64) -> Self {
-        let mut cfg = cfg.clone();
-        if !cfg.tasks.contains(&task) {
-            cfg.share = 0.0;
-        }
-        Self::new(&cfg, seed)
-    }
-
     /// A new episode starting on `a_reset` (what the vehicle flies before the first action
     /// arrives): draws whether this episode's link is degraded, its delay and its loss.
     pub fn reset(&mut self, a_reset: &[f32; 4]) {
         self.sent = [*a_reset; RING];
         self.head = 0;
         self.applied = *a_reset;
-        let degraded = self.cfg.share > 0.0 && self.rng.random::<f64>() < self.cfg.share;
+        let degraded = self.share > 0.0 && self.rng.random::<f64>() < self.share;
         if degraded {
-            let [lo, hi] = self.cfg.delay_steps;
+            let [lo, hi] = self.delay_range;
             self.delay = self.rng.random_range(lo..=hi).min(MAX_DELAY_STEPS) as usize;
-            self.hold_probability = self.cfg.hold_probability;
+            self.hold_probability = self.loss;
         } else {
             self.delay = 0;
             self.hold_probability = 0.0;
@@ -97,10 +97,11 @@ impl CommandChannel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tasks::TaskKind;
 
     fn cfg(share: f64, delay: [u32; 2], hold: f64) -> TrainingLinkConfig {
         TrainingLinkConfig {
-            tasks: crate::tasks::TaskKind::LEARNED.to_vec(),
+            tasks: TaskKind::LEARNED.to_vec(),
             share,
             delay_steps: delay,
             hold_probability: hold,
@@ -110,9 +111,9 @@ mod tests {
     #[test]
     fn a_task_the_config_does_not_name_flies_a_perfect_link() {
         let mut c = cfg(1.0, [4, 4], 0.5);
-        c.tasks = vec![crate::tasks::TaskKind::Stabilize];
-        let mut racing = CommandChannel::for_task(&c, crate::tasks::TaskKind::Racing, 1);
-        let mut stab = CommandChannel::for_task(&c, crate::tasks::TaskKind::Stabilize, 1);
+        c.tasks = vec![TaskKind::Stabilize];
+        let mut racing = CommandChannel::new(&c, TaskKind::Racing, 1);
+        let mut stab = CommandChannel::new(&c, TaskKind::Stabilize, 1);
         racing.reset(&[0.0; 4]);
         stab.reset(&[0.0; 4]);
         assert_eq!((racing.delay_steps(), racing.hold_probability()), (0, 0.0));
@@ -121,7 +122,7 @@ mod tests {
 
     #[test]
     fn a_perfect_channel_passes_every_action_through() {
-        let mut ch = CommandChannel::new(&cfg(0.0, [3, 3], 0.5), 7);
+        let mut ch = CommandChannel::new(&cfg(0.0, [3, 3], 0.5), TaskKind::Racing, 7);
         ch.reset(&[0.1; 4]);
         for k in 0..20 {
             let a = [k as f32; 4];
@@ -131,7 +132,7 @@ mod tests {
 
     #[test]
     fn a_delayed_channel_flies_the_reset_action_then_each_action_delay_steps_late() {
-        let mut ch = CommandChannel::new(&cfg(1.0, [3, 3], 0.0), 7);
+        let mut ch = CommandChannel::new(&cfg(1.0, [3, 3], 0.0), TaskKind::Racing, 7);
         ch.reset(&[-0.5; 4]);
         assert_eq!(ch.delay_steps(), 3);
         let out: Vec<f32> = (0..8).map(|k| ch.transmit(&[k as f32; 4])[0]).collect();
@@ -143,7 +144,7 @@ mod tests {
 
     #[test]
     fn lost_setpoints_hold_the_last_one_at_about_the_configured_rate() {
-        let mut ch = CommandChannel::new(&cfg(1.0, [0, 0], 0.2), 11);
+        let mut ch = CommandChannel::new(&cfg(1.0, [0, 0], 0.2), TaskKind::Racing, 11);
         ch.reset(&[0.0; 4]);
         let n = 20_000;
         let held = (1..=n)
@@ -155,7 +156,7 @@ mod tests {
 
     #[test]
     fn the_share_of_degraded_episodes_and_the_delays_follow_the_config() {
-        let mut ch = CommandChannel::new(&cfg(0.5, [1, 4], 0.1), 3);
+        let mut ch = CommandChannel::new(&cfg(0.5, [1, 4], 0.1), TaskKind::Racing, 3);
         let mut degraded = 0;
         let mut seen = [false; 5];
         for _ in 0..4000 {

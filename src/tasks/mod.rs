@@ -8,7 +8,8 @@
 //! - [`episode::TaskEnv`]: one episode of one task (rewards, terminations, resets, curricula),
 //!   the one code path that evaluation (one vehicle) and training ([`vec_env::VecEnv`]) share.
 //! - [`track`]: race tracks as data and gate geometry; [`reference`]: velocity references;
-//!   [`curriculum`]: the schedules; [`channel`]: the training link's delay and loss; [`reward`]: the reward terms; [`config`]: `tasks.toml`.
+//!   [`curriculum`]: the schedules; [`channel`]: the training link's delay and loss;
+//!   [`reward`]: the reward terms; [`config`]: `tasks.toml`.
 
 pub mod channel;
 pub mod config;

@@ -129,7 +129,7 @@ impl VecEnv {
             let s0 = env.reset();
             sim.set(i, &initial_body(&s0, &params));
             states.push(sim.quad_state(i, 0.0));
-            let mut ch = CommandChannel::for_task(
+            let mut ch = CommandChannel::new(
                 &cfg.file.training_link,
                 env.kind(),
                 derive_seed(seed ^ CHANNEL_SEED, i as u64),
