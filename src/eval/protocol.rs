@@ -317,6 +317,7 @@ pub fn evaluate_learned(
             crash = ?info.crash,
             hovering = info.hovering,
             t_half_s = ?t_half,
+            t_full_s = ?slow_since,
             gates = passes,
             "evaluation episode"
         );
