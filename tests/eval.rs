@@ -398,11 +398,47 @@ fn eval_refuses_bad_input_with_clear_errors() {
         e.contains("--link-delay-steps 9") && e.contains("0 ..= 8"),
         "{e}"
     );
+    let e = run(&[
+        "eval",
+        "--controller",
+        "classical",
+        "--episodes",
+        "4",
+        "--trace-episode",
+        "4",
+    ]);
+    assert!(
+        e.contains("--trace-episode 4") && e.contains("0 ..< --episodes (4)"),
+        "{e}"
+    );
     let e = run(&["eval", "--controller", "classical", "--link-loss", "0.95"]);
     assert!(
         e.contains("--link-loss 0.95") && e.contains("0 ..= 0.9"),
         "{e}"
     );
+}
+
+#[test]
+fn a_trace_records_the_episode_it_is_asked_for() {
+    let (s, c) = setup();
+    let mut ctrl = ClassicalController::new(c, &s.vehicle);
+    let mut first = FlightTrace::new("stabilize", None);
+    eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 3, 1, Some(&mut first));
+    let mut third = FlightTrace::new("stabilize", None);
+    third.episode = 2;
+    eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 3, 1, Some(&mut third));
+    assert!(!first.rows.is_empty() && !third.rows.is_empty());
+    assert_ne!(
+        first.rows[0].v, third.rows[0].v,
+        "the same start recorded twice"
+    );
+    // Episode 2 alone, from a run of three, is episode 2 of a run of five: starts depend on
+    // the seed and the episode's index only.
+    let mut again = FlightTrace::new("stabilize", None);
+    again.episode = 2;
+    eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 5, 1, Some(&mut again));
+    assert_eq!(third.rows[0].v, again.rows[0].v);
+    assert_eq!(third.rows.len(), again.rows.len());
 }
 
 #[test]

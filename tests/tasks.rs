@@ -620,6 +620,43 @@ fn stabilize_starts_cannot_reach_the_ground_within_1s_uncontrolled() {
 }
 
 #[test]
+fn a_training_stabilize_episode_ends_after_hovering_for_train_hover_truncate_s() {
+    let cfg = Arc::new(tasks());
+    let hold_s = cfg.file.stabilize.train_hover_truncate_s;
+    assert!(hold_s > 0.0, "the shipped config truncates long hovers");
+    let vf = vehicle();
+    let hold = (hold_s / vf.control_dt()).round() as u32;
+    let a = [-0.65f32, 0.0, 0.0, 0.0];
+    // Steps until the episode ends, hovering at z_d throughout but for one step at `break_at`
+    // (2 m off z_d).
+    let run = |protocol, break_at: Option<u32>| {
+        let mut env = TaskEnv::new(cfg.clone(), TaskKind::Stabilize, &vf, 4, protocol);
+        env.reset();
+        let TaskContext::Stabilize { z_d } = *env.context() else {
+            unreachable!()
+        };
+        let hover = QuadState::at_rest(Vector3::new(0.0, 0.0, z_d));
+        let off = QuadState::at_rest(Vector3::new(0.0, 0.0, z_d + 2.0));
+        for n in 1..=env.max_steps() {
+            let s = if Some(n) == break_at { &off } else { &hover };
+            let info = env.step(s, s, &a);
+            assert_eq!(info.hovering, Some(n) != break_at, "step {n}");
+            if info.done() {
+                assert!(info.truncated && !info.terminated && info.crash.is_none());
+                return n;
+            }
+        }
+        panic!("the episode did not end");
+    };
+    assert_eq!(run(Protocol::Training, None), hold);
+    // The hold must be unbroken: one step off z_d starts it again.
+    assert_eq!(run(Protocol::Training, Some(10)), 10 + hold);
+    // Evaluation flies episode_s whatever the hover.
+    let full = (cfg.file.stabilize.episode_s / vf.control_dt()).round() as u32;
+    assert_eq!(run(Protocol::Evaluation, None), full);
+}
+
+#[test]
 fn stabilize_training_starts_follow_the_curriculum() {
     let cfg = Arc::new(tasks());
     let mut env = TaskEnv::new(cfg, TaskKind::Stabilize, &vehicle(), 2, Protocol::Training);
@@ -820,11 +857,13 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     assert_eq!(one.file.racing.gate_centre, 0.0);
     assert_eq!(*one.track, *shipped.track, "the same track");
     assert_eq!(one.file.stabilize.ground_approach, 0.0);
+    assert_eq!(one.file.stabilize.train_hover_truncate_s, 0.0);
     assert_eq!(one.file.training_link.share, 0.0);
     let mut patched = shipped.file.clone();
     patched.racing.training_tracks.clear();
     patched.racing.gate_centre = 0.0;
     patched.stabilize.ground_approach = 0.0;
+    patched.stabilize.train_hover_truncate_s = 0.0;
     patched.training_link = one.file.training_link.clone();
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);

@@ -56,12 +56,17 @@ pub struct Args {
     pub seed: u64,
     #[arg(long, value_enum, default_value = "table")]
     pub format: Format,
-    /// Write the first episode of each task as CSV to DIR/<task>.csv.
+    /// Write one episode of each task (`--trace-episode`, default the first) as CSV to
+    /// DIR/<task>.csv.
     #[arg(long, value_name = "DIR")]
     pub csv: Option<PathBuf>,
-    /// Plot the first episode of each task to DIR/<task>.png.
+    /// Plot one episode of each task (`--trace-episode`) to DIR/<task>.png.
     #[arg(long, value_name = "DIR")]
     pub plot: Option<PathBuf>,
+    /// The episode that --csv and --plot record, 0-based (0 ..< --episodes): with the same
+    /// seed, episode N starts the same for every controller.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub trace_episode: usize,
     /// Directory holding quadrotor.toml, tasks.toml and classical.toml.
     #[arg(long, value_name = "DIR", visible_alias = "config-dir")]
     pub config: Option<PathBuf>,
@@ -120,6 +125,13 @@ pub fn run(args: Args) -> crate::Result<()> {
     if args.episodes == 0 || args.episodes > 100_000 {
         bail!("--episodes {}: allowed 1 ..= 100000", args.episodes);
     }
+    if args.trace_episode >= args.episodes {
+        bail!(
+            "--trace-episode {}: allowed 0 ..< --episodes ({})",
+            args.trace_episode,
+            args.episodes
+        );
+    }
     let max_delay = crate::tasks::channel::MAX_DELAY_STEPS;
     if args.link_delay_steps > max_delay {
         bail!(
@@ -163,6 +175,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     for task in tasks {
         let track = (task == EvalTask::Racing).then(|| setup.tasks.track_path.clone());
         let mut trace = FlightTrace::new(task.name(), track);
+        trace.episode = args.trace_episode;
         let tr = want_trace.then_some(&mut trace);
         let m = match (task.learned(), policy.as_mut()) {
             (Some(kind), Some(p)) => {

@@ -32,6 +32,8 @@ pub struct FlightTrace {
     pub task: String,
     /// Racing: the track file flown.
     pub track: Option<PathBuf>,
+    /// Which episode of the evaluation to record (0 = the first).
+    pub episode: usize,
     pub rows: Vec<TraceRow>,
 }
 
@@ -43,6 +45,7 @@ impl FlightTrace {
         Self {
             task: task.to_string(),
             track,
+            episode: 0,
             rows: Vec::new(),
         }
     }

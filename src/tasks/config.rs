@@ -93,6 +93,12 @@ pub struct StabilizeConfig {
     /// the crash does (0 = the paper's reward).
     pub ground_approach: f64,
     pub ground_approach_height_m: f64,
+    /// Training only: a stabilize episode that has hovered this long without a break is
+    /// truncated (bootstrapped, not a crash), so that training samples go to the recoveries
+    /// rather than to long hovers; 0 = the paper's (every episode runs `episode_s`).
+    /// Evaluation always runs `episode_s`. Absent = 0.
+    #[serde(default)]
+    pub train_hover_truncate_s: f64,
     pub hover_speed_mps: f64,
     pub hover_height_tol_m: f64,
     pub z_d_range_m: [f64; 2],
@@ -295,6 +301,13 @@ impl Validate for TasksFile {
             s.ground_approach_height_m,
             0.01,
             100.0,
+        );
+        c.range(
+            &p,
+            "train_hover_truncate_s",
+            s.train_hover_truncate_s,
+            0.0,
+            s.episode_s,
         );
         c.range(&p, "hover_speed_mps", s.hover_speed_mps, 0.01, 10.0);
         c.range(&p, "hover_height_tol_m", s.hover_height_tol_m, 0.01, 10.0);

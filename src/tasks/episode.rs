@@ -6,7 +6,8 @@
 //! Terminations (all carry the task's crash penalty, because stabilize and track rewards are
 //! negative per step and ending early must never pay): non-finite state, ground (z ≤ ground),
 //! leaving the arena, body rate above the upset limit, and for racing the frame of any gate.
-//! Running out of time is a truncation, not a termination. In evaluation a racing episode also
+//! Running out of time is a truncation, not a termination; so is, in training, a stabilize
+//! episode that has hovered for `train_hover_truncate_s`. In evaluation a racing episode also
 //! ends (terminated, as a success) when the lap is complete.
 
 use super::config::TasksConfig;
@@ -125,6 +126,10 @@ pub struct TaskEnv {
     dt: f64,
     max_steps: u32,
     steps: u32,
+    /// Training stabilize: truncate after this many consecutive hovering steps (0 = never).
+    hover_truncate_steps: u32,
+    /// Consecutive hovering steps up to now.
+    hover_steps: u32,
     a_prev: [f32; 4],
     a_reset: [f32; 4],
     episode_return: f64,
@@ -150,6 +155,12 @@ impl TaskEnv {
         let a_reset = vehicle.action_map().action(&hover);
         let dt = vehicle.control_dt();
         let episode_s = cfg.episode_s(kind);
+        let hover_truncate_steps = match (kind, protocol) {
+            (TaskKind::Stabilize, Protocol::Training) => {
+                (cfg.file.stabilize.train_hover_truncate_s / dt).round() as u32
+            }
+            _ => 0,
+        };
         let ctx = match kind {
             TaskKind::Racing => TaskContext::racing(cfg.track.clone()),
             TaskKind::Stabilize => TaskContext::Stabilize { z_d: 0.0 },
@@ -172,6 +183,8 @@ impl TaskEnv {
             dt,
             max_steps: ((episode_s / dt).round() as u32).max(1),
             steps: 0,
+            hover_truncate_steps,
+            hover_steps: 0,
             a_prev: a_reset,
             a_reset,
             episode_return: 0.0,
@@ -262,6 +275,7 @@ impl TaskEnv {
     /// puts it into its simulator with [`initial_body`] and reads back the full state).
     pub fn reset(&mut self) -> QuadState {
         self.steps = 0;
+        self.hover_steps = 0;
         self.last_crash = None;
         self.episode_return = 0.0;
         self.a_prev = self.a_reset;
@@ -476,10 +490,13 @@ impl TaskEnv {
         self.last_crash = crash;
         let lap_end = self.protocol == Protocol::Evaluation && lap_completed;
         let terminated = crash.is_some() || lap_end;
+        self.hover_steps = if hovering { self.hover_steps + 1 } else { 0 };
+        let hovered_enough =
+            self.hover_truncate_steps > 0 && self.hover_steps >= self.hover_truncate_steps;
         StepInfo {
             reward,
             terminated,
-            truncated: !terminated && self.steps >= self.max_steps,
+            truncated: !terminated && (self.steps >= self.max_steps || hovered_enough),
             crash,
             pass,
             lap_completed,
