@@ -242,6 +242,23 @@ fn stabilize_reward_terms_for_fixed_states() {
     let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.4, &[0.0; 4], &[0.0; 4], true);
     assert_eq!(t.crash, -10.0);
     assert_eq!(t.success, 0.0, "no success on a crash");
+    // Stopped: slow at any height (0.4 m off z_d here), paid beside success.
+    cfg.stopped = 4.0;
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert_eq!((t.stopped, t.success), (4.0, 0.0), "{t:?}");
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.4, &[0.0; 4], &[0.0; 4], false);
+    assert_eq!((t.stopped, t.success), (4.0, 10.0), "{t:?}");
+    assert!(
+        close(t.total(), 14.0 + t.attitude + t.velocity, 1e-12),
+        "{t:?}"
+    );
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.4, &[0.0; 4], &[0.0; 4], true);
+    assert_eq!(t.stopped, 0.0, "not on a crash");
+    h.v.x = 0.6;
+    let t = reward::stabilize_terms(&cfg, 0.0, &h, 2.4, &[0.0; 4], &[0.0; 4], false);
+    assert_eq!(t.stopped, 0.0, "0.6 m/s is moving");
+    h.v.x = 0.3;
+    cfg.stopped = 0.0;
     // Ground approach: the descent speed, weighted 1 at the ground to 0 at its height.
     (cfg.ground_approach, cfg.ground_approach_height_m) = (-1.0, 2.0);
     let mut d = QuadState::at_rest(Vector3::new(0.0, 0.0, 0.5));
@@ -858,12 +875,14 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     assert_eq!(*one.track, *shipped.track, "the same track");
     assert_eq!(one.file.stabilize.ground_approach, 0.0);
     assert_eq!(one.file.stabilize.train_hover_truncate_s, 0.0);
+    assert_eq!(one.file.stabilize.stopped, 0.0);
     assert_eq!(one.file.training_link.share, 0.0);
     let mut patched = shipped.file.clone();
     patched.racing.training_tracks.clear();
     patched.racing.gate_centre = 0.0;
     patched.stabilize.ground_approach = 0.0;
     patched.stabilize.train_hover_truncate_s = 0.0;
+    patched.stabilize.stopped = 0.0;
     patched.training_link = one.file.training_link.clone();
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);

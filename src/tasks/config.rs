@@ -93,6 +93,10 @@ pub struct StabilizeConfig {
     /// the crash does (0 = the paper's reward).
     pub ground_approach: f64,
     pub ground_approach_height_m: f64,
+    /// Not in the paper: paid every step ‖v‖ < `hover_speed_mps`, at z_d or not (0 = the
+    /// paper's reward). Absent = 0.
+    #[serde(default)]
+    pub stopped: f64,
     /// Training only: a stabilize episode that has hovered this long without a break is
     /// truncated (bootstrapped, not a crash), so that training samples go to the recoveries
     /// rather than to long hovers; 0 = the paper's (every episode runs `episode_s`).
@@ -292,6 +296,7 @@ impl Validate for TasksFile {
             ("success", s.success),
             ("crash", s.crash),
             ("ground_approach", s.ground_approach),
+            ("stopped", s.stopped),
         ] {
             c.range(&p, k, v, -1e4, 1e4);
         }

@@ -108,6 +108,8 @@ pub struct StabilizeTerms {
     pub crash: f64,
     /// Not in the paper: descending close to the ground ([`ground_approach`]).
     pub ground_approach: f64,
+    /// Not in the paper: paid while ‖v‖ < `hover_speed_mps`, at any height ([`is_stopped`]).
+    pub stopped: f64,
 }
 
 impl StabilizeTerms {
@@ -120,7 +122,13 @@ impl StabilizeTerms {
             + self.success
             + self.crash
             + self.ground_approach
+            + self.stopped
     }
+}
+
+/// Stopped: ‖v‖ below `hover_speed_mps` (what t_full measures), whatever the height.
+pub fn is_stopped(c: &StabilizeConfig, state: &QuadState) -> bool {
+    state.v.norm() < c.hover_speed_mps
 }
 
 /// `max(0, -v_z) * max(0, 1 - h / height)`: the descent speed, weighted from 1 at the ground
@@ -132,7 +140,7 @@ pub fn ground_approach(state: &QuadState, ground_z: f64, height: f64) -> f64 {
 
 /// Hovering: ‖v‖ below `hover_speed_mps` and within `hover_height_tol_m` of z_d.
 pub fn is_hovering(c: &StabilizeConfig, state: &QuadState, z_d: f64) -> bool {
-    state.v.norm() < c.hover_speed_mps && (state.p.z - z_d).abs() < c.hover_height_tol_m
+    is_stopped(c, state) && (state.p.z - z_d).abs() < c.hover_height_tol_m
 }
 
 pub fn stabilize_terms(
@@ -158,6 +166,11 @@ pub fn stabilize_terms(
         crash: if crashed { c.crash } else { 0.0 },
         ground_approach: c.ground_approach
             * ground_approach(state, ground_z, c.ground_approach_height_m),
+        stopped: if !crashed && is_stopped(c, state) {
+            c.stopped
+        } else {
+            0.0
+        },
     }
 }
 
