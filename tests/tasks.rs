@@ -259,6 +259,14 @@ fn stabilize_reward_terms_for_fixed_states() {
     assert_eq!(t.stopped, 0.0, "0.6 m/s is moving");
     h.v.x = 0.3;
     cfg.stopped = 0.0;
+    // Yaw rate: |omega_z| only (s turns at (0, 3, 4) rad/s).
+    cfg.yaw_rate = -2e-2;
+    let t = reward::stabilize_terms(&cfg, 0.0, &s, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert!(close(t.yaw_rate, -8e-2, 1e-12), "{t:?}");
+    s.omega.z = -4.0;
+    let t = reward::stabilize_terms(&cfg, 0.0, &s, 2.0, &[0.0; 4], &[0.0; 4], false);
+    assert!(close(t.yaw_rate, -8e-2, 1e-12), "either way: {t:?}");
+    cfg.yaw_rate = 0.0;
     // Ground approach: the descent speed, weighted 1 at the ground to 0 at its height.
     (cfg.ground_approach, cfg.ground_approach_height_m) = (-1.0, 2.0);
     let mut d = QuadState::at_rest(Vector3::new(0.0, 0.0, 0.5));
@@ -876,6 +884,7 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     assert_eq!(one.file.stabilize.ground_approach, 0.0);
     assert_eq!(one.file.stabilize.train_hover_truncate_s, 0.0);
     assert_eq!(one.file.stabilize.stopped, 0.0);
+    assert_eq!(one.file.stabilize.yaw_rate, 0.0);
     assert_eq!(one.file.training_link.share, 0.0);
     let mut patched = shipped.file.clone();
     patched.racing.training_tracks.clear();
@@ -883,6 +892,7 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     patched.stabilize.ground_approach = 0.0;
     patched.stabilize.train_hover_truncate_s = 0.0;
     patched.stabilize.stopped = 0.0;
+    patched.stabilize.yaw_rate = 0.0;
     patched.training_link = one.file.training_link.clone();
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);

@@ -97,6 +97,9 @@ pub struct StabilizeConfig {
     /// paper's reward). Absent = 0.
     #[serde(default)]
     pub stopped: f64,
+    /// Not in the paper: `yaw_rate * |omega_B,z|` (0 = the paper's reward). Absent = 0.
+    #[serde(default)]
+    pub yaw_rate: f64,
     /// Training only: a stabilize episode that has hovered this long without a break is
     /// truncated (bootstrapped, not a crash), so that training samples go to the recoveries
     /// rather than to long hovers; 0 = the paper's (every episode runs `episode_s`).
@@ -297,6 +300,7 @@ impl Validate for TasksFile {
             ("crash", s.crash),
             ("ground_approach", s.ground_approach),
             ("stopped", s.stopped),
+            ("yaw_rate", s.yaw_rate),
         ] {
             c.range(&p, k, v, -1e4, 1e4);
         }

@@ -110,6 +110,8 @@ pub struct StabilizeTerms {
     pub ground_approach: f64,
     /// Not in the paper: paid while ‖v‖ < `hover_speed_mps`, at any height ([`is_stopped`]).
     pub stopped: f64,
+    /// Not in the paper: |ω_z|, the yaw rate (heading is free in a hover).
+    pub yaw_rate: f64,
 }
 
 impl StabilizeTerms {
@@ -123,6 +125,7 @@ impl StabilizeTerms {
             + self.crash
             + self.ground_approach
             + self.stopped
+            + self.yaw_rate
     }
 }
 
@@ -171,6 +174,7 @@ pub fn stabilize_terms(
         } else {
             0.0
         },
+        yaw_rate: c.yaw_rate * state.omega.z.abs(),
     }
 }
 
