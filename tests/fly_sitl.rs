@@ -465,16 +465,13 @@ fn learned_policy_races_a_lap() {
     assert_eq!(metric(&o, "gate_frame_hits"), 0.0, "{}", o.context());
 }
 
-/// Issue 5's stabilize bounds on one SITL flight from 20 m/s, as far as the shipped policy
-/// meets them: it reaches a hover with t_full under 4 s, and halves its speed (t_half) no
-/// later than the classical controller on the same flight (same emulator seed, same entry),
-/// to the metric's resolution of one control period. Issue 5 also asks t_full no worse than
-/// the classical controller's; the shipped policy settles about 0.2 s later (1.70 s against
-/// 1.48 s; policies/MODEL_CARD.md), which stays open there. Until it is met, t_full is held
-/// within 0.3 s of the classical controller's so that it cannot get worse unnoticed.
+/// Issue 5's stabilize bounds on one SITL flight from 20 m/s: the shipped policy reaches a
+/// hover with t_full under 4 s, and halves its speed (t_half) and settles (t_full) no later
+/// than the classical controller on the same flight (same emulator seed, same entry), to the
+/// metrics' resolution of one control period (measured: policy 0.50 s / 1.26 s, classical
+/// 0.64 s / 1.48 s).
 #[test]
-fn learned_policy_stabilizes_from_20_mps_halving_its_speed_no_later_than_the_classical_controller()
-{
+fn learned_policy_stabilizes_from_20_mps_no_later_than_the_classical_controller() {
     let Some(policy) = mtrl() else {
         return;
     };
@@ -503,10 +500,7 @@ fn learned_policy_stabilizes_from_20_mps_halving_its_speed_no_later_than_the_cla
     // so a flight's times move by a tick from run to run: no worse means within one tick.
     let tick = 0.02 + 1e-9;
     assert!(h <= ch + tick, "t_half: policy {h} s vs classical {ch} s");
-    assert!(
-        f <= cf + 0.3,
-        "t_full: policy {f} s vs classical {cf} s (held within 0.3 s, issue 5)"
-    );
+    assert!(f <= cf + tick, "t_full: policy {f} s vs classical {cf} s");
 }
 
 #[test]
