@@ -94,17 +94,14 @@ pub struct StabilizeConfig {
     pub ground_approach: f64,
     pub ground_approach_height_m: f64,
     /// Not in the paper: paid every step ‖v‖ < `hover_speed_mps`, at z_d or not (0 = the
-    /// paper's reward). Absent = 0.
-    #[serde(default)]
+    /// paper's reward).
     pub stopped: f64,
-    /// Not in the paper: `yaw_rate * |omega_B,z|` (0 = the paper's reward). Absent = 0.
-    #[serde(default)]
+    /// Not in the paper: `yaw_rate * |omega_B,z|` (0 = the paper's reward).
     pub yaw_rate: f64,
     /// Training only: a stabilize episode that has hovered this long without a break is
     /// truncated (bootstrapped, not a crash), so that training samples go to the recoveries
     /// rather than to long hovers; 0 = the paper's (every episode runs `episode_s`).
-    /// Evaluation always runs `episode_s`. Absent = 0.
-    #[serde(default)]
+    /// Evaluation always runs `episode_s`.
     pub train_hover_truncate_s: f64,
     pub hover_speed_mps: f64,
     pub hover_height_tol_m: f64,
