@@ -377,45 +377,27 @@ fn eval_refuses_bad_input_with_clear_errors() {
     assert!(e.contains("flip") && e.contains("stabilize"), "{e}");
     let e = run(&["eval", "--episodes", "2"]);
     assert!(e.contains("--controller") || e.contains("--policy"), "{e}");
-    let e = run(&["eval", "--controller", "classical", "--episodes", "0"]);
-    assert!(e.contains("--episodes"), "{e}");
-    let e = run(&[
-        "eval",
-        "--controller",
-        "classical",
-        "--config",
-        "/nonexistent",
-    ]);
-    assert!(e.contains("/nonexistent"), "{e}");
-    let e = run(&[
-        "eval",
-        "--controller",
-        "classical",
-        "--link-delay-steps",
-        "9",
-    ]);
-    assert!(
-        e.contains("--link-delay-steps 9") && e.contains("0 ..= 8"),
-        "{e}"
-    );
-    let e = run(&[
-        "eval",
-        "--controller",
-        "classical",
-        "--episodes",
-        "4",
-        "--trace-episode",
-        "4",
-    ]);
-    assert!(
-        e.contains("--trace-episode 4") && e.contains("0 ..< --episodes (4)"),
-        "{e}"
-    );
-    let e = run(&["eval", "--controller", "classical", "--link-loss", "0.95"]);
-    assert!(
-        e.contains("--link-loss 0.95") && e.contains("0 ..= 0.9"),
-        "{e}"
-    );
+    // The classical controller with one bad value: the error names what was wrong and, for a
+    // range, what is allowed.
+    let cases: [(&[&str], &[&str]); 5] = [
+        (&["--episodes", "0"], &["--episodes"]),
+        (&["--config", "/nonexistent"], &["/nonexistent"]),
+        (
+            &["--link-delay-steps", "9"],
+            &["--link-delay-steps 9", "0 ..= 8"],
+        ),
+        (
+            &["--episodes", "4", "--trace-episode", "4"],
+            &["--trace-episode 4", "0 ..< --episodes (4)"],
+        ),
+        (&["--link-loss", "0.95"], &["--link-loss 0.95", "0 ..= 0.9"]),
+    ];
+    for (bad, says) in cases {
+        let mut args = vec!["eval", "--controller", "classical"];
+        args.extend_from_slice(bad);
+        let e = run(&args);
+        assert!(says.iter().all(|w| e.contains(w)), "{bad:?}: {e}");
+    }
 }
 
 #[test]

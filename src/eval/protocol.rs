@@ -216,6 +216,11 @@ fn reference_of(ctx: &TaskContext) -> ([f64; 3], i64) {
     }
 }
 
+/// Whether episode `ep` is the one `trace` (if any) records.
+fn records(trace: &Option<&mut FlightTrace>, ep: usize) -> bool {
+    trace.as_deref().is_some_and(|tr| tr.episode == ep)
+}
+
 /// Evaluate `controller` on learned task `kind`: `episodes` episodes from the protocol's start
 /// distribution, seeded from `seed` (the same starts for every controller). When `trace` is
 /// given, its `episode` is recorded into it.
@@ -256,7 +261,7 @@ pub fn evaluate_learned(
         let mut link = CommandChannel::new(&setup.link, kind, derive_seed(ep_seed, 2));
         link.reset(env.a_prev());
         controller.reset();
-        let record = trace.as_deref().is_some_and(|tr| tr.episode == ep);
+        let record = records(&trace, ep);
         if record {
             if let Some(tr) = trace.as_deref_mut() {
                 let (r, g) = reference_of(env.context());
@@ -400,7 +405,7 @@ pub fn evaluate_hover(
         let mut a_prev = ctrl.hover_action();
         let mut err: f64 = 0.0;
         let mut crashed = false;
-        let record = trace.as_deref().is_some_and(|tr| tr.episode == ep);
+        let record = records(&trace, ep);
         for _ in 0..steps {
             let seen = sim.seen(&s);
             let a = ctrl.act(&ControlInput {
@@ -464,7 +469,7 @@ pub fn evaluate_land(
         );
         ctrl.set_mode(ClassicalMode::Land);
         let mut a_prev = ctrl.hover_action();
-        let record = trace.as_deref().is_some_and(|tr| tr.episode == ep);
+        let record = records(&trace, ep);
         let mut touchdown = None;
         for _ in 0..steps {
             let seen = sim.seen(&s);
