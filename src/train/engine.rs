@@ -371,6 +371,26 @@ impl Learner {
         sums
     }
 
+    /// Raise every task's log-std to at least `min[task]` (`PpoConfig::log_std_min`).
+    pub fn floor_log_std(&mut self, min: &[f32; N_TASKS]) {
+        let o = self.net.layout.log_std;
+        let log_std = &mut self.net.params[o..o + N_TASKS * ACTION_DIM];
+        for (k, task) in log_std.chunks_exact_mut(ACTION_DIM).enumerate() {
+            for s in task {
+                *s = s.max(min[k]);
+            }
+        }
+    }
+
+    /// The log-std of every task, in one-hot order.
+    pub fn log_std(&self) -> [[f32; ACTION_DIM]; N_TASKS] {
+        std::array::from_fn(|k| {
+            let mut out = [0.0; ACTION_DIM];
+            out.copy_from_slice(self.net.log_std(k));
+            out
+        })
+    }
+
     /// Clip [`Learner::grad`] to global norm `max_grad_norm` and take one Adam step with
     /// learning rate `lr`. Returns the gradient norm before clipping; a non-finite norm skips
     /// the step (the parameters stay as they were) so one bad batch cannot destroy the run.

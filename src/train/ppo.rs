@@ -14,6 +14,7 @@ use super::init::Rng;
 use super::normalize::task_of_row;
 use crate::config::{Checker, Validate};
 use crate::policy::network::{ACTION_DIM, INPUT_WIDTH, N_TASKS};
+use crate::tasks::TaskKind;
 use serde::{Deserialize, Serialize};
 
 /// How the learning rate changes over the run.
@@ -73,6 +74,9 @@ pub struct PpoConfig {
     pub obs_clip: f64,
     /// Initial log standard deviation of the Gaussian policy (every task and action).
     pub init_log_std: f64,
+    /// Floor of each task's learned log standard deviation, held after every Adam step and
+    /// on a resumed checkpoint; -20 = no floor.
+    pub log_std_min: PerTask,
     /// Adam epsilon.
     pub adam_eps: f64,
     /// Write a checkpoint every this many updates; 0 writes one only at the end.
@@ -116,6 +120,10 @@ impl Validate for PpoConfig {
         c.range(p, "target_kl", self.target_kl, 0.0, 10.0);
         c.range(p, "obs_clip", self.obs_clip, 1e-3, 1e6);
         c.range(p, "init_log_std", self.init_log_std, -5.0, 2.0);
+        for task in TaskKind::LEARNED {
+            let key = format!("log_std_min.{}", task.name());
+            c.range(p, &key, self.log_std_min.get(task), -20.0, 2.0);
+        }
         c.range(p, "adam_eps", self.adam_eps, 1e-12, 1e-2);
         c.range_u(
             p,
@@ -125,6 +133,30 @@ impl Validate for PpoConfig {
             1 << 40,
         );
         c.range_u(p, "eval_interval", self.eval_interval, 0, 1 << 40);
+    }
+}
+
+/// One value per learned task (a `[table]` with keys racing, stabilize, track).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerTask {
+    pub racing: f64,
+    pub stabilize: f64,
+    pub track: f64,
+}
+
+impl PerTask {
+    pub fn get(&self, task: TaskKind) -> f64 {
+        match task {
+            TaskKind::Racing => self.racing,
+            TaskKind::Stabilize => self.stabilize,
+            TaskKind::Track => self.track,
+        }
+    }
+
+    /// The values in one-hot order, as f32.
+    pub fn by_index(&self) -> [f32; N_TASKS] {
+        TaskKind::LEARNED.map(|t| self.get(t) as f32)
     }
 }
 
@@ -544,6 +576,7 @@ pub fn ppo_update(
     let tasks: Vec<u8> = (0..n).map(|i| buf.task(i) as u8).collect();
     let mut indices: Vec<u32> = (0..n as u32).collect();
     let batch = buf.batch();
+    let log_std_min = cfg.log_std_min.by_index();
     let mut total = LossSums::default();
     let (mut grad_norm, mut minibatches, mut epochs, mut skipped) = (0.0, 0, 0, 0);
     for _ in 0..cfg.epochs {
@@ -556,6 +589,7 @@ pub fn ppo_update(
             }
             let sums = learner.loss_and_grad(&batch, mb_idx, &coefs, true);
             let norm = learner.apply_gradient(lr as f32, cfg.max_grad_norm as f32);
+            learner.floor_log_std(&log_std_min);
             if norm.is_finite() {
                 grad_norm += norm;
             } else {

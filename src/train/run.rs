@@ -262,7 +262,9 @@ pub fn train(
     let (mut learner, mut rng, mut scaler, mut samples, mut iteration) = if args.resume {
         let ck = Checkpoint::load(&ckpt_path)
             .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
-        let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
+        let mut learner = Learner::from_checkpoint(&ck, cfg.threads)?;
+        tracing::info!(log_std = ?learner.log_std(), "resumed checkpoint's log-std per task");
+        learner.floor_log_std(&cfg.log_std_min.by_index());
         let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
         let scaler = ck
             .reward_scaler
@@ -390,6 +392,10 @@ pub fn train(
         let mut line = log_line(
             iteration, samples, sps, rollout_s, update_s, tasks, &stats, &env, &diag,
         );
+        let log_std = learner.log_std();
+        for &t in tasks {
+            line["tasks"][t.name()]["log_std"] = json!(log_std[t.index()]);
+        }
         if cfg.eval_interval > 0 && iteration % cfg.eval_interval == 0 {
             for &t in tasks {
                 let episode_steps = (setup.tasks_cfg.episode_s(t) / env.dt()).round() as usize;
