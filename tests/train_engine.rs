@@ -420,6 +420,24 @@ fn update_follows_the_advantages_and_reports_diagnostics() {
 }
 
 #[test]
+fn log_std_floor_holds_per_task_through_updates() {
+    let mut cfg = small_config(2);
+    cfg.log_std_min.stabilize = -0.5; // above init_log_std (-1.0): the floor must act
+    let mut l = Learner::new(Arch::Mtrl, &cfg).unwrap();
+    let b = rollout(&mut l, cfg.n_envs, cfg.rollout_steps, 5);
+    let before = l.log_std();
+    let mut rng = Rng::new(3);
+    ppo_update(&mut l, &b, &cfg, 1e-2, &mut rng);
+    let after = l.log_std();
+    let s = TaskKind::Stabilize.index();
+    assert!(after[s].iter().all(|&x| x >= -0.5), "stabilize {:?}", after[s]);
+    // No floor (-20) for the others: they stay where the gradient takes them.
+    let r = TaskKind::Racing.index();
+    assert!(after[r].iter().all(|&x| x < -0.5), "racing {:?}", after[r]);
+    assert_ne!(after[r], before[r], "racing's log-std moved with its gradient");
+}
+
+#[test]
 fn train_config_loads_and_bad_values_name_their_key() {
     let cfg = config();
     assert_eq!(cfg.rollout_size() % cfg.minibatch_size, 0);
@@ -433,6 +451,12 @@ fn train_config_loads_and_bad_values_name_their_key() {
     let bad = text.replace("gamma = 0.99", "gamma = 1.5");
     let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert_eq!(e.key, "gamma");
+    let bad = text.replace("stabilize = -20.0", "stabilize = 3.0");
+    let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
+    assert_eq!(e.key, "log_std_min.stabilize", "{e}");
+    let bad = text.replace("track = -20.0", "hover = -20.0");
+    let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
+    assert!(e.to_string().contains("track"), "{e}");
     let bad = text.replace("lr_schedule = \"linear\"", "lr_schedule = \"cosine\"");
     let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert!(e.to_string().contains("linear"), "{e}");
