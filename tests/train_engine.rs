@@ -437,6 +437,23 @@ fn log_std_floor_holds_per_task_through_updates() {
     assert_ne!(after[r], before[r], "racing's log-std moved with its gradient");
 }
 
+/// The model card's phases resume with `config/experiments/*/train.toml`: each must load
+/// under today's code and differ from `config/train.toml` only where its README says.
+#[test]
+fn experiment_train_configs_load_and_differ_only_where_documented() {
+    let dir = config::default_config_dir().join("experiments");
+    let shipped = config();
+    let finetune: PpoConfig = config::load(&dir.join("finetune/train.toml")).unwrap();
+    let mut expect = shipped.clone();
+    expect.learning_rate = 6e-4;
+    assert_eq!(finetune, expect);
+    let explore: PpoConfig = config::load(&dir.join("explore/train.toml")).unwrap();
+    let mut expect = shipped.clone();
+    expect.learning_rate = 1.5e-3;
+    expect.log_std_min.stabilize = -1.6;
+    assert_eq!(explore, expect);
+}
+
 #[test]
 fn train_config_loads_and_bad_values_name_their_key() {
     let cfg = config();
