@@ -468,7 +468,7 @@ fn learned_policy_races_a_lap() {
 /// Issue 5's stabilize bounds on one SITL flight from 20 m/s: the shipped policy reaches a
 /// hover with t_full under 4 s, and halves its speed (t_half) and settles (t_full) no later
 /// than the classical controller on the same flight (same emulator seed, same entry), to the
-/// metrics' resolution of one control period (measured: policy 0.50 s / 1.26 s, classical
+/// metrics' resolution of one control period (measured: policy 0.48 s / 0.76 s, classical
 /// 0.64 s / 1.48 s).
 #[test]
 fn learned_policy_stabilizes_from_20_mps_no_later_than_the_classical_controller() {
