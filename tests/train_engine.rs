@@ -452,6 +452,9 @@ fn experiment_train_configs_load_and_differ_only_where_documented() {
     expect.learning_rate = 1.5e-3;
     expect.log_std_min.stabilize = -1.6;
     assert_eq!(explore, expect);
+    let side: PpoConfig = config::load(&dir.join("explore/train-lr2.5e-3.toml")).unwrap();
+    expect.learning_rate = 2.5e-3;
+    assert_eq!(side, expect);
 }
 
 #[test]
