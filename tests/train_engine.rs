@@ -430,11 +430,18 @@ fn log_std_floor_holds_per_task_through_updates() {
     ppo_update(&mut l, &b, &cfg, 1e-2, &mut rng);
     let after = l.log_std();
     let s = TaskKind::Stabilize.index();
-    assert!(after[s].iter().all(|&x| x >= -0.5), "stabilize {:?}", after[s]);
+    assert!(
+        after[s].iter().all(|&x| x >= -0.5),
+        "stabilize {:?}",
+        after[s]
+    );
     // No floor (-20) for the others: they stay where the gradient takes them.
     let r = TaskKind::Racing.index();
     assert!(after[r].iter().all(|&x| x < -0.5), "racing {:?}", after[r]);
-    assert_ne!(after[r], before[r], "racing's log-std moved with its gradient");
+    assert_ne!(
+        after[r], before[r],
+        "racing's log-std moved with its gradient"
+    );
 }
 
 /// The model card's phases resume with `config/experiments/*/train.toml`: each must load
