@@ -262,9 +262,8 @@ pub fn train(
     let (mut learner, mut rng, mut scaler, mut samples, mut iteration) = if args.resume {
         let ck = Checkpoint::load(&ckpt_path)
             .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
-        let mut learner = Learner::from_checkpoint(&ck, cfg.threads)?;
+        let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
         tracing::info!(log_std = ?learner.log_std(), "resumed checkpoint's log-std per task");
-        learner.floor_log_std(&cfg.log_std_min.by_index());
         let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
         let scaler = ck
             .reward_scaler
@@ -284,6 +283,9 @@ pub fn train(
             0,
         )
     };
+    // The floor holds from the first rollout: a resumed checkpoint (or an init_log_std) below
+    // it is raised now; ppo_update keeps it after every step.
+    learner.floor_log_std(&cfg.log_std_min.by_index());
     let mut env = VecEnv::new(
         &setup.tasks_cfg,
         &setup.vehicle,
