@@ -3,6 +3,9 @@
 //! onnx's checker and onnxruntime, and refuse every kind of bad or mismatched file with a
 //! message that names the problem.
 
+#[path = "common/checker.rs"]
+mod checker;
+
 use prost::Message;
 use quadpilot::physics::QuadrotorFile;
 use quadpilot::policy::export;
@@ -197,18 +200,19 @@ fn run_python_checker(args: &[PathBuf]) {
     {
         Ok(out) => out,
         Err(e) => {
-            println!("SKIPPED onnx checker / onnxruntime comparison: cannot run python3 ({e})");
+            checker::unavailable(&format!(
+                "onnx checker / onnxruntime comparison: cannot run python3 ({e})"
+            ));
             return;
         }
     };
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     if out.status.code() == Some(77) {
-        println!(
-            "SKIPPED onnx checker / onnxruntime comparison: {} \
-             (pip install -r tests/py/requirements.txt)",
+        checker::unavailable(&format!(
+            "onnx checker / onnxruntime comparison: {} (pip install -r tests/py/requirements.txt)",
             stderr.trim()
-        );
+        ));
         return;
     }
     println!("{stdout}");

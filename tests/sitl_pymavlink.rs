@@ -3,28 +3,20 @@
 //! pymavlink connection watches as a ground station. The checks live in
 //! `tests/py/sitl_offboard.py`; this test starts the emulator, runs the script with a bounded
 //! time, and fails on any failed check. Without python3 or pymavlink it says so and passes
-//! (pymavlink is installed by the CI setup: `pip install pymavlink`).
+//! (`scripts/test` installs pymavlink; under CI a missing checker fails).
 
+#[path = "common/checker.rs"]
+mod checker;
 #[path = "common/sitl_harness.rs"]
 mod harness;
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn pymavlink_available() -> bool {
-    Command::new("python3")
-        .args(["-c", "import pymavlink"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false)
-}
-
 #[test]
 fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
-    if !pymavlink_available() {
-        eprintln!("SKIPPED: python3 with pymavlink not found (pip install pymavlink)");
+    if !checker::python_has("pymavlink") {
+        checker::unavailable("python3 with pymavlink not found (pip install pymavlink)");
         return;
     }
     let sitl = harness::Sitl::start("pymavlink", &[]);
@@ -57,7 +49,7 @@ fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     if status.code() == Some(77) {
-        eprintln!("SKIPPED: {stdout}");
+        checker::unavailable(&stdout);
         return;
     }
     assert!(

@@ -1,0 +1,79 @@
+//! A real PX4 client flies the emulator: MAVSDK (PyPI `mavsdk`, the library PX4 users fly
+//! offboard with, here its Python binding with the bundled server) connects to a real
+//! `quadpilot sitl --realtime` process over loopback UDP, arms, starts offboard with
+//! attitude-rate setpoints, climbs, descends and lands (`tests/py/mavsdk_offboard.py`, the
+//! same script flown against real PX4 SITL). Under CI a missing MAVSDK fails the run.
+
+#[path = "common/checker.rs"]
+mod checker;
+#[path = "common/sitl_harness.rs"]
+mod harness;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[test]
+fn mavsdk_arms_flies_offboard_and_lands_the_emulated_px4() {
+    if !checker::python_has("mavsdk") {
+        checker::unavailable(
+            "python3 with mavsdk not found (pip install -r tests/py/requirements.txt)",
+        );
+        return;
+    }
+    // MAVSDK listens (udpin) on a port of its own; the emulator streams to it from the start,
+    // as PX4 SITL streams to 14540.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .map(|a| a.port())
+        .expect("a free UDP port");
+    let peer = format!("127.0.0.1:{port}");
+    let sitl = harness::Sitl::start("mavsdk", &["--realtime", "--peers", &peer]);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/mavsdk_offboard.py");
+    let climb = format!("{:.3}", sitl.hover * 1.45);
+    let descend = format!("{:.3}", sitl.hover * 0.85);
+    let mut child = Command::new("python3")
+        .args([
+            script,
+            "--url",
+            &format!("udpin://127.0.0.1:{port}"),
+            "--climb-thrust",
+            &climb,
+            "--descend-thrust",
+            &descend,
+            "--timeout",
+            "100",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run python3");
+    let end = Instant::now() + Duration::from_secs(130);
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            break st;
+        }
+        if Instant::now() > end {
+            let _ = child.kill();
+            panic!("the MAVSDK script did not finish in 130 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().expect("output");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        status.success(),
+        "MAVSDK flight failed:\n{stdout}\n{stderr}\n--- sitl ---\n{}",
+        sitl.stderr()
+    );
+    for step in [
+        "connect", "ready", "arm", "offboard", "climb", "descend", "land",
+    ] {
+        assert!(
+            stdout.lines().any(|l| l.contains(&format!("[{step}] OK"))),
+            "step {step} not reported done:\n{stdout}"
+        );
+    }
+    assert!(stdout.contains("PASS:"), "{stdout}");
+    println!("{stdout}");
+}
