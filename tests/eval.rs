@@ -131,6 +131,49 @@ fn land_mode_detects_touchdown_and_idles() {
 }
 
 #[test]
+fn a_landing_begun_at_racing_speed_brakes_first_and_touches_down_slow() {
+    let (s, mut ctrl) = classical();
+    let params = s.vehicle.params();
+    let map = s.vehicle.action_map();
+    let start = QuadState {
+        v: Vector3::new(11.0, 3.0, -1.0),
+        ..QuadState::at_rest(Vector3::new(0.0, 0.0, 3.0))
+    };
+    let mut quad = Quadrotor::hovering_at(params.clone(), [0.0, 0.0, 3.0]);
+    quad.body = quadpilot::physics::RigidBody::from_quad_state(&start, params.hover_thrust() / 4.0);
+    let ctx = TaskContext::Stabilize { z_d: 0.0 };
+    ctrl.set_mode(ClassicalMode::Land);
+    let mut a_prev = ctrl.hover_action();
+    let mut lowest_while_fast = f64::INFINITY;
+    let mut last = quad.state();
+    for _ in 0..2500 {
+        let st = quad.state();
+        if st.p.z <= 0.0 {
+            break;
+        }
+        if st.v.xy().norm() > 1.0 {
+            lowest_while_fast = lowest_while_fast.min(st.p.z);
+        }
+        let a = ctrl.act(&ControlInput {
+            state: &st,
+            task: &ctx,
+            a_prev,
+        });
+        quad.step(&map.command(&a), 0.02);
+        a_prev = a;
+        last = st;
+    }
+    assert!(quad.state().p.z <= 0.0, "never reached the ground");
+    assert!(
+        lowest_while_fast > 1.5,
+        "descended to {lowest_while_fast:.2} m while still faster than 1 m/s"
+    );
+    let (vz, vxy) = (-last.v.z, last.v.xy().norm());
+    assert!(vz <= 0.5, "touchdown at {vz:.2} m/s vertical");
+    assert!(vxy <= 0.3, "touchdown at {vxy:.2} m/s horizontal");
+}
+
+#[test]
 fn classical_controller_tracks_and_races() {
     let (s, mut ctrl) = classical();
     let m = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Track, 8, 1, None);

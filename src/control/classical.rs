@@ -41,6 +41,8 @@ pub struct Gains {
     /// Yaw-rate command per radian of heading error, while a heading is held
     /// ([`ClassicalController::set_heading`]); otherwise the yaw rate is zero.
     pub heading_per_s: f64,
+    /// Acceleration per metre of integrated vertical velocity error, 1/s^2.
+    pub altitude_integral_per_s2: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -56,6 +58,8 @@ pub struct Limits {
     pub min_thrust_fraction: f64,
     pub drag_feedforward: bool,
     pub max_feedforward_mps2: f64,
+    /// Bound of the altitude integral's acceleration, m/s^2.
+    pub max_integral_mps2: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -69,6 +73,10 @@ pub struct RacingGuidance {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct LandConfig {
+    /// A landing begun faster than this first brakes to a hover at its height, m/s.
+    pub brake_speed_mps: f64,
+    /// ... for at most this long, then descends anyway, s.
+    pub brake_timeout_s: f64,
     pub descent_mps: f64,
     pub final_descent_mps: f64,
     pub final_height_m: f64,
@@ -86,6 +94,13 @@ impl Validate for ClassicalConfig {
         c.range_all(&p, "velocity_per_s", &self.gains.velocity_per_s, 0.0, 50.0);
         c.range(&p, "attitude_per_s", self.gains.attitude_per_s, 0.1, 50.0);
         c.range(&p, "heading_per_s", self.gains.heading_per_s, 0.0, 20.0);
+        c.range(
+            &p,
+            "altitude_integral_per_s2",
+            self.gains.altitude_integral_per_s2,
+            0.0,
+            20.0,
+        );
         let p = join_key(prefix, "limits");
         let l = &self.limits;
         c.range(&p, "max_tilt_deg", l.max_tilt_deg, 1.0, 85.0);
@@ -104,6 +119,7 @@ impl Validate for ClassicalConfig {
             0.0,
             100.0,
         );
+        c.range(&p, "max_integral_mps2", l.max_integral_mps2, 0.0, 9.0);
         let p = join_key(prefix, "racing");
         let r = &self.racing;
         c.range(&p, "cruise_speed_mps", r.cruise_speed_mps, 0.1, 30.0);
@@ -111,6 +127,8 @@ impl Validate for ClassicalConfig {
         c.range(&p, "exit_m", r.exit_m, 0.0, 20.0);
         let p = join_key(prefix, "land");
         let d = &self.land;
+        c.range(&p, "brake_speed_mps", d.brake_speed_mps, 0.05, 5.0);
+        c.range(&p, "brake_timeout_s", d.brake_timeout_s, 0.0, 60.0);
         c.range(&p, "descent_mps", d.descent_mps, 0.05, 5.0);
         c.range(&p, "final_descent_mps", d.final_descent_mps, 0.05, 2.0);
         c.range(&p, "final_height_m", d.final_height_m, 0.0, 20.0);
@@ -143,8 +161,9 @@ pub enum ClassicalMode {
     Hover(Option<Vector3<f64>>),
     /// Hold a world velocity.
     Velocity(Vector3<f64>),
-    /// Hold the horizontal position where landing starts and descend at a bounded rate; idle
-    /// thrust once touchdown is detected ([`ClassicalController::landed`]).
+    /// Brake to a hover at the current height (a landing begun at speed, after racing or a
+    /// failsafe), then hold the horizontal position where it stopped and descend at a bounded
+    /// rate; idle thrust once touchdown is detected ([`ClassicalController::landed`]).
     Land,
 }
 
@@ -176,12 +195,17 @@ pub struct ClassicalController {
     /// Latched hold position (Hover(None), Land).
     hold: Option<Vector3<f64>>,
     land_started: Option<f64>,
+    /// Land: the height held and the time braking began, until the vehicle is slow.
+    brake: Option<(f64, f64)>,
     stall_since: Option<f64>,
     landed: bool,
     /// The last velocity reference and its time: its change is fed forward as acceleration.
     last_reference: Option<(f64, Vector3<f64>)>,
     /// Heading to turn to and hold (ENU yaw, rad); `None`: yaw rate zero.
     heading: Option<f64>,
+    /// The altitude integral (acceleration, m/s^2) and the time of the last step.
+    altitude_integral: f64,
+    last_t: Option<f64>,
 }
 
 impl ClassicalController {
@@ -210,10 +234,13 @@ impl ClassicalController {
             mode: ClassicalMode::FollowTask,
             hold: None,
             land_started: None,
+            brake: None,
             stall_since: None,
             landed: false,
             last_reference: None,
             heading: None,
+            altitude_integral: 0.0,
+            last_t: None,
         }
     }
 
@@ -244,6 +271,7 @@ impl ClassicalController {
             _ => None,
         };
         self.land_started = None;
+        self.brake = None;
         self.stall_since = None;
         self.landed = false;
         self.last_reference = None;
@@ -272,6 +300,9 @@ impl ClassicalController {
             self.landed = true;
             return;
         }
+        if self.hold.is_none() {
+            return; // still braking: not descending, so no stall to see
+        }
         let started = *self.land_started.get_or_insert(s.t);
         if s.t - started >= l.stall_after_s && s.v.z > -l.stall_speed_mps {
             let since = *self.stall_since.get_or_insert(s.t);
@@ -280,6 +311,19 @@ impl ClassicalController {
             }
         } else {
             self.stall_since = None;
+        }
+    }
+
+    /// Accumulate the vertical velocity error `e` (m/s) at time `t`: only near steady flight
+    /// (|e| < 0.5 m/s) and over a sane step, bounded.
+    fn integrate_altitude(&mut self, t: f64, e: f64) {
+        let dt = self.last_t.map_or(0.0, |t0| t - t0);
+        self.last_t = Some(t);
+        if dt > 0.0 && dt < 0.1 && e.abs() < 0.5 {
+            let lim = self.cfg.limits.max_integral_mps2;
+            self.altitude_integral = (self.altitude_integral
+                + self.cfg.gains.altitude_integral_per_s2 * e * dt)
+                .clamp(-lim, lim);
         }
     }
 
@@ -353,6 +397,19 @@ impl ClassicalController {
             }
             ClassicalMode::Velocity(v) => v,
             ClassicalMode::Land => {
+                let l = &self.cfg.land;
+                if self.hold.is_none() {
+                    let (z, since) = *self.brake.get_or_insert((s.p.z, s.t));
+                    if s.v.norm() > l.brake_speed_mps && s.t - since < l.brake_timeout_s {
+                        let k = self.cfg.gains.position_per_s[2];
+                        let lim = &self.cfg.limits;
+                        return Vector3::new(
+                            0.0,
+                            0.0,
+                            (k * (z - s.p.z)).clamp(-lim.max_descent_mps, lim.max_climb_mps),
+                        );
+                    }
+                }
                 let start = *self.hold.get_or_insert(s.p);
                 let l = &self.cfg.land;
                 let mut v = self.position_hold(s, &Vector3::new(start.x, start.y, s.p.z));
@@ -461,7 +518,8 @@ impl ClassicalController {
         };
         let k = self.cfg.gains.velocity_per_s;
         let e = v_cmd - s.v;
-        let a = Vector3::new(k[0] * e.x, k[1] * e.y, k[2] * e.z) + ff;
+        self.integrate_altitude(s.t, e.z);
+        let a = Vector3::new(k[0] * e.x, k[1] * e.y, k[2] * e.z + self.altitude_integral) + ff;
         let r = s.rotation();
         let cmd = self.attitude_command(s, a, &r);
         if cmd.thrust.is_finite() && cmd.rates.iter().all(|x| x.is_finite()) {
@@ -479,6 +537,8 @@ impl Controller for ClassicalController {
 
     fn reset(&mut self) {
         self.clear_latches();
+        self.altitude_integral = 0.0;
+        self.last_t = None;
     }
 
     fn act(&mut self, input: &ControlInput<'_>) -> [f32; 4] {

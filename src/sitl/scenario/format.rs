@@ -303,6 +303,7 @@ metrics! {
         t_full_s: "Stabilize: time to below 0.5 m/s, s.",
         velocity_error_mps: "Track: mean |v - v_d| over the task, m/s.",
         task_time_s: "Flight log: time the task phase lasted, s.",
+        takeoff_time_s: "Flight log: time from arming to the takeoff settled at its target (the takeoff phase), s.",
         hover_height_error_max_m: "Flight log: largest |z - z_d| in the task phase, m (z_d = takeoff point + [fly] stabilize_height_m).",
         hover_height_error_mean_m: "Flight log: mean |z - z_d| in the task phase, m.",
         hover_drift_max_m: "Flight log: largest horizontal distance from where the task began, m.",
@@ -318,6 +319,7 @@ metrics! {
         max_tilt_deg: "Truth: largest tilt, deg.",
         max_distance_m: "Truth: largest horizontal distance from the start, m.",
         touchdown_speed_mps: "Truth: fastest descent at a ground contact after flying, m/s.",
+        touchdown_horizontal_speed_mps: "Truth: fastest horizontal speed at a ground contact after flying, m/s.",
         airborne_s: "Truth: time off the ground, s.",
     }
     flags {

@@ -119,6 +119,10 @@ fn flight_log_figures(log: &Table, stabilize_height_m: f64, m: &mut BTreeMap<&'s
         return;
     };
     let z_d = ground_z + stabilize_height_m;
+    let takeoff: Vec<usize> = (0..t.len()).filter(|&i| phase[i] == "takeoff").collect();
+    if let (Some(&a), Some(&b)) = (takeoff.first(), takeoff.last()) {
+        m.insert("takeoff_time_s", Value::Number(t[b] - t[a]));
+    }
     let task: Vec<usize> = (0..t.len())
         .filter(|&i| phase[i] == "task" && pz[i].is_finite())
         .collect();
@@ -280,9 +284,13 @@ fn truth_figures(tr: &Truth, m: &mut BTreeMap<&'static str, Value>) {
     if let Some(d) = max_of((0..n).map(|i| ((x[i] - x0).powi(2) + (y[i] - y0).powi(2)).sqrt())) {
         m.insert("max_distance_m", Value::Number(d));
     }
-    let contacts = (1..n).filter(|&i| ground[i] == 1.0 && ground[i - 1] == 0.0);
-    if let Some(s) = max_of(contacts.map(|i| (-vz[i - 1]).max(-vz[i]).max(0.0))) {
+    let contacts = || (1..n).filter(|&i| ground[i] == 1.0 && ground[i - 1] == 0.0);
+    if let Some(s) = max_of(contacts().map(|i| (-vz[i - 1]).max(-vz[i]).max(0.0))) {
         m.insert("touchdown_speed_mps", Value::Number(s));
+    }
+    let horizontal = |i: usize| (vx[i] * vx[i] + vy[i] * vy[i]).sqrt();
+    if let Some(s) = max_of(contacts().map(|i| horizontal(i - 1).max(horizontal(i)))) {
+        m.insert("touchdown_horizontal_speed_mps", Value::Number(s));
     }
     let air: f64 = (1..n)
         .filter(|&i| ground[i] == 0.0)
@@ -505,7 +513,7 @@ mod tests {
         let text = "step,t,x,y,z,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,m0,m1,m2,m3,cmd_thrust,cmd_wx,cmd_wy,cmd_wz,mode,armed,on_ground,crashed\n\
             1,0.02,0,0,0,1,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,0,OFFBOARD,1,1,0\n\
             2,0.04,0,0,1,1,0,0,0,0,0,1,0,0,0,0,0,0,0,0,0,0,0,OFFBOARD,1,0,0\n\
-            3,0.06,3,4,2,1,0,0,0,0,0,-0.4,0,0,0,0,0,0,0,0,0,0,0,OFFBOARD,1,0,0\n\
+            3,0.06,3,4,2,1,0,0,0,0.3,0,-0.4,0,0,0,0,0,0,0,0,0,0,0,OFFBOARD,1,0,0\n\
             4,0.08,3,4,0,1,0,0,0,0,0,-0.3,0,0,0,0,0,0,0,0,0,0,0,OFFBOARD,0,1,0\n\
             5,0.1,3,4";
         let tr = Truth::parse(text);
@@ -514,6 +522,7 @@ mod tests {
         assert_eq!(f["max_height_m"], Value::Number(2.0));
         assert_eq!(f["max_distance_m"], Value::Number(5.0));
         assert_eq!(f["touchdown_speed_mps"], Value::Number(0.4));
+        assert_eq!(f["touchdown_horizontal_speed_mps"], Value::Number(0.3));
         assert_eq!(f["landed_disarmed"], Value::Flag(true));
         assert_eq!(f["crashed"], Value::Flag(false));
         assert!(matches!(f["airborne_s"], Value::Number(a) if (a - 0.04).abs() < 1e-9));
