@@ -320,10 +320,13 @@ fn measure(rate_hz: f64, trigger: &str, prio: i64) -> Figures {
                 };
                 let z = if armed && up { 2.0 } else { 0.0 };
                 let s = QuadState::at_rest(nalgebra::Vector3::new(0.0, 0.0, z));
-                let n = seq.fetch_add(1, Ordering::Relaxed);
+                seq.fetch_add(1, Ordering::Relaxed);
+                // Stamped in µs of this autopilot's clock, as PX4 does: the daemon measures
+                // the stream's rate on these stamps.
+                let usec = start.elapsed().as_micros() as u64;
                 let mut msgs = vec![
-                    mavlink_map::highres_imu(&s, 9.81, n),
-                    mavlink_map::odometry(&s, n, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT),
+                    mavlink_map::highres_imu(&s, 9.81, usec),
+                    mavlink_map::odometry(&s, usec, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT),
                 ];
                 if Instant::now() - last_hb >= Duration::from_secs(1) {
                     last_hb = Instant::now();

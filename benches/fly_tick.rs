@@ -10,10 +10,12 @@ use quadpilot::control::{ClassicalConfig, ClassicalController, ClassicalMode, Co
 use quadpilot::flightlog::TickSender;
 use quadpilot::fly::command;
 use quadpilot::fly::config::{ControllerKind, FlyConfig};
+use quadpilot::fly::hover_throttle::HoverThrottle;
 use quadpilot::fly::pilot::{CommandReport, Inputs, Phase, Pilot, PilotSetup};
 use quadpilot::fly::profile::{AutopilotStatus, Profile};
 use quadpilot::fly::safety::{SafetyConfig, SafetyGate};
 use quadpilot::link::mavlink_map::{FlightMode, Px4Mode};
+use quadpilot::link::streams::Readiness;
 use quadpilot::link::thrust_curve::ThrustCurve;
 use quadpilot::physics::{QuadState, QuadrotorFile};
 use quadpilot::policy::network::ActorNetwork;
@@ -35,11 +37,20 @@ fn pilot_in_task(controller: Box<dyn Controller>, kind: ControllerKind) -> (Pilo
     let params = q.params();
     let mut fallback = ClassicalController::new(ClassicalConfig::load_default().unwrap(), &q);
     fallback.set_mode(ClassicalMode::Hover(None));
+    let hover = HoverThrottle::new(
+        cfg.hover_estimate,
+        params.hover_thrust() / params.thrust_max(),
+        0.0,
+        params.hover_thrust(),
+        params.gravity,
+        0.0,
+    );
     let mut pilot = Pilot::new(PilotSetup {
         cfg,
         profile: Profile::px4(),
         map: q.action_map(),
         curve: ThrustCurve::new(params.thrust_max(), 0.0),
+        hover,
         gate: SafetyGate::new(SafetyConfig::default()),
         task_controller: controller,
         task_controller_kind: kind,
@@ -64,6 +75,8 @@ fn pilot_in_task(controller: Box<dyn Controller>, kind: ControllerKind) -> (Pilo
             t,
             system: 1,
             component: 1,
+            streams: Readiness::Ready,
+            state_period_s: 0.02,
         };
         pilot.tick(&inputs(t, s, ap), &rx, &mut log);
         if matches!(pilot.phase(), Phase::Task { .. }) {
@@ -134,6 +147,8 @@ fn tick(c: &mut Criterion) {
                     t,
                     system: 1,
                     component: 1,
+                    streams: Readiness::Ready,
+                    state_period_s: 0.02,
                 };
                 black_box(pilot.tick(black_box(&inputs(t, s, ap)), &rx, &mut log))
             })

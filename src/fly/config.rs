@@ -93,6 +93,8 @@ pub struct FlyConfig {
     /// Records in flight between the loop and the log writer (full = dropped and counted).
     pub log_capacity: usize,
     pub mocap: MocapConfig,
+    /// `[fly.hover_estimate]`: the hover throttle estimated in flight.
+    pub hover_estimate: super::hover_throttle::HoverEstimateConfig,
     pub fault_injection: FaultInjection,
 }
 
@@ -154,6 +156,11 @@ impl Default for FlyConfig {
                 rate_hz: 100.0,
                 cutoff_hz: 15.0,
                 derivatives: Derivatives::Differentiate,
+            },
+            hover_estimate: super::hover_throttle::HoverEstimateConfig {
+                enabled: true,
+                time_constant_s: 1.5,
+                range: [0.6, 1.6],
             },
             fault_injection: FaultInjection {
                 tick_delay_ms: 0.0,
@@ -261,6 +268,8 @@ impl Validate for FlyConfig {
             1 << 20,
         );
         let v = join_key(prefix, "mocap");
+        self.hover_estimate
+            .validate(c, &join_key(prefix, "hover_estimate"));
         c.range(&v, "rate_hz", self.mocap.rate_hz, 1.0, 2000.0);
         c.range(
             &v,

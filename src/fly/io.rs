@@ -19,6 +19,7 @@ use crate::flightlog::LogSender;
 use crate::frames;
 use crate::link::connection::MavConnection;
 use crate::link::mavlink_map::{self, statustext_str};
+use crate::link::streams::{self, Readiness, StreamMonitor};
 use crate::link::vicon;
 use crate::link::LinkConfig;
 use crate::physics::QuadState;
@@ -35,10 +36,11 @@ pub struct IoSetup {
     /// Receive the Vicon stream (object name, world frame) on this socket.
     pub vicon: Option<(UdpSocket, String, frames::MocapWorld)>,
     pub forward: MocapForward,
-    pub curve: crate::link::thrust_curve::ThrustCurve,
     /// Publish the autopilot's state only when its lockstep burst ends (SYSTEM_TIME), so one
     /// burst is one tick.
     pub publish_on_system_time: bool,
+    /// The state streams to ask for and check.
+    pub streams: StreamMonitor,
     pub epoch: Instant,
 }
 
@@ -63,6 +65,12 @@ pub struct IoStats {
     pub state_samples: u64,
     pub mocap_bad: u64,
     pub link_bad_frames: u64,
+    /// The autopilot's clock minus ours, ns, from the last TIMESYNC round trip.
+    pub timesync_offset_ns: Option<i64>,
+    /// Round trip of that TIMESYNC, ns.
+    pub timesync_rtt_ns: Option<i64>,
+    /// TIMESYNC requests of the autopilot answered.
+    pub timesync_answered: u64,
 }
 
 const LATENCY_SAMPLES: usize = 1 << 20;
@@ -93,6 +101,13 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let now = |epoch: Instant| epoch.elapsed().as_secs_f64();
     let boot_ms = |epoch: Instant| epoch.elapsed().as_millis() as u32;
+    let now_ns = |epoch: Instant| epoch.elapsed().as_nanos().min(i64::MAX as u128) as i64;
+    // The autopilot's newest HEARTBEAT status, republished when the streams' verdict or period
+    // changes (its `t` stays the HEARTBEAT's receive time).
+    let mut last_status: Option<AutopilotStatus> = None;
+    let mut next_period_publish = 0.0;
+    let mut timesync = TimeSync::default();
+    let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
     loop {
         tokio::select! {
             biased;
@@ -111,7 +126,18 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 match &f.msg {
                     MavMessage::HEARTBEAT(hb) => {
                         match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
-                            Ok(st) if f.header.system_id == target.0 as u32 => {
+                            Ok(mut st) if f.header.system_id == target.0 as u32 => {
+                                for (cmd, label) in s.streams.on_heartbeat(t, target) {
+                                    e.log.event(&format!(
+                                        "asking for {label} at {:.0} Hz (MAV_CMD_SET_MESSAGE_INTERVAL, {:.0} us)",
+                                        1e6 / cmd.param2.max(1.0) as f64,
+                                        cmd.param2
+                                    ));
+                                    commander.submit(cmd, label);
+                                }
+                                st.streams = s.streams.readiness();
+                                st.state_period_s = s.streams.state_period_s(t).unwrap_or(f64::NAN);
+                                last_status = Some(st);
                                 e.autopilot.publish(st);
                             }
                             Ok(_) => {}
@@ -130,7 +156,25 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                     MavMessage::COMMAND_ACK(ack) => {
                         if let Some(o) = commander.on_ack(ack, t) {
-                            finished(&o, &mut report, &mut e);
+                            finished(&o, &mut report, &mut s.streams, &mut e);
+                        }
+                    }
+                    MavMessage::TIMESYNC(ts) if f.header.system_id == target.0 as u32 => {
+                        if ts.tc1 == 0 {
+                            // The autopilot's request: answer with our clock, its ts1 echoed.
+                            let answer = mavlink_map::timesync(
+                                now_ns(s.epoch),
+                                ts.ts1,
+                                f.header.system_id as u8,
+                                f.header.component_id,
+                            );
+                            let _ = conn.send(&answer).await;
+                            stats.timesync_answered += 1;
+                        } else if let Some(line) = timesync.on_answer(ts.tc1, ts.ts1, now_ns(s.epoch)) {
+                            stats.timesync_offset_ns = timesync.offset_ns;
+                            stats.timesync_rtt_ns = timesync.rtt_ns;
+                            tracing::info!("{line}");
+                            e.log.event(&line);
                         }
                     }
                     MavMessage::STATUSTEXT(st) => {
@@ -146,6 +190,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                         }
                     }
                     msg => {
+                        if f.header.system_id == target.0 as u32 {
+                            s.streams.on_message(msg, t);
+                        }
                         if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
                             st.t = t;
                             if s.publish_on_system_time {
@@ -187,7 +234,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 if !streaming {
                     continue;
                 }
-                let msg = mavlink_map::set_attitude_target_rates(&sp.cmd, &s.curve, target.0, target.1, boot_ms(s.epoch));
+                let msg = mavlink_map::set_attitude_target(sp.thrust, sp.rates_frd, target.0, target.1, boot_ms(s.epoch));
                 if let Ok(true) = conn.send(&msg).await {
                     stats.setpoints_sent += 1;
                     if sp.state_t.is_finite() && stats.latency_us.len() < LATENCY_SAMPLES {
@@ -200,6 +247,11 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             }
             _ = heartbeat.tick() => {
                 let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
+                // Our own TIMESYNC request, at the heartbeat rate: the round trip gives the
+                // offset between the autopilot's clock and ours, so the logs line up.
+                let ts1 = now_ns(s.epoch);
+                timesync.sent(ts1);
+                let _ = conn.send(&mavlink_map::timesync(0, ts1, target.0, target.1)).await;
             }
             _ = poll.tick() => {}
         }
@@ -209,7 +261,38 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             let _ = conn.send(&MavMessage::COMMAND_LONG(c)).await;
         }
         if let Some(o) = outcome {
-            finished(&o, &mut report, &mut e);
+            finished(&o, &mut report, &mut s.streams, &mut e);
+        }
+        // The streams: judged, reported while pending, and their period handed to the loop.
+        let t = now(s.epoch);
+        if last_status.is_none() {
+            if let Some(line) = heartbeat_wait.due(t, &endpoint, target.0) {
+                tracing::info!("{line}");
+                e.log.event(&line);
+            }
+        }
+        let mut changed = false;
+        if let Some((r, lines)) = s.streams.update(t) {
+            for l in &lines {
+                match r {
+                    Readiness::Short => tracing::error!("{l}"),
+                    _ => tracing::info!("{l}"),
+                }
+                e.log.event(l);
+            }
+            changed = true;
+        }
+        if let Some(line) = s.streams.progress(t) {
+            tracing::info!("{line}");
+            e.log.event(&line);
+        }
+        if let Some(st) = &mut last_status {
+            if changed || t >= next_period_publish {
+                next_period_publish = t + 0.25;
+                st.streams = s.streams.readiness();
+                st.state_period_s = s.streams.state_period_s(t).unwrap_or(f64::NAN);
+                e.autopilot.publish(*st);
+            }
         }
     }
     stats.link_bad_frames = conn.stats().bad_frames;
@@ -226,8 +309,24 @@ async fn recv_vicon(
     }
 }
 
-fn finished(o: &Outcome, report: &mut CommandReport, e: &mut IoEnds) {
+fn finished(o: &Outcome, report: &mut CommandReport, monitor: &mut StreamMonitor, e: &mut IoEnds) {
     let text = o.describe();
+    // SET_MESSAGE_INTERVAL outcomes belong to the stream monitor, not to the handshake.
+    if monitor.streams.iter().any(|s| s.name == o.label()) {
+        let ack = match o {
+            Outcome::Accepted { .. } => streams::Ack::Accepted,
+            Outcome::Refused { result, .. } => streams::Ack::Refused(*result),
+            Outcome::TimedOut { .. } => streams::Ack::NoAnswer,
+        };
+        monitor.on_ack(o.label(), ack);
+        let line = format!("SET_MESSAGE_INTERVAL {text}");
+        match o {
+            Outcome::Accepted { .. } => tracing::info!("{line}"),
+            _ => tracing::warn!("{line}"),
+        }
+        e.log.event(&line);
+        return;
+    }
     match o {
         Outcome::Accepted { .. } => tracing::info!("{text}"),
         _ => tracing::warn!("{text}"),
@@ -300,5 +399,114 @@ fn forward(how: MocapForward, s: &QuadState, epoch: Instant) -> Option<MavMessag
                 },
             ))
         }
+    }
+}
+
+/// Our TIMESYNC round trips: the newest request's `ts1`, and the offset once answered.
+#[derive(Debug, Default)]
+struct TimeSync {
+    pending_ts1: Option<i64>,
+    offset_ns: Option<i64>,
+    rtt_ns: Option<i64>,
+    /// Offset last logged, and when (ns of our clock).
+    logged: Option<(i64, i64)>,
+}
+
+impl TimeSync {
+    fn sent(&mut self, ts1: i64) {
+        self.pending_ts1 = Some(ts1);
+    }
+
+    /// An answer (`tc1` = the autopilot's time, `ts1` = ours echoed) arrived at `now`: the line
+    /// to log, when this is the first offset or it moved by more than 1 ms (at most every 10 s).
+    fn on_answer(&mut self, tc1: i64, ts1: i64, now: i64) -> Option<String> {
+        if self.pending_ts1 != Some(ts1) || now < ts1 {
+            return None; // someone else's exchange, or a stale answer
+        }
+        self.pending_ts1 = None;
+        let rtt = now - ts1;
+        let offset = tc1 - (ts1 + rtt / 2);
+        self.offset_ns = Some(offset);
+        self.rtt_ns = Some(rtt);
+        let due = match self.logged {
+            None => true,
+            Some((o, at)) => (offset - o).abs() > 1_000_000 && now - at > 10_000_000_000,
+        };
+        if !due {
+            return None;
+        }
+        self.logged = Some((offset, now));
+        Some(format!(
+            "timesync: autopilot clock = ours {} {:.3} s (round trip {:.2} ms); our clock is s since the daemon started",
+            if offset >= 0 { "+" } else { "-" },
+            offset.unsigned_abs() as f64 * 1e-9,
+            rtt as f64 * 1e-6
+        ))
+    }
+}
+
+/// Before the autopilot's first HEARTBEAT: say what the link is waiting for every few seconds.
+struct HeartbeatWait {
+    every_s: f64,
+    next: f64,
+}
+
+impl HeartbeatWait {
+    fn new(every_s: f64) -> Self {
+        Self {
+            every_s,
+            next: every_s,
+        }
+    }
+
+    fn due(
+        &mut self,
+        t: f64,
+        endpoint: &crate::link::connection::Endpoint,
+        system: u8,
+    ) -> Option<String> {
+        if t < self.next {
+            return None;
+        }
+        self.next = t + self.every_s;
+        Some(format!(
+            "connecting: no HEARTBEAT from the autopilot (system {system}) on {endpoint} after {t:.0} s; \
+             check [link] connection, target_system, and that the autopilot sends to this address"
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TimeSync;
+
+    #[test]
+    fn timesync_offset_is_the_autopilots_clock_minus_ours_at_mid_round_trip() {
+        let mut ts = TimeSync::default();
+        ts.sent(1_000_000_000);
+        // The autopilot read its clock (5 s) at the middle of a 2 ms round trip.
+        assert!(
+            ts.on_answer(5_000_000_000, 999, 1_002_000_000).is_none(),
+            "not ours"
+        );
+        let line = ts
+            .on_answer(5_000_000_000, 1_000_000_000, 1_002_000_000)
+            .unwrap();
+        assert_eq!(ts.offset_ns, Some(3_999_000_000));
+        assert_eq!(ts.rtt_ns, Some(2_000_000));
+        assert!(
+            line.contains("+ 3.999 s") && line.contains("2.00 ms"),
+            "{line}"
+        );
+        // Answered once: a repeat is ignored.
+        assert!(ts
+            .on_answer(5_000_000_000, 1_000_000_000, 1_003_000_000)
+            .is_none());
+        // The same offset again is not logged again.
+        ts.sent(2_000_000_000);
+        assert!(ts
+            .on_answer(5_999_500_000, 2_000_000_000, 2_001_000_000)
+            .is_none());
+        assert_eq!(ts.offset_ns, Some(3_999_000_000));
     }
 }

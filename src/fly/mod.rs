@@ -20,6 +20,7 @@ pub mod command;
 pub mod commander;
 pub mod config;
 pub mod control_loop;
+pub mod hover_throttle;
 pub mod io;
 pub mod latest;
 pub mod metrics;
@@ -301,6 +302,15 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         }
         SourceKind::Autopilot => None,
     };
+    let mut streams = crate::link::streams::StreamMonitor::new(
+        l.program.link.streams.clone(),
+        l.program.link.autopilot,
+        f.state_source == SourceKind::Autopilot,
+        f.state_source == SourceKind::Autopilot || f.mocap.derivatives == source::Derivatives::Imu,
+    );
+    if f.state_source == SourceKind::Vicon {
+        streams = streams.with_state_period(1.0 / f.mocap.rate_hz);
+    }
     let io_setup_link = l.program.link.clone();
     let forward = f.forward_mocap;
     let publish_on_system_time =
@@ -323,8 +333,8 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                         source,
                         vicon,
                         forward,
-                        curve,
                         publish_on_system_time,
+                        streams,
                         epoch,
                     },
                     io::IoEnds {
@@ -349,6 +359,18 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         profile,
         map,
         curve,
+        hover: hover_throttle::HoverThrottle::new(
+            f.hover_estimate,
+            l.program.link.thrust_curve.hover_throttle,
+            l.program.link.thrust_curve.model_factor,
+            params.hover_thrust(),
+            params.gravity,
+            if params.drag {
+                params.drag_coefficients[2] / params.mass
+            } else {
+                0.0
+            },
+        ),
         gate: SafetyGate::new(l.program.safety.clone()),
         task_controller: task_ctl,
         task_controller_kind: f.controller,

@@ -15,19 +15,20 @@
 
 use super::command::{Command, CommandReceiver, Envelope, Status};
 use super::config::{ControllerKind, FlyConfig};
+use super::hover_throttle::HoverThrottle;
 use super::metrics::FlightMetrics;
 use super::profile::{AutopilotStatus, Profile};
 use super::safety::{Authority, Evidence, Reason, SafetyGate, Verdict};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::flightlog::{TickRecord, TickSender};
 use crate::frames;
-use crate::link::mavlink_map::set_attitude_target_rates;
+use crate::link::mavlink_map::attitude_target_wire;
 use crate::link::mavlink_map::FlightMode;
+use crate::link::streams::Readiness;
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{ActionMap, Command as FcCommand, QuadState};
 use crate::tasks::reference::{ReferenceLimits, VelocityReference};
 use crate::tasks::{self, Crossing, TaskContext, TaskKind, Track};
-use mavlink::dialects::common::MavMessage;
 use nalgebra::Vector3;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -223,6 +224,8 @@ pub struct PilotSetup {
     pub profile: Profile,
     pub map: ActionMap,
     pub curve: ThrustCurve,
+    /// Re-calibrates `curve` in flight ([`super::hover_throttle`]).
+    pub hover: HoverThrottle,
     pub gate: SafetyGate,
     /// Flies the task (the policy adapter, or a classical controller in FollowTask).
     pub task_controller: Box<dyn Controller>,
@@ -269,6 +272,10 @@ pub struct Pilot {
     /// The label of the last command the autopilot refused (or that timed out).
     refused: Option<&'static str>,
     disarm_retry_at: Option<f64>,
+    /// Throttle of the last setpoint, and the receive time of the state the estimator last
+    /// took (each sample is taken once).
+    last_throttle: f64,
+    hover_state_t: f64,
 }
 
 impl Pilot {
@@ -302,6 +309,8 @@ impl Pilot {
             phase_wall: 0.0,
             refused: None,
             disarm_retry_at: None,
+            last_throttle: 0.0,
+            hover_state_t: f64::NEG_INFINITY,
         }
     }
 
@@ -485,8 +494,8 @@ impl Pilot {
         let link_age = wall - ap.t;
         let cfg_safety = self.s.gate.config().clone();
         let healthy_link = link_age <= cfg_safety.autopilot_timeout_s;
-        let fresh_state =
-            state_age <= cfg_safety.state_timeout_s && inp.state.is_some_and(|s| s.is_finite());
+        let state_limit = cfg_safety.stale_after_s(ap.state_period_s);
+        let fresh_state = state_age <= state_limit && inp.state.is_some_and(|s| s.is_finite());
         let state_t = inp.state.map_or(f64::NEG_INFINITY, |s| s.t);
         // Controllers see the flight clock (lockstep-safe); the gate sees receive ages.
         let state = inp.state.map(|mut s| {
@@ -509,6 +518,7 @@ impl Pilot {
 
         let mut evidence = Evidence {
             state_age_s: state_age,
+            state_limit_s: state_limit,
             state_finite: inp.state.is_some_and(|s| s.is_finite()),
             autopilot_age_s: link_age,
             action_finite: true,
@@ -524,6 +534,16 @@ impl Pilot {
             Phase::Connecting => {
                 if kill || self.shutting_down {
                     return self.finish(t, true, "stopped before takeoff", &mut out, log);
+                }
+                if ap.streams == Readiness::Short {
+                    return self.finish(
+                        t,
+                        false,
+                        "no state stream at [link.streams] min_rate_hz; not arming (the log \
+                         names the stream, its rate and the autopilot parameter to raise)",
+                        &mut out,
+                        log,
+                    );
                 }
                 if healthy_link && fresh_state {
                     if ap.armed {
@@ -553,9 +573,21 @@ impl Pilot {
                 if kill || self.shutting_down {
                     return self.finish(t, true, "stopped before takeoff", &mut out, log);
                 }
+                if ap.streams == Readiness::Short {
+                    return self.finish(
+                        t,
+                        false,
+                        "a state stream stayed under [link.streams] min_rate_hz; not arming \
+                         (the log names the stream, its rate and the autopilot parameter to raise)",
+                        &mut out,
+                        log,
+                    );
+                }
                 if !(healthy_link && fresh_state) {
                     self.set_phase(Phase::Connecting, t, log);
-                } else if t - since >= self.s.cfg.stream_before_mode_s {
+                } else if t - since >= self.s.cfg.stream_before_mode_s
+                    && ap.streams == Readiness::Ready
+                {
                     let m = self.s.profile.offboard_mode();
                     out.requests[0] = Some(Request::SetMode(m, "offboard"));
                     log.event(t, format_args!("requesting {}", m.name()));
@@ -752,8 +784,10 @@ impl Pilot {
             // non-finite may reach the wire.
             action = self.s.fallback.hover_action();
         }
+        self.estimate_hover(&s, state_t, fresh_state, t, log);
         let cmd = self.s.map.command(&action);
         let sp = setpoint(cmd, &self.s.curve, t, state_t);
+        self.last_throttle = sp.thrust as f64;
         out.setpoint = Some(sp);
         self.fill_record(
             inp,
@@ -768,6 +802,43 @@ impl Pilot {
         self.a_prev = action;
         self.prev_p = Some(s.p);
         out
+    }
+
+    /// Feed the hover-throttle estimator a new airborne sample; the curve follows it.
+    fn estimate_hover(
+        &mut self,
+        s: &QuadState,
+        state_t: f64,
+        fresh: bool,
+        t: f64,
+        log: &mut TickSender,
+    ) {
+        let Some(origin) = self.origin else { return };
+        // Racing's accelerations change faster than the motors and the link follow (the
+        // throttle of one tick is not what the next sample's acceleration answers): the
+        // estimate holds while a race flies, as it does while landing.
+        let racing =
+            matches!(self.phase, Phase::Task { .. }) && self.task.kind() == TaskKind::Racing;
+        if !fresh || state_t == self.hover_state_t || self.phase == Phase::Landing || racing {
+            return;
+        }
+        self.hover_state_t = state_t;
+        if self
+            .s
+            .hover
+            .update(self.last_throttle, s, origin.z, self.s.period)
+        {
+            self.s.curve = self.s.hover.curve();
+            if let Some(u) = self.s.hover.report() {
+                log.event(
+                    t,
+                    format_args!(
+                        "hover throttle estimate {u:.3} (configured {:.3})",
+                        self.s.hover.configured()
+                    ),
+                );
+            }
+        }
     }
 
     /// Takeoff settles into the task (through the stabilize entry); nominal authority only.
@@ -1058,6 +1129,7 @@ impl Pilot {
             Command::Resume => {
                 let e = Evidence {
                     state_age_s: 0.0,
+                    state_limit_s: f64::INFINITY,
                     state_finite: state.is_some_and(|s| s.is_finite()),
                     autopilot_age_s: 0.0,
                     action_finite: true,
@@ -1256,16 +1328,10 @@ impl Pilot {
     }
 }
 
-/// The setpoint for `cmd`, with the wire values read back from the shared mapping's message
-/// (so the log shows exactly what is sent).
+/// The setpoint for `cmd`, with the wire values the shared mapping puts on the wire (the I/O
+/// side encodes exactly these, so the log shows what is sent).
 pub fn setpoint(cmd: FcCommand<f64>, curve: &ThrustCurve, t: f64, state_t: f64) -> Setpoint {
-    let (thrust, rates_frd) = match set_attitude_target_rates(&cmd, curve, 0, 0, 0) {
-        MavMessage::SET_ATTITUDE_TARGET(m) => (
-            m.thrust,
-            [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate],
-        ),
-        _ => (f32::NAN, [f32::NAN; 3]),
-    };
+    let (thrust, rates_frd) = attitude_target_wire(&cmd, curve);
     Setpoint {
         cmd,
         thrust,

@@ -8,6 +8,7 @@
 use crate::link::mavlink_map::{
     arm_disarm, parse_heartbeat, set_mode_command, AutopilotKind, CopterMode, FlightMode, Px4Mode,
 };
+use crate::link::streams::Readiness;
 use mavlink::dialects::common::{MavMessage, COMMAND_LONG_DATA, HEARTBEAT_DATA};
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +46,10 @@ pub struct AutopilotStatus {
     /// The autopilot's MAVLink ids.
     pub system: u8,
     pub component: u8,
+    /// Whether the state streams run at `[link.streams]` rates ([`super::streams`]).
+    pub streams: Readiness,
+    /// Measured period of the state stream, s (`NaN` until measured).
+    pub state_period_s: f64,
 }
 
 impl AutopilotStatus {
@@ -56,6 +61,8 @@ impl AutopilotStatus {
         t: f64::NEG_INFINITY,
         system: 0,
         component: 0,
+        streams: Readiness::Pending,
+        state_period_s: f64::NAN,
     };
 }
 
@@ -133,6 +140,8 @@ impl Profile {
             t,
             system,
             component,
+            streams: Readiness::Pending,
+            state_period_s: f64::NAN,
         })
     }
 

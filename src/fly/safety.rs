@@ -118,6 +118,8 @@ impl Verdict {
 pub struct Evidence {
     /// Age of the newest state sample, s (`f64::INFINITY` if none yet).
     pub state_age_s: f64,
+    /// Age beyond which the state is stale now, s ([`SafetyConfig::stale_after_s`]).
+    pub state_limit_s: f64,
     /// The newest state is finite.
     pub state_finite: bool,
     /// Age of the autopilot's newest HEARTBEAT, s.
@@ -142,6 +144,7 @@ impl Evidence {
     pub fn healthy(p: Vector3<f64>) -> Self {
         Self {
             state_age_s: 0.0,
+            state_limit_s: f64::INFINITY,
             state_finite: true,
             autopilot_age_s: 0.0,
             action_finite: true,
@@ -158,7 +161,9 @@ impl Evidence {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafetyConfig {
-    /// Newest state older than this is stale, s.
+    /// Newest state older than this many measured stream periods is stale.
+    pub state_timeout_periods: f64,
+    /// ... and never older than this, s (the limit until the period is measured).
     pub state_timeout_s: f64,
     pub state_stale_action: FailsafeAction,
     /// No autopilot HEARTBEAT for this long means the link is lost, s.
@@ -182,7 +187,8 @@ pub struct SafetyConfig {
 impl Default for SafetyConfig {
     fn default() -> Self {
         Self {
-            state_timeout_s: 0.1,
+            state_timeout_periods: 8.0,
+            state_timeout_s: 0.3,
             state_stale_action: FailsafeAction::Handover,
             autopilot_timeout_s: 1.5,
             action_non_finite_action: FailsafeAction::Hover,
@@ -198,9 +204,27 @@ impl Default for SafetyConfig {
     }
 }
 
+impl SafetyConfig {
+    /// How old the state may be given the measured stream period (`NaN` or `None`: unknown).
+    pub fn stale_after_s(&self, period_s: f64) -> f64 {
+        crate::link::streams::stale_after_s(
+            Some(period_s).filter(|p| p.is_finite()),
+            self.state_timeout_periods,
+            self.state_timeout_s,
+        )
+    }
+}
+
 impl Validate for SafetyConfig {
     fn validate(&self, c: &mut Checker, prefix: &str) {
         c.range(prefix, "state_timeout_s", self.state_timeout_s, 0.005, 5.0);
+        c.range(
+            prefix,
+            "state_timeout_periods",
+            self.state_timeout_periods,
+            1.0,
+            100.0,
+        );
         c.range(
             prefix,
             "autopilot_timeout_s",
@@ -326,7 +350,7 @@ impl SafetyGate {
                 },
             ));
         }
-        if !(e.state_age_s <= c.state_timeout_s) {
+        if !(e.state_age_s <= e.state_limit_s.min(c.state_timeout_s)) {
             return Some((
                 authority_of(c.state_stale_action),
                 Reason::StateStale {
@@ -509,6 +533,27 @@ mod tests {
         e.consecutive_overruns = 4;
         e.tilt_rad = 79f64.to_radians();
         e.position = Vector3::new(29.9, -29.9, 19.9);
+        assert_eq!(gate().assess(&e), Verdict::NOMINAL);
+    }
+
+    #[test]
+    fn stale_is_judged_in_measured_stream_periods_within_the_bound() {
+        let cfg = SafetyConfig::default();
+        // 50 Hz measured: 8 periods = 0.16 s; one or three late samples are not a failsafe.
+        let limit = cfg.stale_after_s(0.02);
+        assert!((limit - 0.16).abs() < 1e-12, "{limit}");
+        let mut e = healthy();
+        e.state_limit_s = limit;
+        e.state_age_s = 0.07;
+        assert_eq!(gate().assess(&e), Verdict::NOMINAL);
+        e.state_age_s = 0.17;
+        assert_eq!(gate().assess(&e).authority, Authority::Autopilot);
+        // A 10 Hz stream would allow 0.8 s: the bound holds it to state_timeout_s.
+        assert_eq!(cfg.stale_after_s(0.1), cfg.state_timeout_s);
+        // Unmeasured: the bound.
+        assert_eq!(cfg.stale_after_s(f64::NAN), cfg.state_timeout_s);
+        e.state_limit_s = cfg.stale_after_s(f64::NAN);
+        e.state_age_s = 0.29;
         assert_eq!(gate().assess(&e), Verdict::NOMINAL);
     }
 

@@ -460,8 +460,41 @@ impl AttitudeTarget {
     }
 }
 
-/// The daemon's setpoint: body rates (FLU in, FRD on the wire) and thrust through `curve`,
-/// type_mask = ATTITUDE_IGNORE, q = identity (SPEC 8).
+/// What the daemon's setpoint puts on the wire for `cmd`: normalised thrust through `curve`
+/// and body rates FRD (FLU in).
+pub fn attitude_target_wire(cmd: &Command<f64>, curve: &ThrustCurve) -> (f32, [f32; 3]) {
+    let r = frames::flu_to_frd(&Vector3::from(cmd.rates));
+    (
+        curve.throttle(cmd.thrust) as f32,
+        [r.x as f32, r.y as f32, r.z as f32],
+    )
+}
+
+/// The daemon's setpoint from its wire values ([`attitude_target_wire`]): type_mask =
+/// ATTITUDE_IGNORE, q = identity.
+pub fn set_attitude_target(
+    thrust: f32,
+    rates_frd: [f32; 3],
+    target_system: u8,
+    target_component: u8,
+    time_boot_ms: u32,
+) -> MavMessage {
+    MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms,
+        q: [1.0, 0.0, 0.0, 0.0],
+        body_roll_rate: rates_frd[0],
+        body_pitch_rate: rates_frd[1],
+        body_yaw_rate: rates_frd[2],
+        thrust,
+        target_system,
+        target_component,
+        type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
+        thrust_body: [0.0; 3],
+    })
+}
+
+/// The daemon's setpoint for `cmd`: body rates (FLU in, FRD on the wire) and thrust through
+/// `curve`, type_mask = ATTITUDE_IGNORE, q = identity.
 pub fn set_attitude_target_rates(
     cmd: &Command<f64>,
     curve: &ThrustCurve,
@@ -469,19 +502,8 @@ pub fn set_attitude_target_rates(
     target_component: u8,
     time_boot_ms: u32,
 ) -> MavMessage {
-    let r = frames::flu_to_frd(&Vector3::from(cmd.rates));
-    MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
-        time_boot_ms,
-        q: [1.0, 0.0, 0.0, 0.0],
-        body_roll_rate: r.x as f32,
-        body_pitch_rate: r.y as f32,
-        body_yaw_rate: r.z as f32,
-        thrust: curve.throttle(cmd.thrust) as f32,
-        target_system,
-        target_component,
-        type_mask: AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
-        thrust_body: [0.0; 3],
-    })
+    let (thrust, rates) = attitude_target_wire(cmd, curve);
+    set_attitude_target(thrust, rates, target_system, target_component, time_boot_ms)
 }
 
 /// Read a SET_ATTITUDE_TARGET per its type_mask. Non-finite used fields or a broken used
@@ -1021,6 +1043,45 @@ pub fn sys_status(
         onboard_control_sensors_present_extended: MavSysStatusSensorExtended::empty(),
         onboard_control_sensors_enabled_extended: MavSysStatusSensorExtended::empty(),
         onboard_control_sensors_health_extended: MavSysStatusSensorExtended::empty(),
+    })
+}
+
+/// MAV_CMD_SET_MESSAGE_INTERVAL: stream message `id` at `hz` (param2 is the interval in µs;
+/// `hz <= 0` asks to stop it, -1).
+pub fn set_message_interval(
+    id: u32,
+    hz: f64,
+    target_system: u8,
+    target_component: u8,
+) -> COMMAND_LONG_DATA {
+    let interval_us = if hz > 0.0 {
+        (1e6 / hz).round() as f32
+    } else {
+        -1.0
+    };
+    COMMAND_LONG_DATA {
+        param1: id as f32,
+        param2: interval_us,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+        command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+        target_system,
+        target_component,
+        confirmation: 0,
+    }
+}
+
+/// TIMESYNC (#111). A request has `tc1 = 0` and the sender's time in `ts1`, ns; the answer
+/// carries the answerer's time in `tc1` and echoes `ts1`.
+pub fn timesync(tc1: i64, ts1: i64, target_system: u8, target_component: u8) -> MavMessage {
+    MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1,
+        ts1,
+        target_system,
+        target_component,
     })
 }
 

@@ -5,6 +5,7 @@
 //! - [`codec`]: MAVLink 2 frames <-> bytes, every bad frame classified (no I/O).
 //! - [`mavlink_map`]: messages <-> domain types (modes, setpoints, state), pure functions.
 //! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
+//! - [`streams`]: the state streams the daemon asks the autopilot for, and their measured rates.
 //! - [`connection`]: connection strings and the tokio transports (UDP, TCP, serial).
 //! - [`vicon`]: the Vicon Tracker UDP Object Stream codec.
 //! - [`LinkConfig`]: the `[link]` section of `config/quadpilot.toml`.
@@ -12,6 +13,7 @@
 pub mod codec;
 pub mod connection;
 pub mod mavlink_map;
+pub mod streams;
 pub mod thrust_curve;
 pub mod vicon;
 

@@ -26,6 +26,8 @@ pub struct LinkConfig {
     pub command_timeout_s: f64,
     pub command_retries: u32,
     pub thrust_curve: ThrustCurveConfig,
+    /// `[link.streams]`: the state streams asked for at connect and the rates they must keep.
+    pub streams: super::streams::StreamsConfig,
     pub vicon: ViconInputConfig,
 }
 
@@ -77,6 +79,7 @@ impl Validate for LinkConfig {
             20,
         );
         validate_thrust_curve(&self.thrust_curve, c, &join_key(prefix, "thrust_curve"));
+        self.streams.validate(c, &join_key(prefix, "streams"));
         let p = join_key(prefix, "vicon");
         if self.vicon.listen_addr().is_err() {
             c.fail(
