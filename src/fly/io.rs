@@ -108,6 +108,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     let mut next_period_publish = 0.0;
     let mut timesync = TimeSync::default();
     let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
+    let mut fallbacks: Vec<MavMessage> = Vec::new();
     loop {
         tokio::select! {
             biased;
@@ -156,7 +157,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                     MavMessage::COMMAND_ACK(ack) => {
                         if let Some(o) = commander.on_ack(ack, t) {
-                            finished(&o, &mut report, &mut s.streams, &mut e);
+                            finished(&o, &mut report, &mut s.streams, target, &mut fallbacks, &mut e);
                         }
                     }
                     MavMessage::TIMESYNC(ts) if f.header.system_id == target.0 as u32 => {
@@ -260,8 +261,18 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
         if let Some(c) = cmd {
             let _ = conn.send(&MavMessage::COMMAND_LONG(c)).await;
         }
+        for m in fallbacks.drain(..) {
+            let _ = conn.send(&m).await;
+        }
         if let Some(o) = outcome {
-            finished(&o, &mut report, &mut s.streams, &mut e);
+            finished(
+                &o,
+                &mut report,
+                &mut s.streams,
+                target,
+                &mut fallbacks,
+                &mut e,
+            );
         }
         // The streams: judged, reported while pending, and their period handed to the loop.
         let t = now(s.epoch);
@@ -309,7 +320,16 @@ async fn recv_vicon(
     }
 }
 
-fn finished(o: &Outcome, report: &mut CommandReport, monitor: &mut StreamMonitor, e: &mut IoEnds) {
+/// A finished command: the handshake's go to the control loop, the stream requests' to the
+/// monitor (whose fallback requests are queued on `fallbacks` to send).
+fn finished(
+    o: &Outcome,
+    report: &mut CommandReport,
+    monitor: &mut StreamMonitor,
+    target: (u8, u8),
+    fallbacks: &mut Vec<MavMessage>,
+    e: &mut IoEnds,
+) {
     let text = o.describe();
     // SET_MESSAGE_INTERVAL outcomes belong to the stream monitor, not to the handshake.
     if monitor.streams.iter().any(|s| s.name == o.label()) {
@@ -318,7 +338,13 @@ fn finished(o: &Outcome, report: &mut CommandReport, monitor: &mut StreamMonitor
             Outcome::Refused { result, .. } => streams::Ack::Refused(*result),
             Outcome::TimedOut { .. } => streams::Ack::NoAnswer,
         };
-        monitor.on_ack(o.label(), ack);
+        if let Some(fallback) = monitor.on_ack(o.label(), ack, target) {
+            e.log.event(&format!(
+                "{}: SET_MESSAGE_INTERVAL not honoured; asking with REQUEST_DATA_STREAM",
+                o.label()
+            ));
+            fallbacks.push(fallback);
+        }
         let line = format!("SET_MESSAGE_INTERVAL {text}");
         match o {
             Outcome::Accepted { .. } => tracing::info!("{line}"),

@@ -214,6 +214,9 @@ pub const LINEUP_TIMEOUT_S: f64 = 15.0;
 /// about 0.3 s.
 pub const AGILE_TILT_GRACE_S: f64 = 1.0;
 
+/// After the autopilot refuses to arm, ask again this much later, s (wall clock).
+pub const ARM_RETRY_S: f64 = 1.0;
+
 /// Line-ups away from the start box end this far before the next gate on its centre line, m
 /// (inside the training starts' `racing.track_start_distance_m`, [1.5, 4]).
 pub const LINEUP_DISTANCE_M: f64 = 3.0;
@@ -276,6 +279,8 @@ pub struct Pilot {
     /// took (each sample is taken once).
     last_throttle: f64,
     hover_state_t: f64,
+    /// Wall time to ask for arming again after a refusal.
+    arm_retry_at: Option<f64>,
 }
 
 impl Pilot {
@@ -311,6 +316,7 @@ impl Pilot {
             disarm_retry_at: None,
             last_throttle: 0.0,
             hover_state_t: f64::NEG_INFINITY,
+            arm_retry_at: None,
         }
     }
 
@@ -629,13 +635,27 @@ impl Pilot {
                     out.requests[0] = Some(Request::Disarm);
                     self.set_phase(Phase::Disarming { since: self.wall }, t, log);
                 } else if let Some(_r) = report.filter(|r| r.label == "arm" && !r.accepted) {
-                    return self.finish(
+                    // Pre-arm checks pass a few seconds after boot (PX4's heading reference,
+                    // ArduPilot's PreArm list): ask again, within the handshake timeout.
+                    if self.wall + ARM_RETRY_S - since > self.s.cfg.handshake_timeout_s {
+                        return self.finish(
+                            t,
+                            false,
+                            "the autopilot refused to arm (its reason is in the log)",
+                            &mut out,
+                            log,
+                        );
+                    }
+                    log.event(
                         t,
-                        false,
-                        "the autopilot refused to arm (its reason is in the log)",
-                        &mut out,
-                        log,
+                        format_args!(
+                            "arming refused; asking again in {ARM_RETRY_S} s (for up to handshake_timeout_s)"
+                        ),
                     );
+                    self.arm_retry_at = Some(self.wall + ARM_RETRY_S);
+                } else if self.arm_retry_at.is_some_and(|at| self.wall >= at) && !ap.armed {
+                    self.arm_retry_at = None;
+                    out.requests[0] = Some(Request::Arm);
                 } else if ap.armed {
                     if let Some(s) = state.filter(|_| fresh_state) {
                         let target = s.p + Vector3::new(0.0, 0.0, self.s.cfg.takeoff_height_m);

@@ -172,6 +172,9 @@ pub struct LinkStats {
     pub frames_in: u64,
     pub frames_out: u64,
     pub bad_frames: u64,
+    /// Frames of messages the common dialect does not define (PX4 and ArduPilot send a few,
+    /// e.g. 514, 441): ignored, counted apart from bad frames.
+    pub unknown_messages: u64,
     /// Outgoing frames dropped because no peer is known yet (udpin/tcpin before first contact).
     pub unsent: u64,
     pub last_error: Option<String>,
@@ -179,6 +182,15 @@ pub struct LinkStats {
 
 impl LinkStats {
     fn bad(&mut self, e: &DecodeError) {
+        if let DecodeError::UnknownMessage { msgid } = e {
+            self.unknown_messages += 1;
+            if self.unknown_messages == 1 {
+                tracing::info!("ignoring message id {msgid} (not in the common dialect; others are counted, not logged)");
+            } else {
+                tracing::debug!("ignoring message id {msgid}");
+            }
+            return;
+        }
         self.bad_frames += 1;
         // The first, then every 100th: a noisy line must not flood the log.
         if self.bad_frames == 1 || self.bad_frames.is_multiple_of(100) {

@@ -1074,6 +1074,24 @@ pub fn set_message_interval(
     }
 }
 
+/// REQUEST_DATA_STREAM (#66, deprecated, the fallback ArduPilot still honours): stream the
+/// group `stream` at `hz`.
+#[allow(deprecated)] // superseded by SET_MESSAGE_INTERVAL, which older ArduPilot lacks
+pub fn request_data_stream(
+    stream: MavDataStream,
+    hz: f64,
+    target_system: u8,
+    target_component: u8,
+) -> MavMessage {
+    MavMessage::REQUEST_DATA_STREAM(REQUEST_DATA_STREAM_DATA {
+        req_message_rate: hz.round().clamp(1.0, u16::MAX as f64) as u16,
+        target_system,
+        target_component,
+        req_stream_id: stream,
+        start_stop: 1,
+    })
+}
+
 /// TIMESYNC (#111). A request has `tc1 = 0` and the sender's time in `ts1`, ns; the answer
 /// carries the answerer's time in `tc1` and echoes `ts1`.
 pub fn timesync(tc1: i64, ts1: i64, target_system: u8, target_component: u8) -> MavMessage {

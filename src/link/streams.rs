@@ -14,6 +14,8 @@
 //! Pure: the I/O side feeds it messages, acks and times, and sends what it hands out.
 
 use crate::link::mavlink_map::AutopilotKind;
+#[allow(deprecated)] // MAV_DATA_STREAM: the groups of ArduPilot's REQUEST_DATA_STREAM fallback
+use mavlink::dialects::common::MavDataStream;
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
 use serde::{Deserialize, Serialize};
 
@@ -45,8 +47,13 @@ pub struct StreamsConfig {
     pub min_rate_hz: f64,
     /// Autopilot seconds of every stream at rate before the daemon asks for the offboard mode.
     pub check_s: f64,
-    /// Wall seconds after the first HEARTBEAT before a stream still short stops the flight.
+    /// Wall seconds after a stream's first message before it must be at rate, or the flight
+    /// stops before arming.
     pub wait_s: f64,
+    /// Wall seconds after the first HEARTBEAT the autopilot may take to start its estimate (the
+    /// first message of each stream: ArduPilot sends no LOCAL_POSITION_NED before its EKF has
+    /// an origin, about 35 s after boot in its SITL).
+    pub estimate_wait_s: f64,
     /// While connecting, say what has and has not arrived this often, s.
     pub report_s: f64,
 }
@@ -61,6 +68,7 @@ impl Default for StreamsConfig {
             min_rate_hz: 40.0,
             check_s: 1.0,
             wait_s: 10.0,
+            estimate_wait_s: 60.0,
             report_s: 3.0,
         }
     }
@@ -73,6 +81,7 @@ impl crate::config::Validate for StreamsConfig {
         c.range(prefix, "min_rate_hz", self.min_rate_hz, 0.0, 1000.0);
         c.range(prefix, "check_s", self.check_s, 0.1, 30.0);
         c.range(prefix, "wait_s", self.wait_s, 0.5, 600.0);
+        c.range(prefix, "estimate_wait_s", self.estimate_wait_s, 0.5, 3600.0);
         c.range(prefix, "report_s", self.report_s, 0.5, 600.0);
         if self.min_rate_hz > self.state_rate_hz.min(self.imu_rate_hz) {
             c.fail(
@@ -125,6 +134,8 @@ pub struct Stream {
     last_wall: f64,
     /// Autopilot time since which the rate has stayed at or above the minimum.
     good_since: Option<f64>,
+    /// Wall time of the first message.
+    first_wall: Option<f64>,
 }
 
 impl Stream {
@@ -140,6 +151,7 @@ impl Stream {
             head: 0,
             last_wall: f64::NEG_INFINITY,
             good_since: None,
+            first_wall: None,
         }
     }
 
@@ -153,6 +165,7 @@ impl Stream {
 
     fn push(&mut self, t_autopilot: f64, wall: f64) {
         self.count += 1;
+        self.first_wall.get_or_insert(wall);
         self.last_wall = wall;
         match self.newest() {
             // A repeat of the same sample says nothing about the rate.
@@ -194,7 +207,7 @@ impl Stream {
         };
         if self.count == 0 {
             format!(
-                "{}: asked {:.0} Hz ({ack}), nothing received",
+                "{}: asked {:.0} Hz ({ack}), nothing received yet (no estimate?)",
                 self.name, self.asked_hz
             )
         } else {
@@ -321,10 +334,22 @@ impl StreamMonitor {
             .collect()
     }
 
-    /// The outcome of the SET_MESSAGE_INTERVAL for the stream called `name`.
-    pub fn on_ack(&mut self, name: &str, ack: Ack) {
-        if let Some(s) = self.streams.iter_mut().find(|s| s.name == name) {
-            s.ack = ack;
+    /// The outcome of the SET_MESSAGE_INTERVAL for the stream called `name`. On ArduPilot a
+    /// refusal or no answer (older firmware) falls back to REQUEST_DATA_STREAM for the stream
+    /// group that carries the message: the message to send, if any.
+    pub fn on_ack(&mut self, name: &str, ack: Ack, target: (u8, u8)) -> Option<MavMessage> {
+        let s = self.streams.iter_mut().find(|s| s.name == name)?;
+        s.ack = ack;
+        match (self.kind, ack) {
+            (AutopilotKind::Ardupilot, Ack::Refused(_) | Ack::NoAnswer) => {
+                Some(crate::link::mavlink_map::request_data_stream(
+                    ardupilot_group(s.id),
+                    s.asked_hz,
+                    target.0,
+                    target.1,
+                ))
+            }
+            _ => None,
         }
     }
 
@@ -399,21 +424,40 @@ impl StreamMonitor {
             );
             return Some((Readiness::Ready, lines));
         }
-        if wall - started >= self.cfg.wait_s {
+        let (wait, estimate_wait) = (self.cfg.wait_s, self.cfg.estimate_wait_s);
+        let given_up = |s: &Stream| match s.first_wall {
+            None => wall - started >= estimate_wait,
+            Some(first) => wall - first >= wait,
+        };
+        if self.short().any(given_up) {
             self.readiness = Readiness::Short;
             let lines = self
                 .short()
+                .filter(|s| given_up(s))
                 .map(|s| {
-                    format!(
-                        "not arming: {} runs at {:.1} Hz after {:.0} s, under [link.streams] \
-                         min_rate_hz = {} Hz ({}); {}",
-                        s.name,
-                        s.rate_hz(wall),
-                        self.cfg.wait_s,
-                        self.cfg.min_rate_hz,
-                        s.describe(wall),
-                        stream_hint(self.kind, s.id)
-                    )
+                    if s.count == 0 {
+                        format!(
+                            "not arming: no {} at all {:.0} s after the first HEARTBEAT \
+                             ([link.streams] estimate_wait_s): the autopilot has no estimate yet \
+                             (EKF not started, no GPS or motion capture fused) or does not send it \
+                             ({}); {}",
+                            s.name,
+                            estimate_wait,
+                            s.describe(wall),
+                            stream_hint(self.kind, s.id)
+                        )
+                    } else {
+                        format!(
+                            "not arming: {} runs at {:.1} Hz {:.0} s after its first message, under \
+                             [link.streams] min_rate_hz = {} Hz ({}); {}",
+                            s.name,
+                            s.rate_hz(wall),
+                            wait,
+                            self.cfg.min_rate_hz,
+                            s.describe(wall),
+                            stream_hint(self.kind, s.id)
+                        )
+                    }
                 })
                 .collect();
             return Some((Readiness::Short, lines));
@@ -435,6 +479,17 @@ impl StreamMonitor {
             self.cfg.check_s,
             parts.join("; ")
         ))
+    }
+}
+
+/// ArduPilot's stream group (REQUEST_DATA_STREAM, and its SR<n>_ parameter) of a message.
+#[allow(deprecated)]
+pub fn ardupilot_group(id: u32) -> MavDataStream {
+    match id {
+        LOCAL_POSITION_NED => MavDataStream::MAV_DATA_STREAM_POSITION,
+        ATTITUDE_QUATERNION => MavDataStream::MAV_DATA_STREAM_EXTRA1,
+        HIGHRES_IMU => MavDataStream::MAV_DATA_STREAM_RAW_SENSORS,
+        _ => MavDataStream::MAV_DATA_STREAM_EXTRA3,
     }
 }
 
@@ -572,10 +627,21 @@ mod tests {
     fn a_slow_stream_stops_the_flight_naming_it_its_rate_and_the_parameter() {
         let mut m = monitor(AutopilotKind::Px4);
         m.on_heartbeat(0.0, (1, 1));
-        m.on_ack("ODOMETRY", ack_of(Some(MavResult::MAV_RESULT_ACCEPTED)));
-        m.on_ack(
-            "HIGHRES_IMU",
-            ack_of(Some(MavResult::MAV_RESULT_UNSUPPORTED)),
+        assert!(m
+            .on_ack(
+                "ODOMETRY",
+                ack_of(Some(MavResult::MAV_RESULT_ACCEPTED)),
+                (1, 1)
+            )
+            .is_none());
+        assert!(
+            m.on_ack(
+                "HIGHRES_IMU",
+                ack_of(Some(MavResult::MAV_RESULT_UNSUPPORTED)),
+                (1, 1)
+            )
+            .is_none(),
+            "PX4 has no REQUEST_DATA_STREAM"
         );
         let mut out = None;
         let mut progress = 0;
@@ -594,9 +660,39 @@ mod tests {
         let all = lines.join("\n");
         assert!(all.contains("ODOMETRY runs at 30.0 Hz"), "{all}");
         assert!(all.contains("MAV_<n>_RATE"), "{all}");
-        assert!(all.contains("HIGHRES_IMU runs at 0.0 Hz"), "{all}");
-        assert!(all.contains("refused: MAV_RESULT_UNSUPPORTED"), "{all}");
+        assert!(
+            !all.contains("no HIGHRES_IMU at all"),
+            "a stream with no message at all waits estimate_wait_s: {all}"
+        );
         assert_eq!(m.update(20.0), None, "judged once");
+    }
+
+    #[test]
+    fn no_estimate_waits_estimate_wait_s_and_says_why() {
+        let mut m = monitor(AutopilotKind::Ardupilot);
+        m.on_heartbeat(0.0, (1, 1));
+        assert_eq!(m.update(59.0), None, "the EKF may take a minute");
+        let (r, lines) = m.update(60.5).expect("judged");
+        assert_eq!(r, Readiness::Short);
+        let all = lines.join("\n");
+        assert!(all.contains("no LOCAL_POSITION_NED at all 60 s"), "{all}");
+        assert!(all.contains("SR<n>_POSITION"), "{all}");
+    }
+
+    #[test]
+    #[allow(deprecated)]
+    fn ardupilot_falls_back_to_request_data_stream() {
+        let mut m = monitor(AutopilotKind::Ardupilot);
+        m.on_heartbeat(0.0, (1, 1));
+        let msg = m
+            .on_ack("LOCAL_POSITION_NED", Ack::NoAnswer, (1, 1))
+            .expect("a fallback");
+        let MavMessage::REQUEST_DATA_STREAM(r) = msg else {
+            panic!("{msg:?}")
+        };
+        assert_eq!(r.req_stream_id, MavDataStream::MAV_DATA_STREAM_POSITION);
+        assert_eq!((r.req_message_rate, r.start_stop), (50, 1));
+        assert!(m.on_ack("HIGHRES_IMU", Ack::Accepted, (1, 1)).is_none());
     }
 
     #[test]
