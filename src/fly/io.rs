@@ -102,10 +102,11 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     let now = |epoch: Instant| epoch.elapsed().as_secs_f64();
     let boot_ms = |epoch: Instant| epoch.elapsed().as_millis() as u32;
     let now_ns = |epoch: Instant| epoch.elapsed().as_nanos().min(i64::MAX as u128) as i64;
-    // The autopilot's newest HEARTBEAT status, republished when the streams' verdict or period
-    // changes (its `t` stays the HEARTBEAT's receive time).
+    // The autopilot's newest HEARTBEAT status, republished every 50 ms with the streams'
+    // verdict and period and the newest frame's time (its `t` stays the HEARTBEAT's).
     let mut last_status: Option<AutopilotStatus> = None;
     let mut next_period_publish = 0.0;
+    let mut link_t = f64::NEG_INFINITY;
     let mut timesync = TimeSync::default();
     let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
     let mut fallbacks: Vec<MavMessage> = Vec::new();
@@ -124,6 +125,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                 };
                 let t = now(s.epoch);
+                if f.header.system_id == target.0 as u32 {
+                    link_t = t;
+                }
                 match &f.msg {
                     MavMessage::HEARTBEAT(hb) => {
                         match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
@@ -299,7 +303,8 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
         }
         if let Some(st) = &mut last_status {
             if changed || t >= next_period_publish {
-                next_period_publish = t + 0.25;
+                next_period_publish = t + 0.05;
+                st.link_t = link_t;
                 st.streams = s.streams.readiness();
                 st.state_period_s = s.streams.state_period_s(t).unwrap_or(f64::NAN);
                 e.autopilot.publish(*st);

@@ -497,7 +497,7 @@ impl Pilot {
         };
         let ap = inp.autopilot;
         let state_age = inp.state.map_or(f64::INFINITY, |s| wall - s.t);
-        let link_age = wall - ap.t;
+        let link_age = wall - ap.link_t;
         let cfg_safety = self.s.gate.config().clone();
         let healthy_link = link_age <= cfg_safety.autopilot_timeout_s;
         let state_limit = cfg_safety.stale_after_s(ap.state_period_s);

@@ -43,6 +43,8 @@ pub struct AutopilotStatus {
     pub mode_name: &'static str,
     /// Receive time of the HEARTBEAT, wall s since the daemon started (`-inf` before the first).
     pub t: f64,
+    /// Receive time of the newest frame of any kind from the autopilot (the link's age).
+    pub link_t: f64,
     /// The autopilot's MAVLink ids.
     pub system: u8,
     pub component: u8,
@@ -59,6 +61,7 @@ impl AutopilotStatus {
         offboard: false,
         mode_name: "unknown",
         t: f64::NEG_INFINITY,
+        link_t: f64::NEG_INFINITY,
         system: 0,
         component: 0,
         streams: Readiness::Pending,
@@ -138,6 +141,7 @@ impl Profile {
             offboard: v.mode == self.offboard_mode(),
             mode_name: v.mode.name(),
             t,
+            link_t: t,
             system,
             component,
             streams: Readiness::Pending,

@@ -69,7 +69,7 @@ impl fmt::Display for Reason {
         match self {
             Reason::OperatorKill => write!(f, "operator kill"),
             Reason::AutopilotLinkLost { age_s } => {
-                write!(f, "autopilot link lost: no HEARTBEAT for {age_s:.2} s")
+                write!(f, "autopilot link lost: nothing from it for {age_s:.2} s")
             }
             Reason::StateStale { age_s } => {
                 write!(f, "state stale: newest sample {age_s:.3} s old")
@@ -166,7 +166,7 @@ pub struct SafetyConfig {
     /// ... and never older than this, s (the limit until the period is measured).
     pub state_timeout_s: f64,
     pub state_stale_action: FailsafeAction,
-    /// No autopilot HEARTBEAT for this long means the link is lost, s.
+    /// No frame from the autopilot for this long means the link is lost, s.
     pub autopilot_timeout_s: f64,
     pub action_non_finite_action: FailsafeAction,
     /// Ticks in a row past their deadline before the failsafe acts.
