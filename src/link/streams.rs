@@ -340,13 +340,11 @@ impl StreamMonitor {
     pub fn on_ack(&mut self, name: &str, ack: Ack, target: (u8, u8)) -> Option<MavMessage> {
         let s = self.streams.iter_mut().find(|s| s.name == name)?;
         s.ack = ack;
+        let group = ardupilot_group(s.id)?;
         match (self.kind, ack) {
             (AutopilotKind::Ardupilot, Ack::Refused(_) | Ack::NoAnswer) => {
                 Some(crate::link::mavlink_map::request_data_stream(
-                    ardupilot_group(s.id),
-                    s.asked_hz,
-                    target.0,
-                    target.1,
+                    group, s.asked_hz, target.0, target.1,
                 ))
             }
             _ => None,
@@ -482,14 +480,15 @@ impl StreamMonitor {
     }
 }
 
-/// ArduPilot's stream group (REQUEST_DATA_STREAM, and its SR<n>_ parameter) of a message.
+/// ArduPilot's stream group (REQUEST_DATA_STREAM, and its MAV<n>_ / SR<n>_ parameter) of a
+/// message. ATTITUDE_QUATERNION and HIGHRES_IMU are in no group (ArduCopter master, checked on
+/// its SITL): only SET_MESSAGE_INTERVAL streams them, and asking for a group would reset every
+/// message in it.
 #[allow(deprecated)]
-pub fn ardupilot_group(id: u32) -> MavDataStream {
+pub fn ardupilot_group(id: u32) -> Option<MavDataStream> {
     match id {
-        LOCAL_POSITION_NED => MavDataStream::MAV_DATA_STREAM_POSITION,
-        ATTITUDE_QUATERNION => MavDataStream::MAV_DATA_STREAM_EXTRA1,
-        HIGHRES_IMU => MavDataStream::MAV_DATA_STREAM_RAW_SENSORS,
-        _ => MavDataStream::MAV_DATA_STREAM_EXTRA3,
+        LOCAL_POSITION_NED => Some(MavDataStream::MAV_DATA_STREAM_POSITION),
+        _ => None,
     }
 }
 
@@ -509,18 +508,21 @@ pub fn stream_hint(kind: AutopilotKind, id: u32) -> String {
                  with `mavlink stream -d <dev or -u port> -s {name} -r <Hz>`"
             )
         }
-        AutopilotKind::Ardupilot => {
-            let group = match id {
-                LOCAL_POSITION_NED => "SR<n>_POSITION",
-                ATTITUDE_QUATERNION => "SR<n>_EXTRA1",
-                HIGHRES_IMU => "SR<n>_RAW_SENS",
-                _ => "SR<n>_EXTRA3",
-            };
-            format!(
-                "on ArduPilot raise {group} (Hz) of the serial port this link uses (SERIAL<n>_PROTOCOL 2), \
-                 check its SERIAL<n>_BAUD carries the rate, and that the firmware sends this message"
-            )
-        }
+        AutopilotKind::Ardupilot => match id {
+            LOCAL_POSITION_NED => "on ArduPilot raise MAV<n>_POSITION (SR<n>_POSITION before 4.7; \
+                 Hz) of the serial port this link uses (SERIAL<n>_PROTOCOL 2), and check its \
+                 SERIAL<n>_BAUD carries the rate"
+                .to_string(),
+            ODOMETRY => "ArduPilot does not send ODOMETRY: set [link.streams] state = \
+                 \"local_position\" (or \"auto\")"
+                .to_string(),
+            _ => {
+                "on ArduPilot this message is in no stream group: only SET_MESSAGE_INTERVAL (or a \
+                 message-intervals file on the SD card) streams it; check the firmware sends it \
+                 and SERIAL<n>_BAUD carries the rate"
+                    .to_string()
+            }
+        },
     }
 }
 
@@ -676,7 +678,7 @@ mod tests {
         assert_eq!(r, Readiness::Short);
         let all = lines.join("\n");
         assert!(all.contains("no LOCAL_POSITION_NED at all 60 s"), "{all}");
-        assert!(all.contains("SR<n>_POSITION"), "{all}");
+        assert!(all.contains("MAV<n>_POSITION"), "{all}");
     }
 
     #[test]
@@ -693,6 +695,11 @@ mod tests {
         assert_eq!(r.req_stream_id, MavDataStream::MAV_DATA_STREAM_POSITION);
         assert_eq!((r.req_message_rate, r.start_stop), (50, 1));
         assert!(m.on_ack("HIGHRES_IMU", Ack::Accepted, (1, 1)).is_none());
+        assert!(
+            m.on_ack("ATTITUDE_QUATERNION", Ack::NoAnswer, (1, 1))
+                .is_none(),
+            "in no group: a group request would only reset others"
+        );
     }
 
     #[test]
