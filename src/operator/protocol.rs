@@ -28,6 +28,9 @@ const COMMON_FIELDS: [&str; 3] = ["cmd", "id", "reason"];
 /// Longest string `id`, bytes.
 pub const ID_BYTES: usize = 64;
 
+/// The slowest `watch` stream, Hz (a line every 10 s).
+pub const MIN_WATCH_HZ: f64 = 0.1;
+
 /// What the daemon accepts, from its config and the policy's training.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
@@ -460,13 +463,17 @@ fn request_of(cmd: &str, o: &Map<String, Value>, l: &Limits) -> Result<Request, 
         "watch" => {
             let max = l.max_watch_hz;
             let hz = number(o, "hz", "status lines per second")?.unwrap_or(5.0f64.min(max));
-            if !(0.0..=max).contains(&hz) {
+            // Bounded where it is parsed: a tiny rate (1e-300) would make a period no timer can
+            // hold, so the slowest stream is one line every 10 s.
+            if !(hz == 0.0 || (MIN_WATCH_HZ..=max).contains(&hz)) {
                 return Err(ProtoError::new(
                     ErrorCode::OutOfRange,
                     format!("{hz} Hz is outside the stream's rates"),
                 )
                 .field("hz")
-                .allowed(format!("number 0 ..= {max} (0 stops the stream)").into()));
+                .allowed(
+                    format!("0 (stops the stream) or a number {MIN_WATCH_HZ} ..= {max}").into(),
+                ));
             }
             Request::Watch { hz }
         }
@@ -950,8 +957,14 @@ mod tests {
             (br#"{"cmd":"race","gate":0}"#, "gate", "1 ..= 6"),
             (br#"{"cmd":"race","gate":7}"#, "gate", "1 ..= 6"),
             (br#"{"cmd":"race","gate":-2}"#, "gate", "1 ..= 6"),
-            (br#"{"cmd":"watch","hz":51}"#, "hz", "0 ..= 50"),
-            (br#"{"cmd":"watch","hz":-1}"#, "hz", "0 ..= 50"),
+            (br#"{"cmd":"watch","hz":51}"#, "hz", "0.1 ..= 50"),
+            (br#"{"cmd":"watch","hz":-1}"#, "hz", "0.1 ..= 50"),
+            (br#"{"cmd":"watch","hz":1e-300}"#, "hz", "0.1 ..= 50"),
+            (
+                br#"{"cmd":"watch","hz":0.05}"#,
+                "hz",
+                "0 (stops the stream)",
+            ),
         ] {
             let e = err(line);
             check(&e, ErrorCode::OutOfRange, Some(field));

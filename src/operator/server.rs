@@ -386,9 +386,11 @@ async fn client(
                     Err(e) => e.to_line(),
                     Ok(p) => {
                         if let Request::Watch { hz } = p.request {
-                            watch_every = (hz > 0.0).then(|| {
-                                let mut i =
-                                    tokio::time::interval(Duration::from_secs_f64(1.0 / hz));
+                            // The parser bounds hz; a period that still cannot be a
+                            // Duration stops the stream instead of panicking.
+                            let period = Duration::try_from_secs_f64(1.0 / hz).ok();
+                            watch_every = period.filter(|_| hz > 0.0).map(|p| {
+                                let mut i = tokio::time::interval(p);
                                 i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
                                 i
                             });
