@@ -75,21 +75,23 @@ fn landing_touches_down_below_half_a_metre_per_second() {
     assert!(vmax < 0.5 && vmax > 0.05, "touchdown at {vmax} m/s");
 }
 
-#[test]
-fn land_mode_detects_touchdown_and_idles() {
-    let (s, mut ctrl) = classical();
-    let params = s.vehicle.params();
-    let map = s.vehicle.action_map();
-    let mut quad = Quadrotor::hovering_at(params.clone(), [1.0, -1.0, 2.0]);
+/// Fly the controller's land mode at 50 Hz until the vehicle reaches the ground (or `steps`
+/// run out), calling `each` on every state before the controller acts; the last action.
+fn land_until_ground(
+    ctrl: &mut ClassicalController,
+    quad: &mut Quadrotor,
+    map: &quadpilot::physics::ActionMap,
+    steps: usize,
+    mut each: impl FnMut(&QuadState, &ClassicalController),
+) -> [f32; 4] {
     let ctx = TaskContext::Stabilize { z_d: 0.0 };
-    ctrl.set_mode(ClassicalMode::Land);
     let mut a_prev = ctrl.hover_action();
-    for _ in 0..1500 {
+    for _ in 0..steps {
         let st = quad.state();
         if st.p.z <= 0.0 {
             break;
         }
-        assert!(!ctrl.landed(), "touchdown declared at z = {}", st.p.z);
+        each(&st, ctrl);
         let a = ctrl.act(&ControlInput {
             state: &st,
             task: &ctx,
@@ -98,6 +100,20 @@ fn land_mode_detects_touchdown_and_idles() {
         quad.step(&map.command(&a), 0.02);
         a_prev = a;
     }
+    a_prev
+}
+
+#[test]
+fn land_mode_detects_touchdown_and_idles() {
+    let (s, mut ctrl) = classical();
+    let params = s.vehicle.params();
+    let map = s.vehicle.action_map();
+    let mut quad = Quadrotor::hovering_at(params.clone(), [1.0, -1.0, 2.0]);
+    let ctx = TaskContext::Stabilize { z_d: 0.0 };
+    ctrl.set_mode(ClassicalMode::Land);
+    let a_prev = land_until_ground(&mut ctrl, &mut quad, &map, 1500, |st, ctrl| {
+        assert!(!ctrl.landed(), "touchdown declared at z = {}", st.p.z);
+    });
     let st = quad.state();
     assert!(st.p.z <= 0.0, "never reached the ground");
     assert!(
@@ -141,28 +157,15 @@ fn a_landing_begun_at_racing_speed_brakes_first_and_touches_down_slow() {
     };
     let mut quad = Quadrotor::hovering_at(params.clone(), [0.0, 0.0, 3.0]);
     quad.body = quadpilot::physics::RigidBody::from_quad_state(&start, params.hover_thrust() / 4.0);
-    let ctx = TaskContext::Stabilize { z_d: 0.0 };
     ctrl.set_mode(ClassicalMode::Land);
-    let mut a_prev = ctrl.hover_action();
     let mut lowest_while_fast = f64::INFINITY;
     let mut last = quad.state();
-    for _ in 0..2500 {
-        let st = quad.state();
-        if st.p.z <= 0.0 {
-            break;
-        }
+    land_until_ground(&mut ctrl, &mut quad, &map, 2500, |st, _| {
         if st.v.xy().norm() > 1.0 {
             lowest_while_fast = lowest_while_fast.min(st.p.z);
         }
-        let a = ctrl.act(&ControlInput {
-            state: &st,
-            task: &ctx,
-            a_prev,
-        });
-        quad.step(&map.command(&a), 0.02);
-        a_prev = a;
-        last = st;
-    }
+        last = *st;
+    });
     assert!(quad.state().p.z <= 0.0, "never reached the ground");
     assert!(
         lowest_while_fast > 1.5,

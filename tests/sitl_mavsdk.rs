@@ -9,8 +9,7 @@ mod checker;
 #[path = "common/sitl_harness.rs"]
 mod harness;
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[test]
 fn mavsdk_arms_flies_offboard_and_lands_the_emulated_px4() {
@@ -31,36 +30,22 @@ fn mavsdk_arms_flies_offboard_and_lands_the_emulated_px4() {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/mavsdk_offboard.py");
     let climb = format!("{:.3}", sitl.hover * 1.45);
     let descend = format!("{:.3}", sitl.hover * 0.85);
-    let mut child = Command::new("python3")
-        .args([
+    let url = format!("udpin://127.0.0.1:{port}");
+    let (status, stdout, stderr) = checker::run_python(
+        &[
             script,
             "--url",
-            &format!("udpin://127.0.0.1:{port}"),
+            &url,
             "--climb-thrust",
             &climb,
             "--descend-thrust",
             &descend,
             "--timeout",
             "100",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("run python3");
-    let end = Instant::now() + Duration::from_secs(130);
-    let status = loop {
-        if let Some(st) = child.try_wait().expect("wait") {
-            break st;
-        }
-        if Instant::now() > end {
-            let _ = child.kill();
-            panic!("the MAVSDK script did not finish in 130 s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    let out = child.wait_with_output().expect("output");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
+        ],
+        &[],
+        Duration::from_secs(130),
+    );
     assert!(
         status.success(),
         "MAVSDK flight failed:\n{stdout}\n{stderr}\n--- sitl ---\n{}",

@@ -10,8 +10,7 @@ mod checker;
 #[path = "common/sitl_harness.rs"]
 mod harness;
 
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[test]
 fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
@@ -21,33 +20,12 @@ fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
     }
     let sitl = harness::Sitl::start("pymavlink", &[]);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/sitl_offboard.py");
-    let mut child = Command::new("python3")
-        .args([
-            script,
-            "--sitl",
-            &sitl.addr,
-            "--hover",
-            &format!("{}", sitl.hover),
-        ])
-        .env("MAVLINK20", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("run python3");
-    let end = Instant::now() + Duration::from_secs(120);
-    let status = loop {
-        if let Some(st) = child.try_wait().expect("wait") {
-            break st;
-        }
-        if Instant::now() > end {
-            let _ = child.kill();
-            panic!("pymavlink script did not finish in 120 s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    let out = child.wait_with_output().expect("output");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let hover = format!("{}", sitl.hover);
+    let (status, stdout, stderr) = checker::run_python(
+        &[script, "--sitl", &sitl.addr, "--hover", &hover],
+        &[("MAVLINK20", "1")],
+        Duration::from_secs(120),
+    );
     if status.code() == Some(77) {
         checker::unavailable(&stdout);
         return;

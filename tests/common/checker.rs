@@ -22,3 +22,35 @@ pub fn python_has(module: &str) -> bool {
         .map(|s| s.success())
         .unwrap_or(false)
 }
+
+/// Run `python3 args...` with `env`, at most `limit`; its exit status and output.
+pub fn run_python(
+    args: &[&str],
+    env: &[(&str, &str)],
+    limit: std::time::Duration,
+) -> (std::process::ExitStatus, String, String) {
+    use std::process::{Command, Stdio};
+    let mut cmd = Command::new("python3");
+    cmd.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().expect("run python3");
+    let end = std::time::Instant::now() + limit;
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            break st;
+        }
+        if std::time::Instant::now() > end {
+            let _ = child.kill();
+            panic!("python3 {args:?} did not finish in {limit:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().expect("output");
+    (
+        status,
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
