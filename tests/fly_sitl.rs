@@ -187,6 +187,27 @@ fn a_policy_for_another_vehicle_is_refused_before_anything_flies() {
     );
 }
 
+#[test]
+fn a_link_port_in_use_exits_at_once_naming_it() {
+    let f = Flight::new("port-in-use");
+    let _taken = std::net::UdpSocket::bind(("127.0.0.1", f.daemon_port)).expect("take the port");
+    let started = std::time::Instant::now();
+    let mut fly = f.fly(&[]);
+    let status = fly.wait(Duration::from_secs(20));
+    let out = fly.output();
+    assert!(!status.success(), "{out}");
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "took {:?}: it must not wait in connecting",
+        started.elapsed()
+    );
+    let port = f.daemon_port.to_string();
+    assert!(
+        out.contains(&port) && out.contains("in use"),
+        "the error names the link: {out}"
+    );
+}
+
 // ---- failsafes ---------------------------------------------------------------------------------
 
 /// A failsafe flight: the reason is logged and the vehicle ends landed and disarmed.

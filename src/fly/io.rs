@@ -54,6 +54,8 @@ pub struct IoEnds {
     pub log: LogSender,
     /// Turns true when the control loop has ended: flush and stop.
     pub stop: watch::Receiver<bool>,
+    /// Told once whether the link opened (the daemon refuses to start when it did not).
+    pub opened: std::sync::mpsc::Sender<Result<(), String>>,
 }
 
 /// What the I/O task measured.
@@ -79,9 +81,19 @@ const LATENCY_SAMPLES: usize = 1 << 20;
 pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     use anyhow::Context;
     let endpoint = s.link.endpoint().map_err(|err| anyhow::anyhow!("{err}"))?;
-    let mut conn = MavConnection::open(&endpoint, s.link.system_id, s.link.component_id)
+    let conn = MavConnection::open(&endpoint, s.link.system_id, s.link.component_id)
         .await
-        .with_context(|| format!("opening the autopilot link {endpoint}"))?;
+        .with_context(|| format!("opening the autopilot link {endpoint}"));
+    let mut conn = match conn {
+        Ok(c) => {
+            let _ = e.opened.send(Ok(()));
+            c
+        }
+        Err(err) => {
+            let _ = e.opened.send(Err(format!("{err:#}")));
+            return Err(err);
+        }
+    };
     e.log.event(&format!("link {endpoint} open"));
     let target = (s.link.target_system, s.link.target_component);
     let mut commander = Commander::new(s.link.command_timeout_s, s.link.command_retries + 1);

@@ -273,6 +273,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     let (req_tx, req_rx) = tokio::sync::mpsc::channel(16);
     let (cmd_tx, cmd_rx) = command::channel(32);
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let (opened_tx, opened_rx) = std::sync::mpsc::channel::<Result<(), String>>();
 
     let source: Box<dyn StateSource> = match f.state_source {
         SourceKind::Autopilot => Box::new(AutopilotEstimator::new(params.gravity)),
@@ -345,12 +346,37 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                         requests: req_rx,
                         log: events,
                         stop: stop_rx,
+                        opened: opened_tx,
                     },
                 )
                 .await
             })
         },
     )?;
+    // A port in use, a missing serial device or a bad address ends the start here, named,
+    // instead of a daemon waiting in `connecting` for a link it will never have.
+    match opened_rx.recv_timeout(Duration::from_secs(10)) {
+        Ok(Ok(())) => {}
+        Ok(Err(why)) => {
+            let _ = io.join();
+            anyhow::bail!("{why}");
+        }
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+            return Err(match io.join() {
+                Ok(Err(e)) => e,
+                _ => {
+                    anyhow::anyhow!("the autopilot link's I/O thread ended before the link opened")
+                }
+            });
+        }
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+            let _ = stop_tx.send(true);
+            anyhow::bail!(
+                "the autopilot link {} did not open within 10 s",
+                l.program.link.connection
+            );
+        }
+    }
 
     let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
     fallback.set_mode(ClassicalMode::Hover(None));
