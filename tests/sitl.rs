@@ -184,7 +184,7 @@ impl Link {
             .unwrap_or(false)
     }
 
-    /// Stream for 1.2 s, enter the offboard mode, arm.
+    /// Stream for 1.2 s (one setpoint would do), enter the offboard mode, arm.
     fn offboard_and_arm(&mut self, mode: FlightMode) {
         self.steps(60, 0.0);
         assert_eq!(self.set_mode(mode), MavResult::MAV_RESULT_ACCEPTED);
@@ -217,12 +217,9 @@ fn heartbeat_modes_and_refusals_then_acceptance() {
         MavResult::MAV_RESULT_TEMPORARILY_REJECTED
     );
     assert!(l.has_text("No offboard signal", WAIT), "{:?}", l.texts);
-    // A stream that is too young is still refused.
-    l.steps(25, 0.0);
-    assert_eq!(
-        l.set_mode(offboard),
-        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
-    );
+    // One setpoint is enough, as on real PX4 (no minimum streaming time).
+    l.step(0.0, [0.0; 3]);
+    assert_eq!(l.set_mode(offboard), MavResult::MAV_RESULT_ACCEPTED);
     // Arming needs a suitable mode.
     assert_eq!(
         l.set_mode(FlightMode::Px4(Px4Mode::AutoLand)),
@@ -233,6 +230,20 @@ fn heartbeat_modes_and_refusals_then_acceptance() {
         MavResult::MAV_RESULT_TEMPORARILY_REJECTED
     );
     assert!(l.has_text("Arming denied", WAIT), "{:?}", l.texts);
+    // A stream that stopped more than 0.5 s ago is no proof of life: with no setpoint the
+    // simulation runs on in real time after lockstep_idle_timeout_s.
+    let stopped = l.t_ms;
+    assert!(
+        l.recv_until(Duration::from_secs(5), |m| {
+            matches!(m, MavMessage::SYSTEM_TIME(s) if s.time_boot_ms > stopped + 600)
+        })
+        .is_some(),
+        "simulated time runs on without setpoints"
+    );
+    assert_eq!(
+        l.set_mode(offboard),
+        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+    );
     l.steps(30, 0.0);
     assert_eq!(l.set_mode(offboard), MavResult::MAV_RESULT_ACCEPTED);
     assert_eq!(l.arm(true, false), MavResult::MAV_RESULT_ACCEPTED);

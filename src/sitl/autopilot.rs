@@ -1,8 +1,13 @@
 //! The emulated flight controller's state machine, as PX4 (or ArduCopter) behaves for the
-//! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life"
-//! (a setpoint stream faster than 2 Hz for 1 s before OFFBOARD or arming in it), offboard loss
-//! after COM_OF_LOSS_T leading to the configured failsafe, the land detector and auto-disarm,
-//! COMMAND_ACK for every command and STATUSTEXT for refusals and failsafes.
+//! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life",
+//! offboard loss after COM_OF_LOSS_T leading to the configured failsafe, the land detector and
+//! auto-disarm, COMMAND_ACK for every command and STATUSTEXT for refusals and failsafes.
+//!
+//! Proof of life, as real PX4 behaves (the recording shows OFFBOARD accepted 0.3 s after the
+//! first setpoint): OFFBOARD, and arming in it, are accepted as soon as one setpoint arrived
+//! within the last `1 / offboard_min_rate_hz` (0.5 s: the stream is faster than 2 Hz) and
+//! within COM_OF_LOSS_T; no minimum streaming time. Once in OFFBOARD, the failsafe acts when no
+//! setpoint arrived for COM_OF_LOSS_T.
 //!
 //! Pure and synchronous: messages and simulated time in, messages and a motor [`Command`] out.
 //! The server does all I/O and decides when time moves.
@@ -51,7 +56,6 @@ pub struct Autopilot {
     /// Why the autopilot took over, while it still has.
     pub failsafe: Option<&'static str>,
     last_setpoint_t: Option<f64>,
-    stream_start_t: Option<f64>,
     target: Option<AttitudeTarget>,
     guided_timed_out: bool,
     contact_since: Option<f64>,
@@ -86,7 +90,6 @@ impl Autopilot {
             crashed: false,
             failsafe: None,
             last_setpoint_t: None,
-            stream_start_t: None,
             target: None,
             guided_timed_out: false,
             contact_since: Some(0.0),
@@ -153,15 +156,14 @@ impl Autopilot {
         )
     }
 
-    /// Is the offboard stream alive and old enough for OFFBOARD (PX4's proof of life)?
+    /// Is the offboard stream alive for OFFBOARD (PX4's proof of life: a setpoint within the
+    /// last `1 / offboard_min_rate_hz` and COM_OF_LOSS_T)?
     pub fn offboard_available(&self, t: f64) -> bool {
-        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
-        match (self.last_setpoint_t, self.stream_start_t) {
-            (Some(last), Some(start)) => {
-                t - last <= gap + 1e-9 && t - start >= self.cfg.px4.offboard_min_duration_s - 1e-9
-            }
-            _ => false,
-        }
+        let p = &self.cfg.px4;
+        let window = (1.0 / p.offboard_min_rate_hz).min(p.com_of_loss_t_s);
+        self.last_setpoint_t
+            .map(|last| t - last <= window + 1e-9)
+            .unwrap_or(false)
     }
 
     /// A SET_ATTITUDE_TARGET reaching the autopilot at `t` (after any injected delay).
@@ -179,11 +181,6 @@ impl Autopilot {
                 return;
             }
         };
-        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
-        match self.last_setpoint_t {
-            Some(last) if t - last <= gap + 1e-9 => {}
-            _ => self.stream_start_t = Some(t),
-        }
         self.last_setpoint_t = Some(t);
         let mut target = parsed;
         if target.throttle.is_none() {
@@ -665,22 +662,30 @@ mod tests {
     }
 
     #[test]
-    fn proof_of_life_needs_more_than_2hz_for_1s() {
+    fn proof_of_life_is_one_recent_setpoint() {
         let mut a = autopilot(AutopilotKind::Px4);
-        // 1.67 Hz for 3 s: never enough.
-        for k in 0..6 {
-            a.on_setpoint(k as f64 * 0.6, &sp(0.0, rates()));
-            assert!(!a.offboard_available(k as f64 * 0.6));
-        }
-        // 10 Hz: available once the unbroken stream is 1 s old.
-        let t0 = 4.0;
-        for k in 0..=10 {
-            let t = t0 + k as f64 * 0.1;
-            a.on_setpoint(t, &sp(0.0, rates()));
-            assert_eq!(a.offboard_available(t), k == 10, "k {k}");
-        }
-        // and stale 0.5 s after the last setpoint.
-        assert!(!a.offboard_available(t0 + 1.0 + 0.6));
+        assert!(!a.offboard_available(0.0), "no setpoint yet");
+        // One setpoint is enough, at once (no minimum streaming time).
+        a.on_setpoint(2.0, &sp(0.0, rates()));
+        assert!(a.offboard_available(2.0));
+        // Within the last 0.5 s (the stream is faster than 2 Hz), not after.
+        assert!(a.offboard_available(2.5));
+        assert!(!a.offboard_available(2.51));
+        // A COM_OF_LOSS_T shorter than 0.5 s narrows the window.
+        a.cfg.px4.com_of_loss_t_s = 0.2;
+        assert!(a.offboard_available(2.2));
+        assert!(!a.offboard_available(2.21));
+        let est = rest();
+        a.cfg.px4.com_of_loss_t_s = 1.0;
+        a.on_setpoint(3.0, &sp(0.0, rates()));
+        a.handle(
+            3.0,
+            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
     }
 
     #[test]

@@ -79,7 +79,6 @@ pub struct Px4Params {
     pub com_of_loss_t_s: f64,
     pub offboard_loss_action: LossAction,
     pub offboard_min_rate_hz: f64,
-    pub offboard_min_duration_s: f64,
     pub com_disarm_land_s: f64,
     pub com_disarm_prflt_s: f64,
     pub land_speed_mps: f64,
@@ -198,13 +197,6 @@ impl Validate for SitlConfig {
             x.offboard_min_rate_hz,
             0.1,
             100.0,
-        );
-        c.range(
-            &p,
-            "offboard_min_duration_s",
-            x.offboard_min_duration_s,
-            0.0,
-            10.0,
         );
         c.range(&p, "com_disarm_land_s", x.com_disarm_land_s, 0.0, 60.0);
         c.range(&p, "com_disarm_prflt_s", x.com_disarm_prflt_s, 0.0, 600.0);

@@ -3,7 +3,7 @@
 
 Run by tests/sitl_pymavlink.rs with the emulator's address. Checks, against the PX4 profile in
 lockstep: heartbeat and PX4 custom-mode decoding; OFFBOARD refused without a setpoint stream
-(COMMAND_ACK + STATUSTEXT) and accepted with one; arming refused (mode not suitable) then
+(COMMAND_ACK + STATUSTEXT) and accepted after one setpoint; arming refused (mode not suitable) then
 accepted; climb with thrust above hover and descent below; landing detected and auto-disarm;
 offboard loss -> AUTO.LAND failsafe with a STATUSTEXT; and a second connection acting as a
 ground station sees the mode and armed changes. Exit 0 = pass, 1 = a check failed, 77 = skipped
@@ -159,14 +159,12 @@ def main():
     check(c.arm(True) == M.MAV_RESULT_TEMPORARILY_REJECTED, "arming refused in AUTO.LAND")
     check(c.wait_text("Arming denied"), "STATUSTEXT says why arming was refused")
 
-    # Stream setpoints for > 1 s of simulated time, then OFFBOARD and arm are accepted.
+    # One setpoint is enough for OFFBOARD, as on real PX4 (no minimum streaming time); then
+    # stream on and arm.
+    c.step(0.0)
+    check(c.set_mode(6) == M.MAV_RESULT_ACCEPTED, "OFFBOARD accepted after one setpoint")
     for _ in range(30):
         c.step(0.0)
-    r = c.set_mode(6)
-    check(r == M.MAV_RESULT_TEMPORARILY_REJECTED, "OFFBOARD still refused after 0.6 s of stream")
-    for _ in range(30):
-        c.step(0.0)
-    check(c.set_mode(6) == M.MAV_RESULT_ACCEPTED, "OFFBOARD accepted with a 1.2 s stream")
     c.step(0.0)
     check(c.arm(True) == M.MAV_RESULT_ACCEPTED, "arming accepted in OFFBOARD with a stream")
     hb = c.recv(["HEARTBEAT"], cond=lambda m: m.autopilot == M.MAV_AUTOPILOT_PX4
