@@ -6,7 +6,7 @@ mod harness;
 
 use harness::Sitl;
 use mavlink::dialects::common::*;
-use mavlink::{MavConnection, MavHeader};
+use mavlink::{MavConnection, MavHeader, MessageData};
 use quadpilot::link::mavlink_map::{self, CopterMode, FlightMode, Px4Mode};
 use quadpilot::link::vicon;
 use std::time::{Duration, Instant};
@@ -21,6 +21,9 @@ struct Link {
     t_ms: u32,
     last_local: Option<LOCAL_POSITION_NED_DATA>,
     last_att: Option<ATTITUDE_DATA>,
+    last_odom: Option<ODOMETRY_DATA>,
+    /// Every message received, in order.
+    log: Vec<MavMessage>,
 }
 
 impl Link {
@@ -35,6 +38,8 @@ impl Link {
             t_ms: 0,
             last_local: None,
             last_att: None,
+            last_odom: None,
+            log: Vec::new(),
         };
         l.send(&mavlink_map::onboard_heartbeat());
         l
@@ -59,8 +64,10 @@ impl Link {
             MavMessage::SYSTEM_TIME(s) => self.t_ms = s.time_boot_ms,
             MavMessage::LOCAL_POSITION_NED(p) => self.last_local = Some(p.clone()),
             MavMessage::ATTITUDE(a) => self.last_att = Some(a.clone()),
+            MavMessage::ODOMETRY(o) => self.last_odom = Some(o.clone()),
             _ => {}
         }
+        self.log.push(m.clone());
     }
 
     /// Messages until `pred` holds or `timeout` passes.
@@ -643,11 +650,161 @@ fn faults_mismatch_motor_failure_and_delay() {
     let mut l = Link::new(&sitl.addr);
     l.heartbeat(WAIT, |_| true).expect("heartbeat");
     l.steps(30, 0.0);
-    let clock = l.t_ms;
-    let latest = l.local().time_boot_ms;
+    let clock = l.t_ms as u64;
+    // ODOMETRY is in every lockstep burst, so the newest one is exactly the delay old.
+    let latest = l.last_odom.clone().expect("ODOMETRY").time_usec / 1000;
     assert_eq!(
         clock - latest,
         100,
         "clock {clock} ms, newest state {latest} ms"
     );
+}
+
+/// How many of the messages in `log` since index `from` satisfy `pred`.
+fn count_since(log: &[MavMessage], from: usize, pred: impl Fn(&MavMessage) -> bool) -> usize {
+    log[from..].iter().filter(|m| pred(m)).count()
+}
+
+impl Link {
+    fn cmd(&mut self, command: MavCmd, p1: f32, p2: f32) -> MavResult {
+        let mut p = [0.0f32; 7];
+        p[0] = p1;
+        p[1] = p2;
+        self.command(mavlink_map::command_long(command, p, 1, 1, 0))
+    }
+}
+
+#[test]
+#[allow(deprecated)] // GET_MESSAGE_INTERVAL: deprecated in the standard, PX4 still answers it
+fn message_intervals_requests_and_timesync_in_lockstep() {
+    let sitl = Sitl::start("intervals", &[]);
+    let mut l = Link::new(&sitl.addr);
+    l.heartbeat(WAIT, |_| true).expect("heartbeat");
+    let lpn = |m: &MavMessage| matches!(m, MavMessage::LOCAL_POSITION_NED(_));
+    let odom = |m: &MavMessage| matches!(m, MavMessage::ODOMETRY(_));
+    let att = |m: &MavMessage| matches!(m, MavMessage::ATTITUDE(_));
+    let clock = |m: &MavMessage| matches!(m, MavMessage::SYSTEM_TIME(_));
+    // PX4's defaults in steps of 20 ms: LOCAL_POSITION_NED 30 Hz, ATTITUDE's 100 Hz capped at
+    // every step, ODOMETRY in every burst until a client sets its interval.
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    let n = count_since(&l.log, from, lpn);
+    assert!(
+        (29..=31).contains(&n),
+        "30 Hz LOCAL_POSITION_NED: {n} in 1 s"
+    );
+    assert_eq!(count_since(&l.log, from, att), 50);
+    assert_eq!(count_since(&l.log, from, odom), 50);
+    // 100 Hz requested: every step. Stopped: none. Default again: 30 Hz.
+    let id = LOCAL_POSITION_NED_DATA::ID as f32;
+    let set = MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL;
+    assert_eq!(l.cmd(set, id, 10_000.0), MavResult::MAV_RESULT_ACCEPTED);
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    assert_eq!(count_since(&l.log, from, lpn), 50);
+    assert_eq!(l.cmd(set, id, -1.0), MavResult::MAV_RESULT_ACCEPTED);
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    assert_eq!(count_since(&l.log, from, lpn), 0);
+    assert_eq!(l.cmd(set, id, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    let n = count_since(&l.log, from, lpn);
+    assert!((29..=31).contains(&n), "default rate again: {n}");
+    // ODOMETRY asked for at 10 Hz: the request wins over the every-burst default.
+    let odom_id = ODOMETRY_DATA::ID as f32;
+    assert_eq!(
+        l.cmd(set, odom_id, 100_000.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    let n = count_since(&l.log, from, odom);
+    assert!((9..=11).contains(&n), "10 Hz ODOMETRY: {n}");
+    // SYSTEM_TIME stopped: still the end of every burst (the lockstep clock).
+    let st = SYSTEM_TIME_DATA::ID as f32;
+    assert_eq!(l.cmd(set, st, -1.0), MavResult::MAV_RESULT_ACCEPTED);
+    let from = l.log.len();
+    l.steps(20, 0.0);
+    assert_eq!(count_since(&l.log, from, clock), 20);
+    // GET_MESSAGE_INTERVAL reports what was set.
+    let get = MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL;
+    assert_eq!(l.cmd(get, odom_id, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    let mi = l.log.iter().rev().find_map(|m| match m {
+        MavMessage::MESSAGE_INTERVAL(i) => Some(i.clone()),
+        _ => None,
+    });
+    assert_eq!(
+        mi.map(|i| (i.message_id, i.interval_us)),
+        Some((ODOMETRY_DATA::ID as u16, 100_000))
+    );
+    // What PX4 refuses: HEARTBEAT's rate, and streams it does not have here -> FAILED.
+    assert_eq!(
+        l.cmd(set, HEARTBEAT_DATA::ID as f32, 100_000.0),
+        MavResult::MAV_RESULT_FAILED
+    );
+    assert_eq!(
+        l.cmd(set, GLOBAL_POSITION_INT_DATA::ID as f32, 100_000.0),
+        MavResult::MAV_RESULT_FAILED
+    );
+    assert_eq!(l.cmd(set, f32::NAN, 1.0), MavResult::MAV_RESULT_FAILED);
+    // REQUEST_MESSAGE: AUTOPILOT_VERSION and any streamed message once; others DENIED.
+    let req = MavCmd::MAV_CMD_REQUEST_MESSAGE;
+    let from = l.log.len();
+    assert_eq!(
+        l.cmd(req, AUTOPILOT_VERSION_DATA::ID as f32, 0.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let caps = l.log[from..].iter().find_map(|m| match m {
+        MavMessage::AUTOPILOT_VERSION(v) => Some(v.capabilities),
+        _ => None,
+    });
+    let caps = caps.expect("AUTOPILOT_VERSION before the ACK");
+    assert!(caps.contains(MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE));
+    let from = l.log.len();
+    assert_eq!(l.cmd(req, id, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        count_since(&l.log, from, lpn),
+        1,
+        "the stopped LOCAL_POSITION_NED, once"
+    );
+    for bad in [
+        GLOBAL_POSITION_INT_DATA::ID as f32,
+        -3.0,
+        1e30,
+        f32::INFINITY,
+    ] {
+        assert_eq!(l.cmd(req, bad, 0.0), MavResult::MAV_RESULT_DENIED, "{bad}");
+    }
+    // TIMESYNC: the emulator's own requests at 10 Hz with its time in ns; a request answered
+    // with the emulator's time, ts1 echoed, addressed back.
+    let from = l.log.len();
+    l.steps(50, 0.0);
+    let reqs: Vec<TIMESYNC_DATA> = l.log[from..]
+        .iter()
+        .filter_map(|m| match m {
+            MavMessage::TIMESYNC(t) => Some(t.clone()),
+            _ => None,
+        })
+        .collect();
+    assert!((9..=11).contains(&reqs.len()), "{}", reqs.len());
+    assert!(reqs.iter().all(|t| t.tc1 == 0 && t.ts1 % 1_000_000 == 0));
+    l.send(&MavMessage::TIMESYNC(TIMESYNC_DATA {
+        tc1: 0,
+        ts1: 42,
+        target_system: 1,
+        target_component: 1,
+    }));
+    let now_ms = l.t_ms as i64;
+    let a = l.recv_until(WAIT, |m| matches!(m, MavMessage::TIMESYNC(t) if t.tc1 != 0));
+    let Some(MavMessage::TIMESYNC(a)) = a else {
+        panic!("no TIMESYNC answer")
+    };
+    assert_eq!((a.ts1, a.target_system, a.target_component), (42, 1, 191));
+    assert_eq!(
+        a.tc1,
+        now_ms * 1_000_000,
+        "lockstep: simulated time stands between steps"
+    );
+    assert!(!sitl.stderr().contains("panicked"));
 }

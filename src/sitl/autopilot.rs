@@ -227,7 +227,8 @@ impl Autopilot {
         }
     }
 
-    fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
+    /// COMMAND_ACK to (`sys`, `comp`), logged.
+    pub fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
         self.out
             .push(mavlink_map::command_ack(command, result, sys, comp));
         self.events

@@ -3,12 +3,18 @@
 //! no clocks here — the server decides when a step happens — so a seed and the sequence of
 //! incoming frames fix every byte of the truth log.
 //!
+//! Besides the autopilot's commands (arming, modes, parameters: [`super::autopilot`]) the core
+//! answers what concerns its streams and clock: MAV_CMD_SET_MESSAGE_INTERVAL (511),
+//! MAV_CMD_GET_MESSAGE_INTERVAL (510), MAV_CMD_REQUEST_MESSAGE (512) and TIMESYNC requests.
+//!
 //! Random draws come from separate seeded streams (uplink loss, downlink loss, wall-clock
 //! status messages, sensor noise, gusts), so heartbeats sent on the wall clock while lockstep
 //! waits can never shift the draws that shape the flight.
 
 use super::autopilot::{Autopilot, AutopilotConfig};
+use super::messages;
 use super::settings::{ClockMode, SitlConfig};
+use super::streams::{realtime_step, StreamKind, Streams};
 use super::vehicle::{EmulatedVehicle, VehicleEvent};
 use crate::link::codec::Frame;
 use crate::link::mavlink_map;
@@ -16,41 +22,15 @@ use crate::link::thrust_curve::ThrustCurve;
 use crate::link::vicon::{self, ViconObject};
 use crate::physics::sensors::SensorModel;
 use crate::physics::{Command, QuadrotorFile};
-use mavlink::dialects::common::{MavEstimatorType, MavMessage, SET_ATTITUDE_TARGET_DATA};
+use mavlink::dialects::common::{
+    MavCmd, MavEstimatorType, MavMessage, MavResult, AUTOPILOT_VERSION_DATA,
+    SET_ATTITUDE_TARGET_DATA,
+};
+use mavlink::MessageData;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use std::collections::VecDeque;
 use std::io::Write;
-
-/// Telemetry streams scheduled in simulated time.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum StreamKind {
-    Heartbeat,
-    SysStatus,
-    ExtendedSysState,
-    Attitude,
-    AttitudeQuaternion,
-    LocalPositionNed,
-    Odometry,
-    HighresImu,
-}
-
-impl StreamKind {
-    /// State telemetry is what the downlink delay applies to.
-    fn is_state(self) -> bool {
-        !matches!(
-            self,
-            StreamKind::Heartbeat | StreamKind::SysStatus | StreamKind::ExtendedSysState
-        )
-    }
-}
-
-#[derive(Debug, Clone, Copy)]
-struct Stream {
-    kind: StreamKind,
-    period: f64,
-    next_t: f64,
-}
 
 /// Counters the server reports and SYS_STATUS carries.
 #[derive(Debug, Clone, Default)]
@@ -73,14 +53,22 @@ pub enum Intake {
 
 pub struct SitlCore {
     pub cfg: SitlConfig,
+    /// One step of simulated time, s: the control period in lockstep, a fraction of it in
+    /// realtime ([`realtime_step`]).
     pub dt: f64,
+    /// The control period (`action.control_rate_hz` of the vehicle file), s.
+    pub control_dt: f64,
     pub t: f64,
     pub steps: u64,
     pub vehicle: EmulatedVehicle,
     pub autopilot: Autopilot,
     sensors: SensorModel,
     gravity: f64,
-    streams: Vec<Stream>,
+    streams: Streams,
+    /// This step's due streams (kept to reuse its allocation).
+    due: Vec<StreamKind>,
+    /// ESTIMATOR_STATUS accuracy, m: the position noise when sensor noise is on.
+    est_accuracy_m: f64,
     rng_up: StdRng,
     rng_down: StdRng,
     rng_wall: StdRng,
@@ -108,7 +96,11 @@ pub struct Outbox {
 impl SitlCore {
     pub fn new(cfg: SitlConfig, vehicle_file: &QuadrotorFile) -> Self {
         let nominal = vehicle_file.params();
-        let dt = vehicle_file.control_dt();
+        let control_dt = vehicle_file.control_dt();
+        let dt = match cfg.clock {
+            ClockMode::Lockstep => control_dt,
+            ClockMode::Realtime => realtime_step(control_dt, nominal.substep),
+        };
         let vehicle = EmulatedVehicle::new(
             &nominal,
             &cfg.faults,
@@ -138,33 +130,23 @@ impl SitlCore {
         });
         let mut sensor_cfg = vehicle_file.sensors.clone();
         sensor_cfg.noise = cfg.faults.sensor_noise;
-        let r = &cfg.rates;
-        let streams = [
-            (StreamKind::Heartbeat, r.heartbeat_hz),
-            (StreamKind::SysStatus, r.sys_status_hz),
-            (StreamKind::ExtendedSysState, r.extended_sys_state_hz),
-            (StreamKind::Attitude, r.attitude_hz),
-            (StreamKind::AttitudeQuaternion, r.attitude_quaternion_hz),
-            (StreamKind::LocalPositionNed, r.local_position_ned_hz),
-            (StreamKind::HighresImu, r.highres_imu_hz),
-            (StreamKind::Odometry, r.odometry_hz),
-        ]
-        .into_iter()
-        .filter(|(_, hz)| *hz > 0.0)
-        .map(|(kind, hz)| Stream {
-            kind,
-            period: 1.0 / hz,
-            next_t: 0.0,
-        })
-        .collect();
+        let streams = Streams::new(&cfg.rates);
+        let est_accuracy_m = if sensor_cfg.noise {
+            sensor_cfg.position_std_m
+        } else {
+            0.0
+        };
         let seed = cfg.seed;
         Self {
             dt,
+            control_dt,
             t: 0.0,
             steps: 0,
             gravity: nominal.gravity,
             sensors: SensorModel::new(sensor_cfg, seed ^ 0x5345_4e53),
             streams,
+            due: Vec::with_capacity(StreamKind::ALL.len()),
+            est_accuracy_m,
             rng_up: StdRng::seed_from_u64(seed ^ 0x5550),
             rng_down: StdRng::seed_from_u64(seed ^ 0x444f_574e),
             rng_wall: StdRng::seed_from_u64(seed ^ 0x5741_4c4c),
@@ -227,6 +209,25 @@ impl SitlCore {
             self.stats.dropped_uplink += 1;
             return Intake::Other;
         }
+        let (sys, comp) = (frame.header.system_id as u8, frame.header.component_id);
+        let handled = match &frame.msg {
+            MavMessage::COMMAND_LONG(c) if self.for_us(c.target_system, c.target_component) => {
+                self.stream_command(c.command, [c.param1, c.param2], sys, comp)
+            }
+            MavMessage::COMMAND_INT(c) if self.for_us(c.target_system, c.target_component) => {
+                self.stream_command(c.command, [c.param1, c.param2], sys, comp)
+            }
+            MavMessage::TIMESYNC(ts) if self.for_us(ts.target_system, ts.target_component) => {
+                if let Some(m) = messages::timesync_answer(ts, self.t, sys, comp) {
+                    self.autopilot.out.push(m);
+                }
+                true
+            }
+            _ => false,
+        };
+        if handled {
+            return Intake::Other;
+        }
         let est = self.est;
         self.autopilot.handle(
             self.t,
@@ -236,6 +237,75 @@ impl SitlCore {
             &est,
         );
         Intake::Other
+    }
+
+    /// Addressed to the emulated autopilot: its system and component, or broadcast.
+    fn for_us(&self, sys: u8, comp: u8) -> bool {
+        (sys == self.cfg.system_id || sys == 0) && (comp == self.cfg.component_id || comp == 0)
+    }
+
+    /// The stream and message commands (PX4's answers), acknowledged; `false` for any other
+    /// command (the autopilot's). GET_MESSAGE_INTERVAL is deprecated in the standard; PX4 still
+    /// answers it.
+    #[allow(deprecated)]
+    fn stream_command(&mut self, command: MavCmd, p: [f32; 2], sys: u8, comp: u8) -> bool {
+        // A message id in a float parameter: a whole, non-negative number (PX4 rounds).
+        let id =
+            (p[0].is_finite() && p[0] >= -0.5 && p[0] < 16_777_216.0).then(|| p[0].round() as u32);
+        let result = match command {
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                let r = id.map(|id| self.streams.set_interval(id, p[1], self.t));
+                match r {
+                    Some(Ok(())) => {
+                        self.autopilot.events.push(format!(
+                            "message {} interval {} us",
+                            id.unwrap_or(0),
+                            p[1]
+                        ));
+                        MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    // PX4: no stream of that id (or HEARTBEAT) -> FAILED.
+                    _ => MavResult::MAV_RESULT_FAILED,
+                }
+            }
+            MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL => {
+                let id = id.unwrap_or(u32::MAX);
+                let m = messages::message_interval(id, self.streams.interval_us(id));
+                self.autopilot.out.push(m);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_REQUEST_MESSAGE => match id.and_then(|id| self.requested(id)) {
+                Some(m) => {
+                    // The message first, then its ACK, as the recording shows.
+                    self.autopilot.out.push(m);
+                    MavResult::MAV_RESULT_ACCEPTED
+                }
+                // PX4: a message it cannot send -> DENIED.
+                None => MavResult::MAV_RESULT_DENIED,
+            },
+            _ => return false,
+        };
+        self.autopilot.ack(command, result, sys, comp);
+        true
+    }
+
+    /// The message MAV_CMD_REQUEST_MESSAGE asks for: AUTOPILOT_VERSION or any streamed message,
+    /// built now.
+    fn requested(&self, id: u32) -> Option<MavMessage> {
+        if id == AUTOPILOT_VERSION_DATA::ID {
+            return Some(messages::autopilot_version(self.cfg.system_id));
+        }
+        let kind = StreamKind::from_message_id(id)?;
+        let est = crate::physics::QuadState {
+            t: self.t,
+            ..self.est
+        };
+        Some(self.build(kind, &est))
+    }
+
+    /// The streams' schedule (intervals as set by clients).
+    pub fn streams(&self) -> &Streams {
+        &self.streams
     }
 
     /// Messages the autopilot produced outside a step (command answers), through downlink loss.
@@ -339,6 +409,11 @@ impl SitlCore {
             StreamKind::Odometry => {
                 mavlink_map::odometry(est, us, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT)
             }
+            StreamKind::Timesync => messages::timesync_request(self.t),
+            StreamKind::SystemTime => mavlink_map::system_time(ms),
+            StreamKind::BatteryStatus => messages::battery_status(),
+            StreamKind::EstimatorStatus => messages::estimator_status(us, self.est_accuracy_m),
+            StreamKind::Altitude => messages::altitude(est, us),
         }
     }
 
@@ -350,7 +425,7 @@ impl SitlCore {
             (10_000 * self.stats.dropped_downlink / total).min(10_000) as u16
         };
         mavlink_map::sys_status(
-            16_200,
+            messages::BATTERY_MV,
             100,
             drop,
             self.stats.bad_frames.min(u16::MAX as u64) as u16,
@@ -367,25 +442,17 @@ impl SitlCore {
             self.send_down(m, out);
         }
         let lockstep = self.cfg.clock == ClockMode::Lockstep;
-        for i in 0..self.streams.len() {
-            let s = self.streams[i];
-            if t + 1e-9 < s.next_t && !(lockstep && s.kind == StreamKind::Odometry) {
-                continue;
-            }
-            let mut next = s.next_t + s.period;
-            if next <= t + 1e-9 {
-                next = t + s.period;
-            }
-            if t + 1e-9 >= s.next_t {
-                self.streams[i].next_t = next;
-            }
-            let msg = self.build(s.kind, &est);
-            if s.kind.is_state() && delay > 0.0 {
+        let mut due = std::mem::take(&mut self.due);
+        self.streams.due(t, lockstep, &mut due);
+        for &kind in &due {
+            let msg = self.build(kind, &est);
+            if kind.is_state() && delay > 0.0 {
                 self.downlink.push_back((t + delay, msg));
             } else {
                 self.send_down(msg, out);
             }
         }
+        self.due = due;
         while let Some((release, _)) = self.downlink.front() {
             if *release > t + 1e-9 {
                 break;

@@ -1,9 +1,15 @@
 //! `quadpilot sitl`: an emulated flight controller on MAVLink, so every flight path can be
 //! tested without a drone. It acts as PX4 (or, with `--profile ardupilot`, ArduCopter) does for
-//! the offboard subset, flying the shared `physics::Quadrotor` of `config/quadrotor.toml`.
+//! the offboard subset, flying the shared `physics::Quadrotor` of `config/quadrotor.toml`. The
+//! PX4 profile answers an onboard controller as real PX4 does on its onboard link (UDP 14540),
+//! as a recording of real PX4 SIH shows (`../shared/data/px4_sih_offboard_link.jsonl.gz`):
+//! the same stream set and default rates, SET_MESSAGE_INTERVAL
+//! and REQUEST_MESSAGE, TIMESYNC, OFFBOARD on the first setpoint.
 //!
 //! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
 //!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs).
+//! - [`streams`]: which messages it streams, at what interval, and what clients change.
+//! - [`messages`]: the messages only the emulator builds (TIMESYNC, AUTOPILOT_VERSION, ...).
 //! - [`fc_control`]: the autopilot's own hold / land / attitude loops.
 //! - [`vehicle`]: physics plus ground contact, crash detection and airframe faults.
 //! - [`core`]: one deterministic step: setpoints in, physics, telemetry and truth log out.
@@ -13,23 +19,32 @@
 //! Clock. `lockstep`: simulated time advances exactly one control period (`action.
 //! control_rate_hz` of `quadrotor.toml`, 20 ms) per SET_ATTITUDE_TARGET received — a lost one
 //! (fault injection) still ticks — and each step answers at once with a burst: what the
-//! autopilot announced, the telemetry due at the new simulated time (rates are in simulated
-//! time; ODOMETRY every step), then SYSTEM_TIME as the step's end marker (never lost or
-//! delayed). Commands are answered on arrival without advancing time. Before the first
-//! setpoint time stands still while HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE flow on the
-//! wall clock, so a client can connect, arm and switch modes. When setpoints stop for
+//! autopilot announced, the telemetry due at the new simulated time, then SYSTEM_TIME as the
+//! step's end marker (never lost or delayed, whatever SYSTEM_TIME's interval). Rates are in
+//! simulated time and a stream goes out at most once per step, so any rate at or above the
+//! control rate (50 Hz: ATTITUDE's 100 Hz, or a client's request for 50 Hz or more) means every
+//! step. ODOMETRY, the state a lockstep client acts on, is in every burst whatever its
+//! configured rate until a client sets its interval with SET_MESSAGE_INTERVAL; from then on it
+//! follows the interval asked for (so a daemon that requests its state streams at the control
+//! rate or faster gets them every step, and one that never asks still gets a state per step).
+//! Commands are answered on arrival without advancing time. Before the first setpoint time
+//! stands still while HEARTBEAT, SYS_STATUS and EXTENDED_SYS_STATE flow on the wall clock, so a
+//! client can connect, arm and switch modes. When setpoints stop for
 //! `lockstep_idle_timeout_s` of wall time, simulated time runs on at real-time pace (offboard
 //! loss, failsafe landing and disarm happen as they would), until setpoints resume. A client
 //! that answers every burst with one setpoint gets a deterministic flight: same seed and same
-//! inputs, byte-identical truth log. `realtime`: simulated time follows the wall clock in
-//! control periods; the latest setpoint is held.
+//! inputs, byte-identical truth log. `realtime`: simulated time follows the wall clock in steps
+//! of a quarter control period (5 ms, [`streams::realtime_step`]), so streams keep PX4's rates
+//! up to 200 Hz; the latest setpoint is held.
 
 pub mod autopilot;
 pub mod core;
 pub mod fc_control;
+pub mod messages;
 pub mod scenario;
 pub mod server;
 mod settings;
+pub mod streams;
 pub mod vehicle;
 
 pub use settings::{
@@ -239,9 +254,10 @@ pub fn run(args: Args) -> crate::Result<()> {
         let c = &server.core;
         writeln!(
             o,
-            "quadpilot sitl: profile {}, clock {}, control period {:.3} s, seed {}",
+            "quadpilot sitl: profile {}, clock {}, control period {:.3} s, step {:.3} s, seed {}",
             cfg.profile.name(),
             cfg.clock.name(),
+            c.control_dt,
             c.dt,
             cfg.seed
         )?;

@@ -59,7 +59,8 @@ pub struct SitlConfig {
     pub vicon: ViconOutputConfig,
 }
 
-/// Telemetry rates, Hz of simulated time; 0 turns a stream off.
+/// Telemetry rates, Hz of simulated time; 0 turns a stream off (until a client's
+/// SET_MESSAGE_INTERVAL). The shipped values are PX4's onboard-link defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RatesConfig {
@@ -71,6 +72,11 @@ pub struct RatesConfig {
     pub local_position_ned_hz: f64,
     pub odometry_hz: f64,
     pub highres_imu_hz: f64,
+    pub timesync_hz: f64,
+    pub system_time_hz: f64,
+    pub battery_status_hz: f64,
+    pub estimator_status_hz: f64,
+    pub altitude_hz: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -185,6 +191,11 @@ impl Validate for SitlConfig {
             ("local_position_ned_hz", r.local_position_ned_hz),
             ("odometry_hz", r.odometry_hz),
             ("highres_imu_hz", r.highres_imu_hz),
+            ("timesync_hz", r.timesync_hz),
+            ("system_time_hz", r.system_time_hz),
+            ("battery_status_hz", r.battery_status_hz),
+            ("estimator_status_hz", r.estimator_status_hz),
+            ("altitude_hz", r.altitude_hz),
         ] {
             c.range(&p, k, v, 0.0, 1000.0);
         }
