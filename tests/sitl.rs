@@ -665,12 +665,54 @@ fn count_since(log: &[MavMessage], from: usize, pred: impl Fn(&MavMessage) -> bo
     log[from..].iter().filter(|m| pred(m)).count()
 }
 
+fn param_name(raw: &[u8; 16]) -> String {
+    let end = raw.iter().position(|&b| b == 0).unwrap_or(16);
+    String::from_utf8_lossy(&raw[..end]).into_owned()
+}
+
+fn param_id(name: &str) -> [u8; 16] {
+    let mut id = [0u8; 16];
+    id[..name.len()].copy_from_slice(name.as_bytes());
+    id
+}
+
 impl Link {
     fn cmd(&mut self, command: MavCmd, p1: f32, p2: f32) -> MavResult {
         let mut p = [0.0f32; 7];
         p[0] = p1;
         p[1] = p2;
         self.command(mavlink_map::command_long(command, p, 1, 1, 0))
+    }
+
+    fn param(&mut self, m: MavMessage, name: &str) -> Option<PARAM_VALUE_DATA> {
+        self.send(&m);
+        match self.recv_until(Duration::from_secs(2), |r| {
+            matches!(r, MavMessage::PARAM_VALUE(v) if name.is_empty() || param_name(&v.param_id) == name)
+        }) {
+            Some(MavMessage::PARAM_VALUE(v)) => Some(v),
+            _ => None,
+        }
+    }
+
+    fn read_param(&mut self, name: &str, index: i16) -> Option<PARAM_VALUE_DATA> {
+        let m = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: index,
+            target_system: 1,
+            target_component: 1,
+            param_id: param_id(name).into(),
+        });
+        self.param(m, if index >= 0 { "" } else { name })
+    }
+
+    fn set_param(&mut self, name: &str, value: f32, ty: MavParamType) -> Option<PARAM_VALUE_DATA> {
+        let m = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: value,
+            target_system: 1,
+            target_component: 1,
+            param_id: param_id(name).into(),
+            param_type: ty,
+        });
+        self.param(m, name)
     }
 }
 
@@ -807,4 +849,101 @@ fn message_intervals_requests_and_timesync_in_lockstep() {
         "lockstep: simulated time stands between steps"
     );
     assert!(!sitl.stderr().contains("panicked"));
+}
+
+#[test]
+fn parameters_read_list_and_set_change_the_failsafe() {
+    let sitl = Sitl::start("params", &[]);
+    let h = sitl.hover;
+    let mut l = Link::new(&sitl.addr);
+    l.heartbeat(WAIT, |_| true).expect("heartbeat");
+    let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+    let int = MavParamType::MAV_PARAM_TYPE_INT32;
+    let v = l.read_param("COM_OF_LOSS_T", -1).expect("COM_OF_LOSS_T");
+    assert_eq!((v.param_value, v.param_type), (1.0, real));
+    let by_index = l.read_param("", v.param_index as i16).expect("by index");
+    assert_eq!(&by_index.param_id[..], &v.param_id[..]);
+    let v = l.read_param("COM_OBL_RC_ACT", -1).expect("COM_OBL_RC_ACT");
+    assert_eq!(v.param_type, int);
+    assert_eq!(v.param_value.to_bits(), 4, "Land, INT32 bytewise");
+    let v = l.read_param("MPC_THR_HOVER", -1).expect("MPC_THR_HOVER");
+    // The banner prints the hover throttle with 3 decimals.
+    assert!(
+        (v.param_value as f64 - h).abs() <= 5e-4,
+        "{} vs {h}",
+        v.param_value
+    );
+    // The whole list: param_count values, each index once.
+    l.send(&MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+        target_system: 1,
+        target_component: 1,
+    }));
+    let mut seen = std::collections::BTreeSet::new();
+    let mut count = 0;
+    while let Some(MavMessage::PARAM_VALUE(p)) = l.recv_until(Duration::from_secs(1), |m| {
+        matches!(m, MavMessage::PARAM_VALUE(_))
+    }) {
+        count = p.param_count;
+        seen.insert(p.param_index);
+        if seen.len() == count as usize {
+            break;
+        }
+    }
+    assert!(
+        count >= 6 && seen.len() == count as usize,
+        "{seen:?} of {count}"
+    );
+    // Unknown parameters: PX4's STATUSTEXT, no PARAM_VALUE.
+    assert!(l.read_param("NO_SUCH_PARAM", -1).is_none());
+    assert!(
+        l.has_text("[pm] unknown param: NO_SUCH_PARAM", WAIT),
+        "{:?}",
+        l.texts
+    );
+    assert!(l.read_param("", 999).is_none());
+    assert!(l.has_text("[pm] unknown param ID: 999", WAIT));
+    // A value it cannot fly is not taken: the answer carries the value in force.
+    let v = l.set_param("COM_OF_LOSS_T", -2.0, real).expect("answered");
+    assert_eq!(v.param_value, 1.0);
+    // Hold on loss after 0.5 s: both take, and the flight shows it.
+    let v = l.set_param("COM_OF_LOSS_T", 0.5, real).expect("answered");
+    assert_eq!(v.param_value, 0.5);
+    let v = l
+        .set_param("COM_OBL_RC_ACT", f32::from_bits(5), int)
+        .expect("answered");
+    assert_eq!(v.param_value.to_bits(), 5);
+    l.offboard_and_arm(FlightMode::Px4(Px4Mode::Offboard));
+    l.steps(50, h + 0.03);
+    l.steps(30, h);
+    let stopped = l.t_ms;
+    assert!(
+        l.has_text(
+            "No offboard signal, failsafe: Hold",
+            Duration::from_secs(10)
+        ),
+        "{:?}",
+        l.texts
+    );
+    let hb = l
+        .heartbeat(WAIT, |h| px4(h) == Px4Mode::AutoLoiter)
+        .expect("AUTO.LOITER");
+    assert_eq!(hb.system_status, MavState::MAV_STATE_CRITICAL);
+    // The failsafe came after 0.5 s of simulated time, not the default 1 s.
+    let mut clock_ms = 0;
+    let mut fs_ms = None;
+    for m in &l.log {
+        match m {
+            MavMessage::SYSTEM_TIME(s) => clock_ms = s.time_boot_ms,
+            MavMessage::STATUSTEXT(t) if mavlink_map::statustext_str(t).contains("failsafe") => {
+                fs_ms.get_or_insert(clock_ms);
+            }
+            _ => {}
+        }
+    }
+    let after = fs_ms.expect("failsafe text") as i64 - stopped as i64;
+    assert!(
+        (400..=700).contains(&after),
+        "failsafe {after} ms after the stream stopped"
+    );
+    assert!(sitl.stderr().contains("PARAM COM_OF_LOSS_T"), "logged");
 }

@@ -1,7 +1,8 @@
 //! The emulated flight controller's state machine, as PX4 (or ArduCopter) behaves for the
 //! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life",
 //! offboard loss after COM_OF_LOSS_T leading to the configured failsafe, the land detector and
-//! auto-disarm, COMMAND_ACK for every command and STATUSTEXT for refusals and failsafes.
+//! auto-disarm, COMMAND_ACK for every command, STATUSTEXT for refusals and failsafes, and (PX4)
+//! the parameter protocol over [`super::params`].
 //!
 //! Proof of life, as real PX4 behaves (the recording shows OFFBOARD accepted 0.3 s after the
 //! first setpoint): OFFBOARD, and arming in it, are accepted as soon as one setpoint arrived
@@ -13,6 +14,7 @@
 //! The server does all I/O and decides when time moves.
 
 use super::fc_control::{FcControl, Horizontal, Vertical};
+use super::params::{self, Px4ParamTable, SetOutcome};
 use super::settings::{ArduPilotParams, LossAction, Px4Params};
 use super::vehicle::VehicleEvent;
 use crate::link::mavlink_map::{
@@ -21,7 +23,8 @@ use crate::link::mavlink_map::{
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{Command, QuadState};
 use mavlink::dialects::common::{
-    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState,
+    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState, PARAM_REQUEST_READ_DATA,
+    PARAM_SET_DATA,
 };
 
 /// Fixed facts of the emulated flight controller.
@@ -38,6 +41,8 @@ pub struct AutopilotConfig {
     pub mass: f64,
     pub gravity: f64,
     pub thrust_max: f64,
+    /// The emulated vehicle's hover throttle (PX4's MPC_THR_HOVER reads it).
+    pub hover_throttle: f64,
 }
 
 /// Parameters of one command, whichever message carried it.
@@ -74,6 +79,7 @@ pub struct Autopilot {
     pub events: Vec<String>,
     /// Setpoints that could not be used (non-finite, broken quaternion).
     pub bad_setpoints: u64,
+    params: Px4ParamTable,
 }
 
 impl Autopilot {
@@ -83,6 +89,7 @@ impl Autopilot {
             AutopilotKind::Ardupilot => FlightMode::Copter(CopterMode::Stabilize),
         };
         let fc = FcControl::new(cfg.mass, cfg.gravity, cfg.thrust_max);
+        let params = Px4ParamTable::new(cfg.hover_throttle);
         Self {
             cfg,
             mode,
@@ -105,6 +112,7 @@ impl Autopilot {
             out: Vec::with_capacity(16),
             events: Vec::new(),
             bad_setpoints: 0,
+            params,
         }
     }
 
@@ -223,7 +231,88 @@ impl Autopilot {
                 };
                 self.ack(MavCmd::MAV_CMD_DO_SET_MODE, result, src_sys, src_comp);
             }
+            // The parameter protocol, PX4 only (ArduPilot's parameters are not emulated).
+            MavMessage::PARAM_REQUEST_READ(r)
+                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+            {
+                self.param_read(r);
+            }
+            MavMessage::PARAM_REQUEST_LIST(r)
+                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+            {
+                for i in 0..params::NAMES.len() {
+                    if let Some(m) = self.params.param_value(i, &self.cfg.px4) {
+                        self.out.push(m);
+                    }
+                }
+            }
+            MavMessage::PARAM_SET(m)
+                if self.px4() && self.for_us(m.target_system, m.target_component) =>
+            {
+                self.param_set(m);
+            }
             _ => {}
+        }
+    }
+
+    /// Addressed to this autopilot: its system (or broadcast) and its component (or all).
+    fn for_us(&self, sys: u8, comp: u8) -> bool {
+        (sys == self.cfg.system_id || sys == 0) && (comp == self.cfg.component_id || comp == 0)
+    }
+
+    /// PARAM_REQUEST_READ: by index when `param_index` >= 0, else by name; what PX4 says for
+    /// one it does not have (a STATUSTEXT, no PARAM_VALUE).
+    fn param_read(&mut self, r: &PARAM_REQUEST_READ_DATA) {
+        let index = if r.param_index >= 0 {
+            let i = r.param_index as usize;
+            if i >= params::NAMES.len() {
+                let msg = format!("[pm] unknown param ID: {}", r.param_index);
+                self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                return;
+            }
+            i
+        } else {
+            let name = params::name_of(&r.param_id);
+            match params::index_of(&name) {
+                Some(i) => i,
+                None => {
+                    let msg = format!("[pm] unknown param: {name}");
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                    return;
+                }
+            }
+        };
+        if let Some(m) = self.params.param_value(index, &self.cfg.px4) {
+            self.out.push(m);
+        }
+    }
+
+    /// PARAM_SET: taken when the emulator can fly the value, answered with the value in force;
+    /// an unknown name or a wrong type gets PX4's STATUSTEXT and no PARAM_VALUE.
+    fn param_set(&mut self, m: &PARAM_SET_DATA) {
+        let name = params::name_of(&m.param_id);
+        let outcome = self
+            .params
+            .set(&name, m.param_value, m.param_type, &mut self.cfg.px4);
+        let text = match outcome {
+            SetOutcome::Set => None,
+            SetOutcome::Refused(why) => {
+                self.events.push(format!("PARAM_SET refused: {why}"));
+                None
+            }
+            SetOutcome::TypeMismatch => Some(format!("[pm] param types mismatch param: {name}")),
+            SetOutcome::Unknown => Some(format!("[pm] unknown param: {name}")),
+        };
+        if let Some(t) = text {
+            self.text(MavSeverity::MAV_SEVERITY_INFO, &t);
+            return;
+        }
+        if let Some(i) = params::index_of(&name) {
+            let v = self.params.get(i, &self.cfg.px4);
+            self.events.push(format!("PARAM {name} = {v:?}"));
+            if let Some(msg) = self.params.param_value(i, &self.cfg.px4) {
+                self.out.push(msg);
+            }
         }
     }
 
@@ -624,7 +713,9 @@ impl Autopilot {
 mod tests {
     use super::*;
     use crate::config::ProgramFile;
-    use mavlink::dialects::common::{AttitudeTargetTypemask, SET_ATTITUDE_TARGET_DATA};
+    use mavlink::dialects::common::{
+        AttitudeTargetTypemask, MavParamType, SET_ATTITUDE_TARGET_DATA,
+    };
 
     fn autopilot(kind: AutopilotKind) -> Autopilot {
         let sitl = ProgramFile::load_default().unwrap().sitl;
@@ -640,6 +731,7 @@ mod tests {
             mass: p.mass,
             gravity: p.gravity,
             thrust_max: p.thrust_max(),
+            hover_throttle: 0.173,
         })
     }
 
@@ -687,6 +779,142 @@ mod tests {
             &est,
         );
         assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
+    }
+
+    fn read(name: &str, index: i16) -> MavMessage {
+        let mut id = [0u8; 16];
+        id[..name.len()].copy_from_slice(name.as_bytes());
+        MavMessage::PARAM_REQUEST_READ(mavlink::dialects::common::PARAM_REQUEST_READ_DATA {
+            param_index: index,
+            target_system: 1,
+            target_component: 1,
+            param_id: id.into(),
+        })
+    }
+
+    fn values(a: &mut Autopilot) -> Vec<(String, f32, MavParamType, u16, u16)> {
+        a.out
+            .drain(..)
+            .filter_map(|m| match m {
+                MavMessage::PARAM_VALUE(v) => Some((
+                    params::name_of(&v.param_id),
+                    v.param_value,
+                    v.param_type,
+                    v.param_index,
+                    v.param_count,
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn params_by_name_index_and_list() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let est = rest();
+        a.handle(0.0, &read("COM_OF_LOSS_T", -1), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v.len(), 1);
+        assert_eq!(v[0].0, "COM_OF_LOSS_T");
+        assert_eq!(v[0].1, 1.0);
+        assert_eq!(v[0].2, MavParamType::MAV_PARAM_TYPE_REAL32);
+        let idx = v[0].3;
+        a.handle(0.0, &read("", idx as i16), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].0, "COM_OF_LOSS_T", "the same by index");
+        a.handle(0.0, &read("COM_OBL_RC_ACT", -1), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v[0].2, MavParamType::MAV_PARAM_TYPE_INT32);
+        assert_eq!(v[0].1.to_bits(), 4, "Land, bytewise");
+        a.handle(0.0, &read("MPC_THR_HOVER", -1), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1, 0.173);
+        let list =
+            MavMessage::PARAM_REQUEST_LIST(mavlink::dialects::common::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            });
+        a.handle(0.0, &list, 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v.len(), params::NAMES.len());
+        for (i, p) in v.iter().enumerate() {
+            assert_eq!((p.3 as usize, p.4 as usize), (i, params::NAMES.len()));
+        }
+        // What PX4 says for what it does not have: a STATUSTEXT, no PARAM_VALUE.
+        a.handle(0.0, &read("NO_SUCH", -1), 1, 191, &est);
+        a.handle(0.0, &read("", 99), 1, 191, &est);
+        assert!(values(&mut a).is_empty());
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("[pm] unknown param: NO_SUCH")));
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("[pm] unknown param ID: 99")));
+        // Another component's request is not ours.
+        if let MavMessage::PARAM_REQUEST_READ(mut r) = read("COM_OF_LOSS_T", -1) {
+            r.target_component = 154;
+            a.handle(0.0, &MavMessage::PARAM_REQUEST_READ(r), 1, 191, &est);
+        }
+        assert!(values(&mut a).is_empty());
+        // ArduPilot's parameters are not emulated.
+        let mut ap = autopilot(AutopilotKind::Ardupilot);
+        ap.handle(0.0, &read("COM_OF_LOSS_T", -1), 1, 191, &est);
+        assert!(ap.out.is_empty());
+    }
+
+    #[test]
+    fn param_set_changes_the_failsafe() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let est = rest();
+        let set = |name: &str, v: f32, ty: MavParamType| {
+            let mut id = [0u8; 16];
+            id[..name.len()].copy_from_slice(name.as_bytes());
+            MavMessage::PARAM_SET(mavlink::dialects::common::PARAM_SET_DATA {
+                param_value: v,
+                target_system: 1,
+                target_component: 1,
+                param_id: id.into(),
+                param_type: ty,
+            })
+        };
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        a.handle(0.0, &set("COM_OF_LOSS_T", 0.3, real), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!((v[0].0.as_str(), v[0].1), ("COM_OF_LOSS_T", 0.3));
+        let hold = params::ParamValue::Int(params::COM_OBL_RC_ACT_HOLD).encode();
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        a.handle(0.0, &set("COM_OBL_RC_ACT", hold, int), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1.to_bits(), 5);
+        // A refused write is answered with the value in force.
+        a.handle(0.0, &set("COM_OF_LOSS_T", -5.0, real), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1, 0.3);
+        a.handle(0.0, &set("COM_OF_LOSS_T", 1.0, int), 1, 191, &est);
+        assert!(values(&mut a).is_empty(), "type mismatch: no PARAM_VALUE");
+        // Fly it: offboard, armed, then the stream stops; 0.3 s later the Hold failsafe acts.
+        a.on_setpoint(1.0, &sp(0.3, rates()));
+        a.handle(
+            1.0,
+            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        a.handle(
+            1.0,
+            &mavlink_map::arm_disarm(true, false, 1, 1),
+            1,
+            191,
+            &est,
+        );
+        assert!(a.armed);
+        a.control(1.25, 0.02, &est);
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
+        a.control(1.35, 0.02, &est);
+        assert_eq!(
+            a.mode,
+            FlightMode::Px4(Px4Mode::AutoLoiter),
+            "COM_OBL_RC_ACT 5"
+        );
     }
 
     #[test]

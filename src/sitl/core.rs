@@ -127,6 +127,7 @@ impl SitlCore {
             mass: vehicle.params().mass,
             gravity: vehicle.params().gravity,
             thrust_max: vehicle.thrust_max(),
+            hover_throttle,
         });
         let mut sensor_cfg = vehicle_file.sensors.clone();
         sensor_cfg.noise = cfg.faults.sensor_noise;

@@ -4,10 +4,11 @@
 //! PX4 profile answers an onboard controller as real PX4 does on its onboard link (UDP 14540),
 //! as a recording of real PX4 SIH shows (`../shared/data/px4_sih_offboard_link.jsonl.gz`):
 //! the same stream set and default rates, SET_MESSAGE_INTERVAL
-//! and REQUEST_MESSAGE, TIMESYNC, OFFBOARD on the first setpoint.
+//! and REQUEST_MESSAGE, TIMESYNC, the parameter protocol, OFFBOARD on the first setpoint.
 //!
 //! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
-//!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs).
+//!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs, parameters).
+//! - [`params`]: the PX4 parameters it answers for and how PX4 encodes them.
 //! - [`streams`]: which messages it streams, at what interval, and what clients change.
 //! - [`messages`]: the messages only the emulator builds (TIMESYNC, AUTOPILOT_VERSION, ...).
 //! - [`fc_control`]: the autopilot's own hold / land / attitude loops.
@@ -41,6 +42,7 @@ pub mod autopilot;
 pub mod core;
 pub mod fc_control;
 pub mod messages;
+pub mod params;
 pub mod scenario;
 pub mod server;
 mod settings;

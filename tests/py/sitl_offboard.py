@@ -2,7 +2,8 @@
 """Drive a running `quadpilot sitl` with pymavlink, an independent MAVLink implementation.
 
 Run by tests/sitl_pymavlink.rs with the emulator's address. Checks, against the PX4 profile in
-lockstep: heartbeat and PX4 custom-mode decoding; OFFBOARD refused without a setpoint stream
+lockstep: heartbeat and PX4 custom-mode decoding; AUTOPILOT_VERSION on MAV_CMD_REQUEST_MESSAGE
+and INT32 parameters encoded bytewise; OFFBOARD refused without a setpoint stream
 (COMMAND_ACK + STATUSTEXT) and accepted after one setpoint; arming refused (mode not suitable) then
 accepted; climb with thrust above hover and descent below; landing detected and auto-disarm;
 offboard loss -> AUTO.LAND failsafe with a STATUSTEXT; and a second connection acting as a
@@ -12,6 +13,7 @@ ground station sees the mode and armed changes. Exit 0 = pass, 1 = a check faile
 
 import argparse
 import os
+import struct
 import sys
 import time
 
@@ -148,6 +150,23 @@ def main():
     check(px4_mode(hb.custom_mode) == (4, 3), "boots in AUTO.LOITER (main 4, sub 3)")
     check(not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, "boots disarmed")
     check(c.m.flightmode == "LOITER", "pymavlink decodes the mode as %r" % c.m.flightmode)
+
+    # AUTOPILOT_VERSION on request, and INT32 parameters bytewise (what its capabilities say).
+    c.m.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                              M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+    av = c.recv(["AUTOPILOT_VERSION"])
+    check(av is not None, "AUTOPILOT_VERSION answers MAV_CMD_REQUEST_MESSAGE")
+    check(av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+          "capabilities say PARAM_ENCODE_BYTEWISE")
+    c.m.mav.param_request_read_send(1, 1, b"COM_OBL_RC_ACT", -1)
+    pv = c.recv(["PARAM_VALUE"], cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
+    check(pv is not None and pv.param_type == M.MAV_PARAM_TYPE_INT32, "COM_OBL_RC_ACT INT32")
+    as_int = struct.unpack("<i", struct.pack("<f", pv.param_value))[0]
+    check(as_int == 4, "COM_OBL_RC_ACT bytewise = 4 (Land), got %d" % as_int)
+    c.m.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
+    pv = c.recv(["PARAM_VALUE"], cond=lambda m: m.param_id == "COM_OF_LOSS_T")
+    check(pv is not None and pv.param_type == M.MAV_PARAM_TYPE_REAL32 and pv.param_value == 1.0,
+          "COM_OF_LOSS_T REAL32 1.0")
 
     # OFFBOARD without a setpoint stream is refused, with a reason.
     r = c.set_mode(6)
