@@ -1,13 +1,20 @@
 //! The emulated flight controller's state machine, as PX4 (or ArduCopter) behaves for the
-//! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life"
-//! (a setpoint stream faster than 2 Hz for 1 s before OFFBOARD or arming in it), offboard loss
-//! after COM_OF_LOSS_T leading to the configured failsafe, the land detector and auto-disarm,
-//! COMMAND_ACK for every command and STATUSTEXT for refusals and failsafes.
+//! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life",
+//! offboard loss after COM_OF_LOSS_T leading to the configured failsafe, the land detector and
+//! auto-disarm, COMMAND_ACK for every command, STATUSTEXT for refusals and failsafes, and (PX4)
+//! the parameter protocol over [`super::params`].
+//!
+//! Proof of life, as real PX4 behaves (the recording shows OFFBOARD accepted 0.3 s after the
+//! first setpoint): OFFBOARD, and arming in it, are accepted as soon as one setpoint arrived
+//! within the last `1 / offboard_min_rate_hz` (0.5 s: the stream is faster than 2 Hz) and
+//! within COM_OF_LOSS_T; no minimum streaming time. Once in OFFBOARD, the failsafe acts when no
+//! setpoint arrived for COM_OF_LOSS_T.
 //!
 //! Pure and synchronous: messages and simulated time in, messages and a motor [`Command`] out.
 //! The server does all I/O and decides when time moves.
 
 use super::fc_control::{FcControl, Horizontal, Vertical};
+use super::params::{self, Px4ParamTable, SetOutcome};
 use super::settings::{ArduPilotParams, LossAction, Px4Params};
 use super::vehicle::VehicleEvent;
 use crate::link::mavlink_map::{
@@ -16,7 +23,8 @@ use crate::link::mavlink_map::{
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{Command, QuadState};
 use mavlink::dialects::common::{
-    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState,
+    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState, PARAM_REQUEST_READ_DATA,
+    PARAM_SET_DATA,
 };
 
 /// Fixed facts of the emulated flight controller.
@@ -33,6 +41,8 @@ pub struct AutopilotConfig {
     pub mass: f64,
     pub gravity: f64,
     pub thrust_max: f64,
+    /// The emulated vehicle's hover throttle (PX4's MPC_THR_HOVER reads it).
+    pub hover_throttle: f64,
 }
 
 /// Parameters of one command, whichever message carried it.
@@ -51,7 +61,6 @@ pub struct Autopilot {
     /// Why the autopilot took over, while it still has.
     pub failsafe: Option<&'static str>,
     last_setpoint_t: Option<f64>,
-    stream_start_t: Option<f64>,
     target: Option<AttitudeTarget>,
     guided_timed_out: bool,
     contact_since: Option<f64>,
@@ -70,6 +79,7 @@ pub struct Autopilot {
     pub events: Vec<String>,
     /// Setpoints that could not be used (non-finite, broken quaternion).
     pub bad_setpoints: u64,
+    params: Px4ParamTable,
 }
 
 impl Autopilot {
@@ -79,6 +89,7 @@ impl Autopilot {
             AutopilotKind::Ardupilot => FlightMode::Copter(CopterMode::Stabilize),
         };
         let fc = FcControl::new(cfg.mass, cfg.gravity, cfg.thrust_max);
+        let params = Px4ParamTable::new(cfg.hover_throttle);
         Self {
             cfg,
             mode,
@@ -86,7 +97,6 @@ impl Autopilot {
             crashed: false,
             failsafe: None,
             last_setpoint_t: None,
-            stream_start_t: None,
             target: None,
             guided_timed_out: false,
             contact_since: Some(0.0),
@@ -102,6 +112,7 @@ impl Autopilot {
             out: Vec::with_capacity(16),
             events: Vec::new(),
             bad_setpoints: 0,
+            params,
         }
     }
 
@@ -153,15 +164,14 @@ impl Autopilot {
         )
     }
 
-    /// Is the offboard stream alive and old enough for OFFBOARD (PX4's proof of life)?
+    /// Is the offboard stream alive for OFFBOARD (PX4's proof of life: a setpoint within the
+    /// last `1 / offboard_min_rate_hz` and COM_OF_LOSS_T)?
     pub fn offboard_available(&self, t: f64) -> bool {
-        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
-        match (self.last_setpoint_t, self.stream_start_t) {
-            (Some(last), Some(start)) => {
-                t - last <= gap + 1e-9 && t - start >= self.cfg.px4.offboard_min_duration_s - 1e-9
-            }
-            _ => false,
-        }
+        let p = &self.cfg.px4;
+        let window = (1.0 / p.offboard_min_rate_hz).min(p.com_of_loss_t_s);
+        self.last_setpoint_t
+            .map(|last| t - last <= window + 1e-9)
+            .unwrap_or(false)
     }
 
     /// A SET_ATTITUDE_TARGET reaching the autopilot at `t` (after any injected delay).
@@ -179,11 +189,6 @@ impl Autopilot {
                 return;
             }
         };
-        let gap = 1.0 / self.cfg.px4.offboard_min_rate_hz;
-        match self.last_setpoint_t {
-            Some(last) if t - last <= gap + 1e-9 => {}
-            _ => self.stream_start_t = Some(t),
-        }
         self.last_setpoint_t = Some(t);
         let mut target = parsed;
         if target.throttle.is_none() {
@@ -226,11 +231,93 @@ impl Autopilot {
                 };
                 self.ack(MavCmd::MAV_CMD_DO_SET_MODE, result, src_sys, src_comp);
             }
+            // The parameter protocol, PX4 only (ArduPilot's parameters are not emulated).
+            MavMessage::PARAM_REQUEST_READ(r)
+                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+            {
+                self.param_read(r);
+            }
+            MavMessage::PARAM_REQUEST_LIST(r)
+                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+            {
+                for i in 0..params::NAMES.len() {
+                    if let Some(m) = self.params.param_value(i, &self.cfg.px4) {
+                        self.out.push(m);
+                    }
+                }
+            }
+            MavMessage::PARAM_SET(m)
+                if self.px4() && self.for_us(m.target_system, m.target_component) =>
+            {
+                self.param_set(m);
+            }
             _ => {}
         }
     }
 
-    fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
+    /// Addressed to this autopilot: its system (or broadcast) and its component (or all).
+    fn for_us(&self, sys: u8, comp: u8) -> bool {
+        (sys == self.cfg.system_id || sys == 0) && (comp == self.cfg.component_id || comp == 0)
+    }
+
+    /// PARAM_REQUEST_READ: by index when `param_index` >= 0, else by name; what PX4 says for
+    /// one it does not have (a STATUSTEXT, no PARAM_VALUE).
+    fn param_read(&mut self, r: &PARAM_REQUEST_READ_DATA) {
+        let index = if r.param_index >= 0 {
+            let i = r.param_index as usize;
+            if i >= params::NAMES.len() {
+                let msg = format!("[pm] unknown param ID: {}", r.param_index);
+                self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                return;
+            }
+            i
+        } else {
+            let name = params::name_of(&r.param_id);
+            match params::index_of(&name) {
+                Some(i) => i,
+                None => {
+                    let msg = format!("[pm] unknown param: {name}");
+                    self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                    return;
+                }
+            }
+        };
+        if let Some(m) = self.params.param_value(index, &self.cfg.px4) {
+            self.out.push(m);
+        }
+    }
+
+    /// PARAM_SET: taken when the emulator can fly the value, answered with the value in force;
+    /// an unknown name or a wrong type gets PX4's STATUSTEXT and no PARAM_VALUE.
+    fn param_set(&mut self, m: &PARAM_SET_DATA) {
+        let name = params::name_of(&m.param_id);
+        let outcome = self
+            .params
+            .set(&name, m.param_value, m.param_type, &mut self.cfg.px4);
+        let text = match outcome {
+            SetOutcome::Set => None,
+            SetOutcome::Refused(why) => {
+                self.events.push(format!("PARAM_SET refused: {why}"));
+                None
+            }
+            SetOutcome::TypeMismatch => Some(format!("[pm] param types mismatch param: {name}")),
+            SetOutcome::Unknown => Some(format!("[pm] unknown param: {name}")),
+        };
+        if let Some(t) = text {
+            self.text(MavSeverity::MAV_SEVERITY_INFO, &t);
+            return;
+        }
+        if let Some(i) = params::index_of(&name) {
+            let v = self.params.get(i, &self.cfg.px4);
+            self.events.push(format!("PARAM {name} = {v:?}"));
+            if let Some(msg) = self.params.param_value(i, &self.cfg.px4) {
+                self.out.push(msg);
+            }
+        }
+    }
+
+    /// COMMAND_ACK to (`sys`, `comp`), logged.
+    pub fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
         self.out
             .push(mavlink_map::command_ack(command, result, sys, comp));
         self.events
@@ -626,7 +713,9 @@ impl Autopilot {
 mod tests {
     use super::*;
     use crate::config::ProgramFile;
-    use mavlink::dialects::common::{AttitudeTargetTypemask, SET_ATTITUDE_TARGET_DATA};
+    use mavlink::dialects::common::{
+        AttitudeTargetTypemask, MavParamType, SET_ATTITUDE_TARGET_DATA,
+    };
 
     fn autopilot(kind: AutopilotKind) -> Autopilot {
         let sitl = ProgramFile::load_default().unwrap().sitl;
@@ -642,6 +731,7 @@ mod tests {
             mass: p.mass,
             gravity: p.gravity,
             thrust_max: p.thrust_max(),
+            hover_throttle: 0.173,
         })
     }
 
@@ -665,22 +755,166 @@ mod tests {
     }
 
     #[test]
-    fn proof_of_life_needs_more_than_2hz_for_1s() {
+    fn proof_of_life_is_one_recent_setpoint() {
         let mut a = autopilot(AutopilotKind::Px4);
-        // 1.67 Hz for 3 s: never enough.
-        for k in 0..6 {
-            a.on_setpoint(k as f64 * 0.6, &sp(0.0, rates()));
-            assert!(!a.offboard_available(k as f64 * 0.6));
+        assert!(!a.offboard_available(0.0), "no setpoint yet");
+        // One setpoint is enough, at once (no minimum streaming time).
+        a.on_setpoint(2.0, &sp(0.0, rates()));
+        assert!(a.offboard_available(2.0));
+        // Within the last 0.5 s (the stream is faster than 2 Hz), not after.
+        assert!(a.offboard_available(2.5));
+        assert!(!a.offboard_available(2.51));
+        // A COM_OF_LOSS_T shorter than 0.5 s narrows the window.
+        a.cfg.px4.com_of_loss_t_s = 0.2;
+        assert!(a.offboard_available(2.2));
+        assert!(!a.offboard_available(2.21));
+        let est = rest();
+        a.cfg.px4.com_of_loss_t_s = 1.0;
+        a.on_setpoint(3.0, &sp(0.0, rates()));
+        a.handle(
+            3.0,
+            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
+    }
+
+    fn read(name: &str, index: i16) -> MavMessage {
+        let mut id = [0u8; 16];
+        id[..name.len()].copy_from_slice(name.as_bytes());
+        MavMessage::PARAM_REQUEST_READ(mavlink::dialects::common::PARAM_REQUEST_READ_DATA {
+            param_index: index,
+            target_system: 1,
+            target_component: 1,
+            param_id: id.into(),
+        })
+    }
+
+    fn values(a: &mut Autopilot) -> Vec<(String, f32, MavParamType, u16, u16)> {
+        a.out
+            .drain(..)
+            .filter_map(|m| match m {
+                MavMessage::PARAM_VALUE(v) => Some((
+                    params::name_of(&v.param_id),
+                    v.param_value,
+                    v.param_type,
+                    v.param_index,
+                    v.param_count,
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn params_by_name_index_and_list() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let est = rest();
+        a.handle(0.0, &read("COM_OF_LOSS_T", -1), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v.len(), 1);
+        assert_eq!(v[0].0, "COM_OF_LOSS_T");
+        assert_eq!(v[0].1, 1.0);
+        assert_eq!(v[0].2, MavParamType::MAV_PARAM_TYPE_REAL32);
+        let idx = v[0].3;
+        a.handle(0.0, &read("", idx as i16), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].0, "COM_OF_LOSS_T", "the same by index");
+        a.handle(0.0, &read("COM_OBL_RC_ACT", -1), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v[0].2, MavParamType::MAV_PARAM_TYPE_INT32);
+        assert_eq!(v[0].1.to_bits(), 4, "Land, bytewise");
+        a.handle(0.0, &read("MPC_THR_HOVER", -1), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1, 0.173);
+        let list =
+            MavMessage::PARAM_REQUEST_LIST(mavlink::dialects::common::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            });
+        a.handle(0.0, &list, 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!(v.len(), params::NAMES.len());
+        for (i, p) in v.iter().enumerate() {
+            assert_eq!((p.3 as usize, p.4 as usize), (i, params::NAMES.len()));
         }
-        // 10 Hz: available once the unbroken stream is 1 s old.
-        let t0 = 4.0;
-        for k in 0..=10 {
-            let t = t0 + k as f64 * 0.1;
-            a.on_setpoint(t, &sp(0.0, rates()));
-            assert_eq!(a.offboard_available(t), k == 10, "k {k}");
+        // What PX4 says for what it does not have: a STATUSTEXT, no PARAM_VALUE.
+        a.handle(0.0, &read("NO_SUCH", -1), 1, 191, &est);
+        a.handle(0.0, &read("", 99), 1, 191, &est);
+        assert!(values(&mut a).is_empty());
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("[pm] unknown param: NO_SUCH")));
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("[pm] unknown param ID: 99")));
+        // Another component's request is not ours.
+        if let MavMessage::PARAM_REQUEST_READ(mut r) = read("COM_OF_LOSS_T", -1) {
+            r.target_component = 154;
+            a.handle(0.0, &MavMessage::PARAM_REQUEST_READ(r), 1, 191, &est);
         }
-        // and stale 0.5 s after the last setpoint.
-        assert!(!a.offboard_available(t0 + 1.0 + 0.6));
+        assert!(values(&mut a).is_empty());
+        // ArduPilot's parameters are not emulated.
+        let mut ap = autopilot(AutopilotKind::Ardupilot);
+        ap.handle(0.0, &read("COM_OF_LOSS_T", -1), 1, 191, &est);
+        assert!(ap.out.is_empty());
+    }
+
+    #[test]
+    fn param_set_changes_the_failsafe() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let est = rest();
+        let set = |name: &str, v: f32, ty: MavParamType| {
+            let mut id = [0u8; 16];
+            id[..name.len()].copy_from_slice(name.as_bytes());
+            MavMessage::PARAM_SET(mavlink::dialects::common::PARAM_SET_DATA {
+                param_value: v,
+                target_system: 1,
+                target_component: 1,
+                param_id: id.into(),
+                param_type: ty,
+            })
+        };
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        a.handle(0.0, &set("COM_OF_LOSS_T", 0.3, real), 1, 191, &est);
+        let v = values(&mut a);
+        assert_eq!((v[0].0.as_str(), v[0].1), ("COM_OF_LOSS_T", 0.3));
+        let hold = params::ParamValue::Int(params::COM_OBL_RC_ACT_HOLD).encode();
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        a.handle(0.0, &set("COM_OBL_RC_ACT", hold, int), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1.to_bits(), 5);
+        // A refused write is answered with the value in force.
+        a.handle(0.0, &set("COM_OF_LOSS_T", -5.0, real), 1, 191, &est);
+        assert_eq!(values(&mut a)[0].1, 0.3);
+        a.handle(0.0, &set("COM_OF_LOSS_T", 1.0, int), 1, 191, &est);
+        assert!(values(&mut a).is_empty(), "type mismatch: no PARAM_VALUE");
+        // Fly it: offboard, armed, then the stream stops; 0.3 s later the Hold failsafe acts.
+        a.on_setpoint(1.0, &sp(0.3, rates()));
+        a.handle(
+            1.0,
+            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            1,
+            191,
+            &est,
+        );
+        a.handle(
+            1.0,
+            &mavlink_map::arm_disarm(true, false, 1, 1),
+            1,
+            191,
+            &est,
+        );
+        assert!(a.armed);
+        a.control(1.25, 0.02, &est);
+        assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
+        a.control(1.35, 0.02, &est);
+        assert_eq!(
+            a.mode,
+            FlightMode::Px4(Px4Mode::AutoLoiter),
+            "COM_OBL_RC_ACT 5"
+        );
     }
 
     #[test]

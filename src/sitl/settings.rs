@@ -59,7 +59,8 @@ pub struct SitlConfig {
     pub vicon: ViconOutputConfig,
 }
 
-/// Telemetry rates, Hz of simulated time; 0 turns a stream off.
+/// Telemetry rates, Hz of simulated time; 0 turns a stream off (until a client's
+/// SET_MESSAGE_INTERVAL). The shipped values are PX4's onboard-link defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RatesConfig {
@@ -71,6 +72,11 @@ pub struct RatesConfig {
     pub local_position_ned_hz: f64,
     pub odometry_hz: f64,
     pub highres_imu_hz: f64,
+    pub timesync_hz: f64,
+    pub system_time_hz: f64,
+    pub battery_status_hz: f64,
+    pub estimator_status_hz: f64,
+    pub altitude_hz: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,7 +85,6 @@ pub struct Px4Params {
     pub com_of_loss_t_s: f64,
     pub offboard_loss_action: LossAction,
     pub offboard_min_rate_hz: f64,
-    pub offboard_min_duration_s: f64,
     pub com_disarm_land_s: f64,
     pub com_disarm_prflt_s: f64,
     pub land_speed_mps: f64,
@@ -186,6 +191,11 @@ impl Validate for SitlConfig {
             ("local_position_ned_hz", r.local_position_ned_hz),
             ("odometry_hz", r.odometry_hz),
             ("highres_imu_hz", r.highres_imu_hz),
+            ("timesync_hz", r.timesync_hz),
+            ("system_time_hz", r.system_time_hz),
+            ("battery_status_hz", r.battery_status_hz),
+            ("estimator_status_hz", r.estimator_status_hz),
+            ("altitude_hz", r.altitude_hz),
         ] {
             c.range(&p, k, v, 0.0, 1000.0);
         }
@@ -198,13 +208,6 @@ impl Validate for SitlConfig {
             x.offboard_min_rate_hz,
             0.1,
             100.0,
-        );
-        c.range(
-            &p,
-            "offboard_min_duration_s",
-            x.offboard_min_duration_s,
-            0.0,
-            10.0,
         );
         c.range(&p, "com_disarm_land_s", x.com_disarm_land_s, 0.0, 60.0);
         c.range(&p, "com_disarm_prflt_s", x.com_disarm_prflt_s, 0.0, 600.0);

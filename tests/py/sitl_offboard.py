@@ -2,8 +2,9 @@
 """Drive a running `quadpilot sitl` with pymavlink, an independent MAVLink implementation.
 
 Run by tests/sitl_pymavlink.rs with the emulator's address. Checks, against the PX4 profile in
-lockstep: heartbeat and PX4 custom-mode decoding; OFFBOARD refused without a setpoint stream
-(COMMAND_ACK + STATUSTEXT) and accepted with one; arming refused (mode not suitable) then
+lockstep: heartbeat and PX4 custom-mode decoding; AUTOPILOT_VERSION on MAV_CMD_REQUEST_MESSAGE
+and INT32 parameters encoded bytewise; OFFBOARD refused without a setpoint stream
+(COMMAND_ACK + STATUSTEXT) and accepted after one setpoint; arming refused (mode not suitable) then
 accepted; climb with thrust above hover and descent below; landing detected and auto-disarm;
 offboard loss -> AUTO.LAND failsafe with a STATUSTEXT; and a second connection acting as a
 ground station sees the mode and armed changes. Exit 0 = pass, 1 = a check failed, 77 = skipped
@@ -12,6 +13,7 @@ ground station sees the mode and armed changes. Exit 0 = pass, 1 = a check faile
 
 import argparse
 import os
+import struct
 import sys
 import time
 
@@ -149,6 +151,23 @@ def main():
     check(not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, "boots disarmed")
     check(c.m.flightmode == "LOITER", "pymavlink decodes the mode as %r" % c.m.flightmode)
 
+    # AUTOPILOT_VERSION on request, and INT32 parameters bytewise (what its capabilities say).
+    c.m.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                              M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+    av = c.recv(["AUTOPILOT_VERSION"])
+    check(av is not None, "AUTOPILOT_VERSION answers MAV_CMD_REQUEST_MESSAGE")
+    check(av.capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+          "capabilities say PARAM_ENCODE_BYTEWISE")
+    c.m.mav.param_request_read_send(1, 1, b"COM_OBL_RC_ACT", -1)
+    pv = c.recv(["PARAM_VALUE"], cond=lambda m: m.param_id == "COM_OBL_RC_ACT")
+    check(pv is not None and pv.param_type == M.MAV_PARAM_TYPE_INT32, "COM_OBL_RC_ACT INT32")
+    as_int = struct.unpack("<i", struct.pack("<f", pv.param_value))[0]
+    check(as_int == 4, "COM_OBL_RC_ACT bytewise = 4 (Land), got %d" % as_int)
+    c.m.mav.param_request_read_send(1, 1, b"COM_OF_LOSS_T", -1)
+    pv = c.recv(["PARAM_VALUE"], cond=lambda m: m.param_id == "COM_OF_LOSS_T")
+    check(pv is not None and pv.param_type == M.MAV_PARAM_TYPE_REAL32 and pv.param_value == 1.0,
+          "COM_OF_LOSS_T REAL32 1.0")
+
     # OFFBOARD without a setpoint stream is refused, with a reason.
     r = c.set_mode(6)
     check(r == M.MAV_RESULT_TEMPORARILY_REJECTED, "OFFBOARD refused without a stream")
@@ -159,14 +178,12 @@ def main():
     check(c.arm(True) == M.MAV_RESULT_TEMPORARILY_REJECTED, "arming refused in AUTO.LAND")
     check(c.wait_text("Arming denied"), "STATUSTEXT says why arming was refused")
 
-    # Stream setpoints for > 1 s of simulated time, then OFFBOARD and arm are accepted.
+    # One setpoint is enough for OFFBOARD, as on real PX4 (no minimum streaming time); then
+    # stream on and arm.
+    c.step(0.0)
+    check(c.set_mode(6) == M.MAV_RESULT_ACCEPTED, "OFFBOARD accepted after one setpoint")
     for _ in range(30):
         c.step(0.0)
-    r = c.set_mode(6)
-    check(r == M.MAV_RESULT_TEMPORARILY_REJECTED, "OFFBOARD still refused after 0.6 s of stream")
-    for _ in range(30):
-        c.step(0.0)
-    check(c.set_mode(6) == M.MAV_RESULT_ACCEPTED, "OFFBOARD accepted with a 1.2 s stream")
     c.step(0.0)
     check(c.arm(True) == M.MAV_RESULT_ACCEPTED, "arming accepted in OFFBOARD with a stream")
     hb = c.recv(["HEARTBEAT"], cond=lambda m: m.autopilot == M.MAV_AUTOPILOT_PX4
