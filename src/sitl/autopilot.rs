@@ -23,8 +23,8 @@ use crate::link::mavlink_map::{
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{Command, QuadState};
 use mavlink::dialects::common::{
-    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState, PARAM_REQUEST_READ_DATA,
-    PARAM_SET_DATA,
+    MavCmd, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
+    PARAM_REQUEST_READ_DATA, PARAM_SET_DATA,
 };
 
 /// Fixed facts of the emulated flight controller.
@@ -131,8 +131,16 @@ impl Autopilot {
         self.events.push(format!("STATUSTEXT {severity:?}: {text}"));
     }
 
+    /// HEARTBEAT. PX4 sets no base-mode flag but CUSTOM_MODE_ENABLED (and SAFETY_ARMED) in
+    /// OFFBOARD (the recording: 1 disarmed, 129 armed), unlike the AUTO modes' 29.
     pub fn heartbeat(&self) -> MavMessage {
-        mavlink_map::heartbeat(self.mode, self.armed, self.system_status())
+        let mut hb = mavlink_map::heartbeat(self.mode, self.armed, self.system_status());
+        if let (MavMessage::HEARTBEAT(h), FlightMode::Px4(Px4Mode::Offboard)) = (&mut hb, self.mode)
+        {
+            h.base_mode &= MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        hb
     }
 
     pub fn system_status(&self) -> MavState {
@@ -779,6 +787,23 @@ mod tests {
             &est,
         );
         assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
+    }
+
+    #[test]
+    fn px4_offboard_heartbeat_sets_only_custom_and_armed() {
+        let mut a = autopilot(AutopilotKind::Px4);
+        let base = |a: &Autopilot| match a.heartbeat() {
+            MavMessage::HEARTBEAT(h) => h.base_mode.bits(),
+            _ => unreachable!(),
+        };
+        // The recording: AUTO.LOITER 29, OFFBOARD 1, OFFBOARD armed 129.
+        assert_eq!(base(&a), 29);
+        a.mode = FlightMode::Px4(Px4Mode::Offboard);
+        assert_eq!(base(&a), 1);
+        a.armed = true;
+        assert_eq!(base(&a), 129);
+        a.mode = FlightMode::Px4(Px4Mode::AutoLand);
+        assert_eq!(base(&a), 157);
     }
 
     fn read(name: &str, index: i16) -> MavMessage {
