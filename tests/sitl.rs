@@ -527,11 +527,16 @@ fn vicon_stream_matches_the_state_telemetry() {
     l.steps(60, h + 0.03);
     let p_ned = l.local();
     let mut last = None;
+    let mut frames = Vec::new();
     let mut buf = [0u8; 2048];
     let end = Instant::now() + WAIT;
     while Instant::now() < end {
         match rx.recv(&mut buf) {
-            Ok(n) => last = Some(vicon::decode(&buf[..n]).expect("valid Vicon packet")),
+            Ok(n) => {
+                let pkt = vicon::decode(&buf[..n]).expect("valid Vicon packet");
+                frames.push(pkt.frame_number);
+                last = Some(pkt);
+            }
             Err(_) => {
                 if last.is_some() {
                     break;
@@ -549,6 +554,13 @@ fn vicon_stream_matches_the_state_telemetry() {
     );
     assert!(p.z > 0.3);
     assert!(pkt.frame_number > 10);
+    // 100 Hz frames, one packet per 20 ms lockstep step: the numbers count camera frames, so
+    // they advance by two (the daemon times its derivatives by them).
+    let steps: Vec<u32> = frames.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        steps.len() > 20 && steps.iter().all(|d| *d == 2),
+        "{steps:?}"
+    );
 }
 
 #[test]

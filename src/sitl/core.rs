@@ -490,7 +490,15 @@ impl SitlCore {
         let s = self.vehicle.state();
         let obj = ViconObject::from_pose_enu_flu(&v.object, &s.p, &s.q, v.world);
         let mut buf = Vec::with_capacity(80);
-        self.vicon_frame = self.vicon_frame.wrapping_add(1);
+        // Frame numbers count camera frames in time (1 at t = 0): a frame the step skipped
+        // (lockstep's 20 ms steps under a 100 Hz stream) is a gap in the numbers, so a receiver
+        // that times derivatives by frame numbers, as the daemon does, sees the true interval.
+        let frame = ((self.t * v.rate_hz).round() as u64 % u32::MAX as u64) as u32 + 1;
+        self.vicon_frame = if frame > self.vicon_frame {
+            frame
+        } else {
+            self.vicon_frame.wrapping_add(1)
+        };
         if vicon::encode(self.vicon_frame, &[obj], &mut buf).is_ok() {
             out.vicon = Some(buf);
         }
