@@ -2,8 +2,8 @@
 //! tested without a drone. It acts as PX4 (or, with `--profile ardupilot`, ArduCopter) does for
 //! the offboard subset, flying the shared `physics::Quadrotor` of `config/quadrotor.toml`. The
 //! PX4 profile answers an onboard controller as real PX4 does on its onboard link (UDP 14540),
-//! as a recording of real PX4 SIH shows (`../shared/data/px4_sih_offboard_link.jsonl.gz`):
-//! the same stream set and default rates, SET_MESSAGE_INTERVAL
+//! checked against a recording of real PX4 SIH (`../shared/data/px4_sih_offboard_link.jsonl.gz`,
+//! `tests/sitl_px4_recording.rs`): the same stream set and default rates, SET_MESSAGE_INTERVAL
 //! and REQUEST_MESSAGE, TIMESYNC, the parameter protocol, OFFBOARD on the first setpoint.
 //!
 //! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
