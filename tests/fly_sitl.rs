@@ -188,6 +188,50 @@ fn a_policy_for_another_vehicle_is_refused_before_anything_flies() {
 }
 
 #[test]
+fn the_daemon_asks_for_its_streams_and_gets_them_at_its_rate() {
+    // Real time against the emulated PX4, whose ODOMETRY runs at PX4's 30 Hz until asked.
+    let f = Flight::new("streams-asked");
+    f.set("fly.trigger", "\"clock\"");
+    let o = f.run(&["--realtime"], &[], LIMIT);
+    assert_clean_hover(&o);
+    o.assert_event("SET_MESSAGE_INTERVAL ODOMETRY: accepted");
+    o.assert_event("SET_MESSAGE_INTERVAL HIGHRES_IMU: accepted");
+    let ready = o.log.events_containing("ODOMETRY: asked 50 Hz (accepted),");
+    let hz: f64 = ready
+        .first()
+        .and_then(|e| e.1.split(", ").nth(1))
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no measured rate in {ready:?}\n{}", o.context()));
+    assert!((hz - 50.0).abs() < 3.0, "ODOMETRY measured at {hz} Hz");
+    o.assert_event("timesync: autopilot clock = ours");
+}
+
+#[test]
+fn a_stream_under_its_minimum_rate_refuses_to_arm_naming_it() {
+    // The daemon asks for nothing: the emulated PX4 streams ODOMETRY at its default 30 Hz,
+    // under the 40 Hz minimum.
+    let f = Flight::new("streams-short");
+    f.set("fly.trigger", "\"clock\"")
+        .set("link.streams.request", "false")
+        .set("link.streams.wait_s", "2.0");
+    let o = f.run(&["--realtime"], &[], LIMIT);
+    assert!(!o.ok, "{}", o.context());
+    assert!(
+        o.fly_out.contains("not arming: ODOMETRY runs at")
+            && o.fly_out.contains("min_rate_hz")
+            && o.fly_out.contains("MAV_<n>_RATE"),
+        "names the stream, its rate and the parameter:\n{}",
+        o.fly_out
+    );
+    assert!(
+        o.truth.last("armed") != Some(1.0) && !o.event("arm: accepted"),
+        "never armed\n{}",
+        o.context()
+    );
+}
+
+#[test]
 fn a_link_port_in_use_exits_at_once_naming_it() {
     let f = Flight::new("port-in-use");
     let _taken = std::net::UdpSocket::bind(("127.0.0.1", f.daemon_port)).expect("take the port");

@@ -26,7 +26,7 @@ fn mavsdk_arms_flies_offboard_and_lands_the_emulated_px4() {
         .map(|a| a.port())
         .expect("a free UDP port");
     let peer = format!("127.0.0.1:{port}");
-    let sitl = harness::Sitl::start("mavsdk", &["--realtime", "--peers", &peer]);
+    let sitl = harness::Sitl::start("mavsdk", &["--realtime", "--peer", &peer]);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/mavsdk_offboard.py");
     let climb = format!("{:.3}", sitl.hover * 1.45);
     let descend = format!("{:.3}", sitl.hover * 0.85);

@@ -72,6 +72,8 @@ pub struct SitlCore {
     rng_up: StdRng,
     rng_down: StdRng,
     rng_wall: StdRng,
+    /// Downlink jitter's own stream, so a jitter setting shifts no other draw.
+    rng_jitter: StdRng,
     uplink: VecDeque<(f64, SET_ATTITUDE_TARGET_DATA)>,
     downlink: VecDeque<(f64, MavMessage)>,
     vehicle_events: Vec<VehicleEvent>,
@@ -151,6 +153,7 @@ impl SitlCore {
             rng_up: StdRng::seed_from_u64(seed ^ 0x5550),
             rng_down: StdRng::seed_from_u64(seed ^ 0x444f_574e),
             rng_wall: StdRng::seed_from_u64(seed ^ 0x5741_4c4c),
+            rng_jitter: StdRng::seed_from_u64(seed ^ 0x4a49_5454),
             uplink: VecDeque::with_capacity(64),
             downlink: VecDeque::with_capacity(256),
             vehicle_events: Vec::with_capacity(8),
@@ -200,6 +203,10 @@ impl SitlCore {
             self.stats.setpoints += 1;
             if lost {
                 self.stats.dropped_uplink += 1;
+            } else if self.cfg.faults.delay_uplink_s <= 0.0 && self.uplink.is_empty() {
+                // Taken in the order it arrived, as PX4 does: a mode request right behind the
+                // first setpoint (MAVSDK's offboard.start()) finds the stream alive.
+                self.autopilot.on_setpoint(self.t, sp);
             } else {
                 self.uplink
                     .push_back((self.t + self.cfg.faults.delay_uplink_s, sp.clone()));
@@ -437,6 +444,7 @@ impl SitlCore {
         let t = self.t;
         let est = crate::physics::QuadState { t, ..self.est };
         let delay = self.cfg.faults.delay_downlink_s;
+        let jitter = self.cfg.faults.jitter_downlink_s;
         // Everything the autopilot announced during the step goes first.
         let announced: Vec<MavMessage> = self.autopilot.out.drain(..).collect();
         for m in announced {
@@ -447,8 +455,17 @@ impl SitlCore {
         self.streams.due(t, lockstep, &mut due);
         for &kind in &due {
             let msg = self.build(kind, &est);
-            if kind.is_state() && delay > 0.0 {
-                self.downlink.push_back((t + delay, msg));
+            if kind.is_state() && (delay > 0.0 || jitter > 0.0) {
+                // Jitter as a queue makes it: each sample a random extra delay, never
+                // overtaking the one before (a late datagram holds back those behind it).
+                let extra = if jitter > 0.0 {
+                    self.rng_jitter.random::<f64>() * jitter
+                } else {
+                    0.0
+                };
+                let after = self.downlink.back().map_or(f64::NEG_INFINITY, |(r, _)| *r);
+                self.downlink
+                    .push_back(((t + delay + extra).max(after), msg));
             } else {
                 self.send_down(msg, out);
             }

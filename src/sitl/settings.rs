@@ -123,6 +123,8 @@ pub struct FaultConfig {
     pub loss_downlink: f64,
     pub delay_uplink_s: f64,
     pub delay_downlink_s: f64,
+    /// A further random delay on state telemetry, uniform in 0 ..= this, s (order kept).
+    pub jitter_downlink_s: f64,
     pub sensor_noise: bool,
     pub mass_scale: f64,
     pub thrust_scale: f64,
@@ -237,6 +239,7 @@ impl Validate for SitlConfig {
         c.range(&p, "loss_downlink", f.loss_downlink, 0.0, 1.0);
         c.range(&p, "delay_uplink_s", f.delay_uplink_s, 0.0, 2.0);
         c.range(&p, "delay_downlink_s", f.delay_downlink_s, 0.0, 2.0);
+        c.range(&p, "jitter_downlink_s", f.jitter_downlink_s, 0.0, 2.0);
         c.range(&p, "mass_scale", f.mass_scale, 0.2, 5.0);
         c.range(&p, "thrust_scale", f.thrust_scale, 0.2, 5.0);
         c.range(&p, "inertia_scale", f.inertia_scale, 0.2, 5.0);

@@ -20,18 +20,17 @@ pub struct Sitl {
 }
 
 impl Sitl {
-    /// Start with `args` added to `--bind 127.0.0.1:0 --no-peers` (and `--vicon off` unless
-    /// `args` names a Vicon target).
+    /// Start with `args` added to `--bind 127.0.0.1:0 --no-peers` (no `--no-peers` when `args`
+    /// names `--peer`; `--vicon off` unless `args` names a Vicon target).
     pub fn start(name: &str, args: &[&str]) -> Self {
         let stderr_path = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}.stderr"));
         let stderr = std::fs::File::create(&stderr_path).expect("stderr file");
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_quadpilot"));
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR")).args([
-            "sitl",
-            "--bind",
-            "127.0.0.1:0",
-            "--no-peers",
-        ]);
+        cmd.current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["sitl", "--bind", "127.0.0.1:0"]);
+        if !args.contains(&"--peer") {
+            cmd.arg("--no-peers");
+        }
         if !args.contains(&"--vicon") {
             cmd.args(["--vicon", "off"]);
         }
