@@ -272,14 +272,7 @@ impl Client {
                 return;
             }
             if now >= self.next_heartbeat {
-                self.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-                    custom_mode: 0,
-                    mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-                    autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-                    base_mode: MavModeFlag::empty(),
-                    system_status: MavState::MAV_STATE_ACTIVE,
-                    mavlink_version: 3,
-                }));
+                self.send(&quadpilot::link::mavlink_map::onboard_heartbeat());
                 self.next_heartbeat = now + 1.0;
             }
             if let Some(thrust) = self.streaming {
