@@ -362,7 +362,9 @@ impl FlightMode {
             FlightMode::Px4(m) => match m {
                 Px4Mode::Manual | Px4Mode::Acro => custom | manual,
                 Px4Mode::Stabilized | Px4Mode::Altctl | Px4Mode::Posctl => custom | manual | stab,
-                Px4Mode::Other { .. } => custom,
+                // The recording of real PX4: OFFBOARD sets only CUSTOM_MODE_ENABLED (1, and 129
+                // armed), unlike the AUTO modes' 29.
+                Px4Mode::Offboard | Px4Mode::Other { .. } => custom,
                 _ => custom | auto | stab | guided,
             },
             FlightMode::Copter(m) => match m {

@@ -23,8 +23,8 @@ use crate::link::mavlink_map::{
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{Command, QuadState};
 use mavlink::dialects::common::{
-    MavCmd, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState,
-    PARAM_REQUEST_READ_DATA, PARAM_SET_DATA,
+    MavCmd, MavLandedState, MavMessage, MavResult, MavSeverity, MavState, PARAM_REQUEST_READ_DATA,
+    PARAM_SET_DATA,
 };
 
 /// Fixed facts of the emulated flight controller.
@@ -131,16 +131,9 @@ impl Autopilot {
         self.events.push(format!("STATUSTEXT {severity:?}: {text}"));
     }
 
-    /// HEARTBEAT. PX4 sets no base-mode flag but CUSTOM_MODE_ENABLED (and SAFETY_ARMED) in
-    /// OFFBOARD (the recording: 1 disarmed, 129 armed), unlike the AUTO modes' 29.
+    /// HEARTBEAT, through the shared mapping (which carries PX4's base-mode flags per mode).
     pub fn heartbeat(&self) -> MavMessage {
-        let mut hb = mavlink_map::heartbeat(self.mode, self.armed, self.system_status());
-        if let (MavMessage::HEARTBEAT(h), FlightMode::Px4(Px4Mode::Offboard)) = (&mut hb, self.mode)
-        {
-            h.base_mode &= MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
-        }
-        hb
+        mavlink_map::heartbeat(self.mode, self.armed, self.system_status())
     }
 
     pub fn system_status(&self) -> MavState {

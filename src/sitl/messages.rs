@@ -3,6 +3,7 @@
 //! requests and answers, AUTOPILOT_VERSION, BATTERY_STATUS, ESTIMATOR_STATUS, ALTITUDE,
 //! MESSAGE_INTERVAL. The state messages both sides share live in `link::mavlink_map`.
 
+use crate::link::mavlink_map;
 use crate::physics::QuadState;
 use mavlink::dialects::common::*;
 
@@ -67,26 +68,14 @@ pub fn time_ns(t: f64) -> i64 {
 
 /// PX4's own TIMESYNC request (10 Hz): tc1 = 0, ts1 = its time, ns, to everyone.
 pub fn timesync_request(t: f64) -> MavMessage {
-    MavMessage::TIMESYNC(TIMESYNC_DATA {
-        tc1: 0,
-        ts1: time_ns(t),
-        target_system: 0,
-        target_component: 0,
-    })
+    mavlink_map::timesync(0, time_ns(t), 0, 0)
 }
 
 /// The answer to a client's TIMESYNC request (tc1 = 0): tc1 = the emulator's time, ns, ts1
 /// echoed, addressed to the requester. `None` for a message that is not a request (an answer
 /// to the emulator's own requests: nothing to synchronise here).
 pub fn timesync_answer(req: &TIMESYNC_DATA, t: f64, sys: u8, comp: u8) -> Option<MavMessage> {
-    (req.tc1 == 0).then(|| {
-        MavMessage::TIMESYNC(TIMESYNC_DATA {
-            tc1: time_ns(t),
-            ts1: req.ts1,
-            target_system: sys,
-            target_component: comp,
-        })
-    })
+    (req.tc1 == 0).then(|| mavlink_map::timesync(time_ns(t), req.ts1, sys, comp))
 }
 
 /// MESSAGE_INTERVAL (answer to MAV_CMD_GET_MESSAGE_INTERVAL): -1 = off, 0 = no such stream.
