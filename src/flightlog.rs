@@ -17,8 +17,9 @@ use std::time::{Duration, Instant};
 
 /// Widest observation logged: shared (19) + the longest task observation (24).
 pub const MAX_OBS: usize = 43;
-/// Longest event text kept (longer texts are cut at a character boundary).
-pub const EVENT_TEXT: usize = 160;
+/// Longest event text kept (longer texts are cut at a character boundary): room for the
+/// connect diagnostics, which name every stream, its rate and the parameter to change.
+pub const EVENT_TEXT: usize = 1024;
 
 /// One control tick, as the loop saw and decided it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,7 +103,7 @@ impl TickRecord {
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub struct EventText {
     bytes: [u8; EVENT_TEXT],
-    len: u8,
+    len: u16,
 }
 
 impl EventText {
@@ -135,7 +136,7 @@ impl std::fmt::Write for EventText {
         }
         let at = self.len as usize;
         self.bytes[at..at + end].copy_from_slice(&s.as_bytes()[..end]);
-        self.len += end as u8;
+        self.len += end as u16;
         Ok(())
     }
 }

@@ -85,6 +85,129 @@ fn ardupilot_profile_takeoff_hover_land() {
     o.assert_event("GUIDED_NOGPS");
 }
 
+/// An ArduPilot flight in lockstep against `quadpilot sitl --profile ardupilot`.
+fn ardupilot_flight(name: &str) -> Flight {
+    let f = Flight::new(name);
+    f.set("link.autopilot", "\"ardupilot\"");
+    f
+}
+
+const ARDUPILOT: [&str; 3] = ["--lockstep", "--profile", "ardupilot"];
+
+#[test]
+fn ardupilot_waits_for_its_ekf_saying_what_it_lacks() {
+    // ArduCopter streams nothing until asked and no LOCAL_POSITION_NED before its EKF has a
+    // position (its SITL: 40 s; here 20 s of simulated time).
+    let f = ardupilot_flight("ardupilot-ekf-wait");
+    f.set("link.streams.report_s", "0.5");
+    f.cfg
+        .set("quadpilot.toml", "sitl.ardupilot.ekf_position_s", "20.0");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert_clean_hover(&o);
+    for asked in [
+        "LOCAL_POSITION_NED",
+        "ATTITUDE_QUATERNION",
+        "HIGHRES_IMU",
+        "SYS_STATUS",
+    ] {
+        o.assert_event(&format!("asking for {asked} at"));
+    }
+    let waiting = o
+        .log
+        .events_containing("LOCAL_POSITION_NED: asked 50 Hz (accepted), nothing received yet");
+    assert!(!waiting.is_empty(), "{}", o.context());
+    let (_, line) = &waiting[waiting.len() - 1];
+    assert!(
+        line.contains("ATTITUDE_QUATERNION: asked 50 Hz (accepted), ")
+            && !line.contains("ATTITUDE_QUATERNION: asked 50 Hz (accepted), nothing")
+            && line.contains("estimator: AHRS healthy (SYS_STATUS), last said \"EKF3 IMU0 tilt alignment complete\""),
+        "{line}"
+    );
+    o.assert_event("EKF3 IMU0 is using GPS");
+    o.assert_event("state streams ready");
+}
+
+#[test]
+fn ardupilot_arming_refused_until_its_ekf_aligns_is_asked_again() {
+    let f = ardupilot_flight("ardupilot-prearm");
+    f.cfg
+        .set("quadpilot.toml", "sitl.ardupilot.arming_ready_s", "12.0");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert_clean_hover(&o);
+    o.assert_event("Arm: AHRS: EKF3 still initialising");
+    o.assert_event("arming refused; asking again");
+    o.assert_event("arm: accepted");
+}
+
+#[test]
+fn ardupilot_short_disarm_delay_still_takes_off_from_the_arm_ack() {
+    // DISARM_DELAY 1 s, the shortest ArduCopter has: thrust follows the arm's COMMAND_ACK, not
+    // its HEARTBEAT up to a second later.
+    let f = ardupilot_flight("ardupilot-disarm-delay");
+    f.cfg
+        .set("quadpilot.toml", "sitl.ardupilot.disarm_delay_s", "1.0");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert_clean_hover(&o);
+    assert!(
+        !o.event("disarmed the vehicle on the ground"),
+        "{}",
+        o.context()
+    );
+}
+
+#[test]
+fn ardupilot_auto_disarm_of_a_vehicle_that_cannot_lift_is_bounded() {
+    // Thrust for a fifth of the weight it flies: it never leaves the ground, ArduCopter
+    // disarms it after DISARM_DELAY, the daemon arms again twice, then stops, naming why.
+    let f = ardupilot_flight("ardupilot-cannot-lift");
+    f.cfg
+        .set("quadpilot.toml", "sitl.ardupilot.disarm_delay_s", "1.0")
+        .set("quadpilot.toml", "sitl.faults.thrust_scale", "0.2");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert!(!o.ok, "{}", o.context());
+    o.assert_event("before lift-off (ArduPilot DISARM_DELAY); arming again (1 of 2)");
+    o.assert_event("arming again (2 of 2)");
+    o.assert_event("kept disarming the vehicle on the ground");
+    assert!(o.landed_and_disarmed(), "{}", o.context());
+}
+
+#[test]
+fn ardupilot_guided_mode_flies_too() {
+    let f = ardupilot_flight("ardupilot-guided");
+    f.set("fly.ardupilot_mode", "\"guided\"");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert_clean_hover(&o);
+    o.assert_event("requesting GUIDED");
+    assert!(!o.event("GUIDED_NOGPS"), "{}", o.context());
+}
+
+#[test]
+fn ardupilot_without_set_message_interval_falls_back_and_names_what_is_missing() {
+    // Firmware before 4.0: SET_MESSAGE_INTERVAL unsupported. LOCAL_POSITION_NED comes by its
+    // stream group (REQUEST_DATA_STREAM POSITION); ATTITUDE_QUATERNION is in no group.
+    let f = ardupilot_flight("ardupilot-old-firmware");
+    f.set("link.streams.estimate_wait_s", "3.0");
+    f.cfg
+        .set("quadpilot.toml", "sitl.ardupilot.message_interval", "false");
+    let o = f.run(&ARDUPILOT, &[], LIMIT);
+    assert!(!o.ok, "{}", o.context());
+    o.assert_event(
+        "LOCAL_POSITION_NED: SET_MESSAGE_INTERVAL not honoured; asking with REQUEST_DATA_STREAM",
+    );
+    assert!(
+        o.sitl_out
+            .contains("REQUEST_DATA_STREAM MAV_DATA_STREAM_POSITION at 50 Hz"),
+        "{}",
+        o.context()
+    );
+    let short = o
+        .log
+        .events_containing("not arming: no ATTITUDE_QUATERNION at all");
+    assert!(!short.is_empty(), "{}", o.context());
+    assert!(short[0].1.contains("in no stream group"), "{}", short[0].1);
+    assert!(!o.event("arm: accepted"), "{}", o.context());
+}
+
 #[test]
 fn wrong_autopilot_kind_is_refused_by_name() {
     let f = Flight::new("wrong-stack");

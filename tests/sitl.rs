@@ -379,10 +379,56 @@ fn ardupilot_profile_guided_nogps_and_thrust_semantics() {
     let hb = l.heartbeat(WAIT, |_| true).expect("heartbeat");
     assert_eq!(hb.autopilot, MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA);
     assert_eq!(hb.custom_mode, 0, "STABILIZE");
+    // Nothing but HEARTBEAT until asked (ArduPilot on a serial port with 0 stream rates).
+    l.recv_until(Duration::from_millis(1500), |_| false);
+    let unasked: Vec<String> = l
+        .log
+        .iter()
+        .filter(|m| !matches!(m, MavMessage::HEARTBEAT(_)))
+        .map(|m| format!("{m:?}").chars().take(40).collect())
+        .collect();
+    assert!(unasked.is_empty(), "sent unasked: {unasked:?}");
     let guided = FlightMode::Copter(CopterMode::GuidedNoGps);
-    // ArduCopter needs no stream to enter GUIDED_NOGPS or to arm in it.
+    // ArduCopter needs no stream to enter GUIDED_NOGPS, but arms only once its EKF aligned.
     assert_eq!(l.set_mode(guided), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(l.arm(true, false), MavResult::MAV_RESULT_FAILED);
+    assert!(l.has_text("Arm: AHRS: EKF3 still initialising", WAIT));
+    // No ODOMETRY in ArduPilot; LOCAL_POSITION_NED by interval, ATTITUDE by its group.
+    let interval =
+        |id: u32| MavMessage::COMMAND_LONG(mavlink_map::set_message_interval(id, 50.0, 1, 1));
+    assert_eq!(
+        l.command(interval(ODOMETRY_DATA::ID)),
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert!(l.has_text("No ap_message for mavlink id (331)", WAIT));
+    assert_eq!(
+        l.command(interval(LOCAL_POSITION_NED_DATA::ID)),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    #[allow(deprecated)]
+    l.send(&mavlink_map::request_data_stream(
+        MavDataStream::MAV_DATA_STREAM_EXTRA1,
+        10.0,
+        1,
+        1,
+    ));
+    // Boot: 1 s to the EKF's alignment, 2 s to its position (the shipped [sitl.ardupilot]).
+    l.steps(40, 0.0);
+    assert!(l.last_local.is_none(), "no position before the EKF has one");
+    assert!(l.last_att.is_some(), "EXTRA1 carries ATTITUDE");
+    l.steps(15, 0.0);
     assert_eq!(l.arm(true, false), MavResult::MAV_RESULT_ACCEPTED);
+    l.steps(60, 0.0);
+    assert!(l.has_text("EKF3 IMU0 is using GPS", WAIT), "{:?}", l.texts);
+    let n_local = l
+        .log
+        .iter()
+        .filter(|m| matches!(m, MavMessage::LOCAL_POSITION_NED(_)))
+        .count();
+    assert!(
+        (12..=20).contains(&n_local),
+        "{n_local} LOCAL_POSITION_NED in ~0.3 s at 50 Hz"
+    );
     let hb = l
         .heartbeat(WAIT, |h| {
             h.base_mode
@@ -439,6 +485,16 @@ fn ardupilot_without_guid_options_bit_3_reads_thrust_as_climb_rate() {
         l.set_mode(FlightMode::Copter(CopterMode::Guided)),
         MavResult::MAV_RESULT_ACCEPTED
     );
+    assert_eq!(
+        l.command(MavMessage::COMMAND_LONG(mavlink_map::set_message_interval(
+            LOCAL_POSITION_NED_DATA::ID,
+            50.0,
+            1,
+            1
+        ))),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    l.steps(150, 0.0);
     assert_eq!(l.arm(true, false), MavResult::MAV_RESULT_ACCEPTED);
     // 0.8 -> climb at (0.8 - 0.5) * 2 * 2.5 = 1.5 m/s.
     l.steps(150, 0.8);

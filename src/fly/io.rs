@@ -197,6 +197,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     MavMessage::STATUSTEXT(st) => {
                         let text = statustext_str(st);
                         commander.on_statustext(&text, t);
+                        if f.header.system_id == target.0 as u32 {
+                            s.streams.on_statustext(&text, t);
+                        }
                         tracing::info!("autopilot says: {text}");
                         e.log.event(&format!("autopilot ({:?}): {text}", st.severity));
                     }
@@ -208,6 +211,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                     msg => {
                         if f.header.system_id == target.0 as u32 {
+                            if let MavMessage::SYS_STATUS(st) = msg {
+                                s.streams.on_sys_status(st);
+                            }
                             s.streams.on_message(msg, t);
                         }
                         if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
@@ -349,7 +355,7 @@ fn finished(
 ) {
     let text = o.describe();
     // SET_MESSAGE_INTERVAL outcomes belong to the stream monitor, not to the handshake.
-    if monitor.streams.iter().any(|s| s.name == o.label()) {
+    if monitor.owns(o.label()) {
         let ack = match o {
             Outcome::Accepted { .. } => streams::Ack::Accepted,
             Outcome::Refused { result, .. } => streams::Ack::Refused(*result),

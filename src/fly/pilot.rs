@@ -23,7 +23,7 @@ use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controlle
 use crate::flightlog::{TickRecord, TickSender};
 use crate::frames;
 use crate::link::mavlink_map::attitude_target_wire;
-use crate::link::mavlink_map::FlightMode;
+use crate::link::mavlink_map::{AutopilotKind, FlightMode};
 use crate::link::streams::Readiness;
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{ActionMap, Command as FcCommand, QuadState};
@@ -217,6 +217,13 @@ pub const AGILE_TILT_GRACE_S: f64 = 1.0;
 /// After the autopilot refuses to arm, ask again this much later, s (wall clock).
 pub const ARM_RETRY_S: f64 = 1.0;
 
+/// Disarms on the ground before lift-off (ArduPilot DISARM_DELAY, PX4 COM_DISARM_PRFLT) the
+/// daemon answers by arming again; one more ends the flight.
+pub const MAX_GROUND_REARMS: u32 = 2;
+
+/// Below this height above the takeoff origin the vehicle counts as not lifted off, m.
+const LIFTOFF_HEIGHT_M: f64 = 0.15;
+
 /// Line-ups away from the start box end this far before the next gate on its centre line, m
 /// (inside the training starts' `racing.track_start_distance_m`, [1.5, 4]).
 pub const LINEUP_DISTANCE_M: f64 = 3.0;
@@ -281,6 +288,11 @@ pub struct Pilot {
     hover_state_t: f64,
     /// Wall time to ask for arming again after a refusal.
     arm_retry_at: Option<f64>,
+    /// Wall time the autopilot accepted our arming (its COMMAND_ACK): armed from then on,
+    /// though its next HEARTBEAT (1 Hz on ArduPilot and PX4's onboard link) may be a second away.
+    arm_accepted_at: Option<f64>,
+    /// Times the autopilot disarmed the vehicle on the ground before it lifted off.
+    ground_disarms: u32,
 }
 
 impl Pilot {
@@ -317,6 +329,8 @@ impl Pilot {
             last_throttle: 0.0,
             hover_state_t: f64::NEG_INFINITY,
             arm_retry_at: None,
+            arm_accepted_at: None,
+            ground_disarms: 0,
         }
     }
 
@@ -656,7 +670,13 @@ impl Pilot {
                 } else if self.arm_retry_at.is_some_and(|at| self.wall >= at) && !ap.armed {
                     self.arm_retry_at = None;
                     out.requests[0] = Some(Request::Arm);
-                } else if ap.armed {
+                } else if ap.armed
+                    || self.arm_accepted_at.is_some()
+                    || report.is_some_and(|r| r.label == "arm" && r.accepted)
+                {
+                    // Armed from the ACK on: thrust follows at once, not a HEARTBEAT later
+                    // (ArduPilot disarms a vehicle left on the ground for DISARM_DELAY).
+                    self.arm_accepted_at.get_or_insert(self.wall);
                     if let Some(s) = state.filter(|_| fresh_state) {
                         let target = s.p + Vector3::new(0.0, 0.0, self.s.cfg.takeoff_height_m);
                         self.origin = Some(s.p);
@@ -721,7 +741,17 @@ impl Pilot {
         } else {
             self.left_offboard_since = None;
         }
-        if !ap.armed && healthy_link {
+        // A HEARTBEAT sent before our arming was accepted still says disarmed: not news.
+        let before_arming = self.arm_accepted_at.is_some_and(|at| ap.t <= at);
+        if !ap.armed && healthy_link && !before_arming {
+            let on_ground = matches!(self.phase, Phase::Takeoff { .. })
+                && match (state, self.origin) {
+                    (Some(s), Some(o)) => s.p.z - o.z < LIFTOFF_HEIGHT_M,
+                    _ => true,
+                };
+            if on_ground {
+                return self.disarmed_on_ground(t, inp, &ap, state_t, out, log);
+            }
             log.event(t, format_args!("the autopilot disarmed in flight"));
             return self.finish(t, false, "disarmed by the autopilot", &mut out, log);
         }
@@ -955,6 +985,53 @@ impl Pilot {
     }
 
     /// Phases after the vehicle left our hands: disarming, handed over, killed, done.
+    /// The autopilot disarmed the vehicle before it lifted off: its auto-disarm of a vehicle
+    /// left on the ground (thrust came too late, or cannot lift it). Arm again, a bounded
+    /// number of times.
+    fn disarmed_on_ground(
+        &mut self,
+        t: f64,
+        inp: &Inputs,
+        ap: &AutopilotStatus,
+        state_t: f64,
+        mut out: Outputs,
+        log: &mut TickSender,
+    ) -> Outputs {
+        let param = match self.s.profile.kind {
+            AutopilotKind::Px4 => "PX4 COM_DISARM_PRFLT",
+            AutopilotKind::Ardupilot => "ArduPilot DISARM_DELAY",
+        };
+        self.arm_accepted_at = None;
+        if self.ground_disarms >= MAX_GROUND_REARMS {
+            log.event(
+                t,
+                format_args!(
+                    "the autopilot disarmed the vehicle on the ground again ({param}), {} times before it lifted off",
+                    self.ground_disarms + 1
+                ),
+            );
+            return self.finish(
+                t,
+                false,
+                "the autopilot kept disarming the vehicle on the ground before lift-off: check that the thrust can lift it (hover_throttle) and the autopilot's auto-disarm delay",
+                &mut out,
+                log,
+            );
+        }
+        self.ground_disarms += 1;
+        log.event(
+            t,
+            format_args!(
+                "the autopilot disarmed the vehicle on the ground before lift-off ({param}); arming again ({} of {MAX_GROUND_REARMS})",
+                self.ground_disarms
+            ),
+        );
+        out.setpoint = Some(Self::idle(t, state_t));
+        out.requests[0] = Some(Request::Arm);
+        self.set_phase(Phase::Arming { since: self.wall }, t, log);
+        self.after_flight(t, inp, ap, state_t, out, log)
+    }
+
     fn after_flight(
         &mut self,
         t: f64,

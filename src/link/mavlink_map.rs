@@ -1015,23 +1015,32 @@ pub fn extended_sys_state(landed: MavLandedState) -> MavMessage {
 }
 
 /// SYS_STATUS with the sensors a multicopter has, a battery, and the link's drop rate
-/// (percent x 100) and bad-frame count.
+/// (percent x 100) and bad-frame count. `ahrs_healthy`: the AHRS bit (MAV_SYS_STATUS_AHRS,
+/// which ArduPilot sets present and reports healthy once its EKF runs); `None` leaves it out.
 pub fn sys_status(
     voltage_mv: u16,
     battery_percent: i8,
     drop_rate_comm: u16,
     errors_comm: u16,
+    ahrs_healthy: Option<bool>,
 ) -> MavMessage {
-    let sensors = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_GYRO
+    let mut sensors = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_GYRO
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_ACCEL
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_MAG
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
         | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION;
+    let mut health = sensors;
+    if let Some(h) = ahrs_healthy {
+        sensors |= MavSysStatusSensor::MAV_SYS_STATUS_AHRS;
+        if h {
+            health |= MavSysStatusSensor::MAV_SYS_STATUS_AHRS;
+        }
+    }
     MavMessage::SYS_STATUS(SYS_STATUS_DATA {
         onboard_control_sensors_present: sensors,
         onboard_control_sensors_enabled: sensors,
-        onboard_control_sensors_health: sensors,
+        onboard_control_sensors_health: health,
         load: 200,
         voltage_battery: voltage_mv,
         current_battery: -1,

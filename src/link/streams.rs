@@ -16,7 +16,9 @@
 use crate::link::mavlink_map::AutopilotKind;
 #[allow(deprecated)] // MAV_DATA_STREAM: the groups of ArduPilot's REQUEST_DATA_STREAM fallback
 use mavlink::dialects::common::MavDataStream;
-use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
+use mavlink::dialects::common::{
+    MavCmd, MavMessage, MavResult, MavSysStatusSensor, COMMAND_LONG_DATA, SYS_STATUS_DATA,
+};
 use serde::{Deserialize, Serialize};
 
 /// Which messages carry the state (`[link.streams] state`).
@@ -244,7 +246,21 @@ pub struct StreamMonitor {
     next_report: f64,
     /// The state's period when it does not come from these streams (motion capture), s.
     known_period_s: Option<f64>,
+    estimator: EstimatorNote,
 }
+
+/// What the autopilot has said about its estimator (for the connecting progress lines).
+#[derive(Debug, Clone, Default)]
+struct EstimatorNote {
+    /// SYS_STATUS's AHRS health bit, when the autopilot reports the AHRS.
+    ahrs: Option<bool>,
+    /// Its newest STATUSTEXT about the estimator, and the wall time it came.
+    text: Option<(String, f64)>,
+}
+
+/// SYS_STATUS's message id and the rate the daemon asks ArduPilot for it at, Hz.
+pub const SYS_STATUS: u32 = 1;
+pub const SYS_STATUS_RATE_HZ: f64 = 1.0;
 
 impl StreamMonitor {
     /// The streams an autopilot estimator source needs (`imu`: HIGHRES_IMU too); with
@@ -293,6 +309,7 @@ impl StreamMonitor {
             readiness,
             next_report: f64::NEG_INFINITY,
             known_period_s: None,
+            estimator: EstimatorNote::default(),
         }
     }
 
@@ -321,7 +338,8 @@ impl StreamMonitor {
         if !self.cfg.request {
             return Vec::new();
         }
-        self.streams
+        let mut cmds: Vec<_> = self
+            .streams
             .iter()
             .map(|s| {
                 (
@@ -331,7 +349,62 @@ impl StreamMonitor {
                     s.name,
                 )
             })
-            .collect()
+            .collect();
+        if self.kind == AutopilotKind::Ardupilot && !self.streams.is_empty() {
+            // Its estimator's health (not measured, not needed to fly): PX4 streams SYS_STATUS
+            // on its onboard link, ArduPilot only when asked.
+            cmds.push((
+                crate::link::mavlink_map::set_message_interval(
+                    SYS_STATUS,
+                    SYS_STATUS_RATE_HZ,
+                    target.0,
+                    target.1,
+                ),
+                "SYS_STATUS",
+            ));
+        }
+        cmds
+    }
+
+    /// Is `label` one of the commands this monitor sent (a stream's, or SYS_STATUS's)?
+    pub fn owns(&self, label: &str) -> bool {
+        label == "SYS_STATUS" || self.streams.iter().any(|s| s.name == label)
+    }
+
+    /// SYS_STATUS from the autopilot: the AHRS bit says whether its estimator runs.
+    pub fn on_sys_status(&mut self, m: &SYS_STATUS_DATA) {
+        let ahrs = MavSysStatusSensor::MAV_SYS_STATUS_AHRS;
+        self.estimator.ahrs = m
+            .onboard_control_sensors_present
+            .contains(ahrs)
+            .then(|| m.onboard_control_sensors_health.contains(ahrs));
+    }
+
+    /// A STATUSTEXT from the autopilot at `wall`: the newest one about its estimator is kept
+    /// for the progress lines.
+    pub fn on_statustext(&mut self, text: &str, wall: f64) {
+        if ["EKF", "AHRS", "estimator", "GPS"]
+            .iter()
+            .any(|k| text.contains(k))
+        {
+            self.estimator.text = Some((text.to_string(), wall));
+        }
+    }
+
+    /// The estimator's part of a progress line.
+    fn describe_estimator(&self, wall: f64) -> String {
+        let ahrs = match self.estimator.ahrs {
+            Some(true) => "AHRS healthy (SYS_STATUS)",
+            Some(false) => "AHRS not healthy yet (SYS_STATUS)",
+            None => "no AHRS health yet (no SYS_STATUS)",
+        };
+        match &self.estimator.text {
+            Some((text, at)) => format!(
+                "estimator: {ahrs}, last said {text:?} {:.0} s ago",
+                (wall - at).max(0.0)
+            ),
+            None => format!("estimator: {ahrs}, nothing said about it yet"),
+        }
     }
 
     /// The outcome of the SET_MESSAGE_INTERVAL for the stream called `name`. On ArduPilot a
@@ -472,10 +545,11 @@ impl StreamMonitor {
         self.next_report = wall + self.cfg.report_s;
         let parts: Vec<String> = self.streams.iter().map(|s| s.describe(wall)).collect();
         Some(format!(
-            "waiting for the state streams (each at >= {} Hz for {} s): {}",
+            "waiting for the state streams (each at >= {} Hz for {} s): {}; {}",
             self.cfg.min_rate_hz,
             self.cfg.check_s,
-            parts.join("; ")
+            parts.join("; "),
+            self.describe_estimator(wall)
         ))
     }
 }

@@ -80,6 +80,8 @@ pub struct Autopilot {
     /// Setpoints that could not be used (non-finite, broken quaternion).
     pub bad_setpoints: u64,
     params: Px4ParamTable,
+    /// ArduPilot's boot announcements made so far ([`Self::boot`]).
+    boot_stage: u8,
 }
 
 impl Autopilot {
@@ -113,6 +115,46 @@ impl Autopilot {
             events: Vec::new(),
             bad_setpoints: 0,
             params,
+            boot_stage: 0,
+        }
+    }
+
+    /// Has the estimator a position at `t`? PX4's SIH at once; ArduPilot from
+    /// `ekf_position_s` (before it, no LOCAL_POSITION_NED).
+    pub fn has_position(&self, t: f64) -> bool {
+        self.px4() || t + 1e-9 >= self.cfg.ardupilot.ekf_position_s
+    }
+
+    /// ArduPilot's EKF aligned at `t` (SYS_STATUS reports the AHRS healthy, arming can pass).
+    pub fn ekf_running(&self, t: f64) -> bool {
+        self.px4() || t + 1e-9 >= self.cfg.ardupilot.arming_ready_s
+    }
+
+    /// ArduPilot's boot STATUSTEXTs, each once when simulated time reaches it (texts as
+    /// ArduCopter's SITL sends them).
+    fn boot(&mut self, t: f64) {
+        if self.px4() {
+            return;
+        }
+        let a = &self.cfg.ardupilot;
+        let stages: [(f64, &[&str]); 2] = [
+            (
+                a.arming_ready_s,
+                &["EKF3 IMU0 initialised", "EKF3 IMU0 tilt alignment complete"],
+            ),
+            (
+                a.ekf_position_s,
+                &["EKF3 IMU0 origin set", "EKF3 IMU0 is using GPS"],
+            ),
+        ];
+        while let Some((at, texts)) = stages.get(self.boot_stage as usize).copied() {
+            if t + 1e-9 < at {
+                break;
+            }
+            for text in texts {
+                self.statustext(MavSeverity::MAV_SEVERITY_INFO, text);
+            }
+            self.boot_stage += 1;
         }
     }
 
@@ -124,7 +166,8 @@ impl Autopilot {
         self.cfg.kind == AutopilotKind::Px4
     }
 
-    fn text(&mut self, severity: MavSeverity, text: &str) {
+    /// A STATUSTEXT from the autopilot, logged (also for the core's own answers).
+    pub fn statustext(&mut self, severity: MavSeverity, text: &str) {
         self.text_id = self.text_id.wrapping_add(1).max(1);
         self.out
             .extend(mavlink_map::statustext(severity, text, self.text_id));
@@ -268,7 +311,7 @@ impl Autopilot {
             let i = r.param_index as usize;
             if i >= params::NAMES.len() {
                 let msg = format!("[pm] unknown param ID: {}", r.param_index);
-                self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                self.statustext(MavSeverity::MAV_SEVERITY_INFO, &msg);
                 return;
             }
             i
@@ -278,7 +321,7 @@ impl Autopilot {
                 Some(i) => i,
                 None => {
                     let msg = format!("[pm] unknown param: {name}");
-                    self.text(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, &msg);
                     return;
                 }
             }
@@ -305,7 +348,7 @@ impl Autopilot {
             SetOutcome::Unknown => Some(format!("[pm] unknown param: {name}")),
         };
         if let Some(t) = text {
-            self.text(MavSeverity::MAV_SEVERITY_INFO, &t);
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, &t);
             return;
         }
         if let Some(i) = params::index_of(&name) {
@@ -372,7 +415,7 @@ impl Autopilot {
                 return MavResult::MAV_RESULT_ACCEPTED;
             }
             if let Some(reason) = self.arming_refusal(t) {
-                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, &reason);
+                self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &reason);
                 return self.rejected();
             }
             self.armed = true;
@@ -386,7 +429,7 @@ impl Autopilot {
             } else {
                 "Arming motors"
             };
-            self.text(MavSeverity::MAV_SEVERITY_INFO, msg);
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, msg);
             MavResult::MAV_RESULT_ACCEPTED
         } else if p[0] == 0.0 {
             if !self.armed {
@@ -399,7 +442,7 @@ impl Autopilot {
                 } else {
                     "Disarm: not landed"
                 };
-                self.text(MavSeverity::MAV_SEVERITY_CRITICAL, msg);
+                self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, msg);
                 return self.rejected();
             }
             let msg = if force {
@@ -418,6 +461,10 @@ impl Autopilot {
 
     fn arming_refusal(&self, t: f64) -> Option<String> {
         let px4 = self.px4();
+        if !self.ekf_running(t) {
+            // ArduCopter with ARMING_CHECK 0 still waits for its EKF (its SITL, 4 s from boot).
+            return Some("Arm: AHRS: EKF3 still initialising".into());
+        }
         if self.crashed {
             return Some(if px4 {
                 "Arming denied: crash detected, reboot required".into()
@@ -449,7 +496,7 @@ impl Autopilot {
     fn disarm(&mut self, why: &str) {
         self.armed = false;
         self.failsafe = None;
-        self.text(MavSeverity::MAV_SEVERITY_INFO, why);
+        self.statustext(MavSeverity::MAV_SEVERITY_INFO, why);
     }
 
     fn supported(&self, mode: FlightMode) -> bool {
@@ -483,11 +530,11 @@ impl Autopilot {
             } else {
                 "Flight mode change failed".to_string()
             };
-            self.text(MavSeverity::MAV_SEVERITY_CRITICAL, &msg);
+            self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &msg);
             return self.rejected();
         }
         if mode == FlightMode::Px4(Px4Mode::Offboard) && !self.offboard_available(t) {
-            self.text(
+            self.statustext(
                 MavSeverity::MAV_SEVERITY_CRITICAL,
                 "Switching to Offboard denied: No offboard signal",
             );
@@ -622,11 +669,12 @@ impl Autopilot {
         self.fc.reset();
         self.set_hold(est);
         self.failsafe = Some(why);
-        self.text(MavSeverity::MAV_SEVERITY_CRITICAL, text);
+        self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, text);
     }
 
     /// After the physics step ending at `t`: land detector, auto-disarm, crash handling.
     pub fn after_step(&mut self, t: f64, on_ground: bool, events: &[VehicleEvent]) {
+        self.boot(t);
         for e in events {
             match e {
                 VehicleEvent::Crash {
@@ -640,7 +688,7 @@ impl Autopilot {
                     if self.armed {
                         self.armed = false;
                     }
-                    self.text(
+                    self.statustext(
                         MavSeverity::MAV_SEVERITY_EMERGENCY,
                         "Crash detected, motors stopped",
                     );
@@ -665,7 +713,7 @@ impl Autopilot {
                 self.landed = true;
                 self.landed_since = t;
                 if self.px4() {
-                    self.text(MavSeverity::MAV_SEVERITY_INFO, "Landing detected");
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "Landing detected");
                 } else {
                     self.events.push("land complete".into());
                 }
@@ -678,7 +726,7 @@ impl Autopilot {
                     self.took_off = true;
                 }
                 if self.px4() {
-                    self.text(MavSeverity::MAV_SEVERITY_INFO, "Takeoff detected");
+                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, "Takeoff detected");
                 }
             }
         }
@@ -718,8 +766,15 @@ mod tests {
         AttitudeTargetTypemask, MavParamType, SET_ATTITUDE_TARGET_DATA,
     };
 
+    /// An autopilot whose boot is over (ArduPilot's EKF ready at t = 0).
     fn autopilot(kind: AutopilotKind) -> Autopilot {
-        let sitl = ProgramFile::load_default().unwrap().sitl;
+        let mut sitl = ProgramFile::load_default().unwrap().sitl;
+        sitl.ardupilot.arming_ready_s = 0.0;
+        sitl.ardupilot.ekf_position_s = 0.0;
+        booting(kind, sitl)
+    }
+
+    fn booting(kind: AutopilotKind, sitl: crate::sitl::SitlConfig) -> Autopilot {
         let p = crate::physics::VehicleParams::paper();
         Autopilot::new(AutopilotConfig {
             kind,
@@ -958,6 +1013,54 @@ mod tests {
         let t = a.target.unwrap();
         assert_eq!(t.throttle, Some(0.4f32 as f64));
         assert_eq!(t.rates_flu[0], Some(1.0));
+    }
+
+    #[test]
+    fn ardupilot_boot_refuses_arming_until_its_ekf_aligns_then_gets_a_position() {
+        let mut sitl = ProgramFile::load_default().unwrap().sitl;
+        sitl.ardupilot.arming_ready_s = 4.0;
+        sitl.ardupilot.ekf_position_s = 20.0;
+        let mut a = booting(AutopilotKind::Ardupilot, sitl);
+        let arm = mavlink_map::arm_disarm(true, false, 1, 1);
+        a.after_step(1.0, true, &[]);
+        a.handle(1.0, &arm, 255, 190, &rest());
+        assert!(!a.armed);
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("Arm: AHRS: EKF3 still initialising")));
+        assert!(matches!(
+            a.out.last(),
+            Some(MavMessage::COMMAND_ACK(ack)) if ack.result == MavResult::MAV_RESULT_FAILED
+        ));
+        assert!(!a.ekf_running(1.0) && !a.has_position(1.0));
+        a.after_step(4.0, true, &[]);
+        assert!(a
+            .events
+            .iter()
+            .any(|e| e.contains("tilt alignment complete")));
+        assert!(a.ekf_running(4.0) && !a.has_position(4.0));
+        a.handle(4.0, &arm, 255, 190, &rest());
+        assert!(a.armed, "{:?}", a.events);
+        a.after_step(20.0, true, &[]);
+        assert!(a.has_position(20.0));
+        let n = a
+            .events
+            .iter()
+            .filter(|e| e.contains("is using GPS"))
+            .count();
+        a.after_step(21.0, true, &[]);
+        assert_eq!(n, 1, "each boot text once");
+        assert_eq!(
+            a.events
+                .iter()
+                .filter(|e| e.contains("is using GPS"))
+                .count(),
+            1
+        );
+        // PX4's estimator is there from the start.
+        let p = autopilot(AutopilotKind::Px4);
+        assert!(p.has_position(0.0) && p.ekf_running(0.0));
     }
 
     #[test]

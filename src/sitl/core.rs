@@ -5,7 +5,8 @@
 //!
 //! Besides the autopilot's commands (arming, modes, parameters: [`super::autopilot`]) the core
 //! answers what concerns its streams and clock: MAV_CMD_SET_MESSAGE_INTERVAL (511),
-//! MAV_CMD_GET_MESSAGE_INTERVAL (510), MAV_CMD_REQUEST_MESSAGE (512) and TIMESYNC requests.
+//! MAV_CMD_GET_MESSAGE_INTERVAL (510), MAV_CMD_REQUEST_MESSAGE (512) and TIMESYNC requests,
+//! and, as ArduPilot, REQUEST_DATA_STREAM (66, no answer) and the EKF's position delay.
 //!
 //! Random draws come from separate seeded streams (uplink loss, downlink loss, wall-clock
 //! status messages, sensor noise, gusts), so heartbeats sent on the wall clock while lockstep
@@ -23,7 +24,7 @@ use crate::link::vicon::{self, ViconObject};
 use crate::physics::sensors::SensorModel;
 use crate::physics::{Command, QuadrotorFile};
 use mavlink::dialects::common::{
-    MavCmd, MavEstimatorType, MavMessage, MavResult, AUTOPILOT_VERSION_DATA,
+    MavCmd, MavEstimatorType, MavMessage, MavResult, MavSeverity, AUTOPILOT_VERSION_DATA,
     SET_ATTITUDE_TARGET_DATA,
 };
 use mavlink::MessageData;
@@ -133,7 +134,7 @@ impl SitlCore {
         });
         let mut sensor_cfg = vehicle_file.sensors.clone();
         sensor_cfg.noise = cfg.faults.sensor_noise;
-        let streams = Streams::new(&cfg.rates);
+        let streams = Streams::new(&cfg.rates, cfg.profile);
         let est_accuracy_m = if sensor_cfg.noise {
             sensor_cfg.position_std_m
         } else {
@@ -225,6 +226,23 @@ impl SitlCore {
             MavMessage::COMMAND_INT(c) if self.for_us(c.target_system, c.target_component) => {
                 self.stream_command(c.command, [c.param1, c.param2], sys, comp)
             }
+            #[allow(deprecated)]
+            MavMessage::REQUEST_DATA_STREAM(r)
+                if self.ardupilot() && self.for_us(r.target_system, r.target_component) =>
+            {
+                // ArduPilot answers no REQUEST_DATA_STREAM (it is not a command).
+                let start = r.start_stop != 0;
+                let n =
+                    self.streams
+                        .request_group(r.req_stream_id, r.req_message_rate, start, self.t);
+                self.autopilot.events.push(format!(
+                    "REQUEST_DATA_STREAM {:?} at {} Hz{} ({n} emulated messages)",
+                    r.req_stream_id,
+                    r.req_message_rate,
+                    if start { "" } else { ", stop" }
+                ));
+                true
+            }
             MavMessage::TIMESYNC(ts) if self.for_us(ts.target_system, ts.target_component) => {
                 if let Some(m) = messages::timesync_answer(ts, self.t, sys, comp) {
                     self.autopilot.out.push(m);
@@ -247,6 +265,10 @@ impl SitlCore {
         Intake::Other
     }
 
+    fn ardupilot(&self) -> bool {
+        self.cfg.profile == crate::link::mavlink_map::AutopilotKind::Ardupilot
+    }
+
     /// Addressed to the emulated autopilot: its system and component, or broadcast.
     fn for_us(&self, sys: u8, comp: u8) -> bool {
         (sys == self.cfg.system_id || sys == 0) && (comp == self.cfg.component_id || comp == 0)
@@ -260,6 +282,20 @@ impl SitlCore {
         // A message id in a float parameter: a whole, non-negative number (PX4 rounds).
         let id =
             (p[0].is_finite() && p[0] >= -0.5 && p[0] < 16_777_216.0).then(|| p[0].round() as u32);
+        let stream_commands = [
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL,
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+        ];
+        if self.ardupilot() && !self.cfg.ardupilot.message_interval {
+            // Firmware before ArduPilot 4.0: these commands are unknown to it.
+            if !stream_commands.contains(&command) {
+                return false;
+            }
+            self.autopilot
+                .ack(command, MavResult::MAV_RESULT_UNSUPPORTED, sys, comp);
+            return true;
+        }
         let result = match command {
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
                 let r = id.map(|id| self.streams.set_interval(id, p[1], self.t));
@@ -271,6 +307,13 @@ impl SitlCore {
                             p[1]
                         ));
                         MavResult::MAV_RESULT_ACCEPTED
+                    }
+                    // ArduPilot: a message it has no ap_message for -> DENIED, with a text.
+                    _ if self.ardupilot() => {
+                        let text = format!("No ap_message for mavlink id ({})", id.unwrap_or(0));
+                        self.autopilot
+                            .statustext(MavSeverity::MAV_SEVERITY_INFO, &text);
+                        MavResult::MAV_RESULT_DENIED
                     }
                     // PX4: no stream of that id (or HEARTBEAT) -> FAILED.
                     _ => MavResult::MAV_RESULT_FAILED,
@@ -303,12 +346,21 @@ impl SitlCore {
         if id == AUTOPILOT_VERSION_DATA::ID {
             return Some(messages::autopilot_version(self.cfg.system_id));
         }
-        let kind = StreamKind::from_message_id(id)?;
+        let kind = StreamKind::from_message_id(id).filter(|k| self.streams.has(*k))?;
+        if !self.available(kind) {
+            return None;
+        }
         let est = crate::physics::QuadState {
             t: self.t,
             ..self.est
         };
         Some(self.build(kind, &est))
+    }
+
+    /// Can the autopilot send `kind` now? ArduPilot has no LOCAL_POSITION_NED before its EKF
+    /// has a position.
+    fn available(&self, kind: StreamKind) -> bool {
+        kind != StreamKind::LocalPositionNed || self.autopilot.has_position(self.t)
     }
 
     /// The streams' schedule (intervals as set by clients).
@@ -437,6 +489,7 @@ impl SitlCore {
             100,
             drop,
             self.stats.bad_frames.min(u16::MAX as u64) as u16,
+            self.ardupilot().then(|| self.autopilot.ekf_running(self.t)),
         )
     }
 
@@ -454,6 +507,9 @@ impl SitlCore {
         let mut due = std::mem::take(&mut self.due);
         self.streams.due(t, lockstep, &mut due);
         for &kind in &due {
+            if !self.available(kind) {
+                continue;
+            }
             let msg = self.build(kind, &est);
             if kind.is_state() && (delay > 0.0 || jitter > 0.0) {
                 // Jitter as a queue makes it: each sample a random extra delay, never
@@ -523,12 +579,17 @@ impl SitlCore {
 
     /// Status messages sent on the wall clock while simulated time stands still (lockstep),
     /// so a client's handshake works before it streams. Uses its own random stream.
+    /// ArduPilot sends only HEARTBEAT unasked (and SYS_STATUS once a client asked for it).
     pub fn wall_status(&mut self, out: &mut Outbox) {
-        let msgs = [
-            self.autopilot.heartbeat(),
-            self.sys_status(),
-            mavlink_map::extended_sys_state(self.autopilot.landed_state()),
-        ];
+        let mut msgs = vec![self.autopilot.heartbeat()];
+        if !self.ardupilot() || self.streams.period(StreamKind::SysStatus).is_some() {
+            msgs.push(self.sys_status());
+        }
+        if !self.ardupilot() {
+            msgs.push(mavlink_map::extended_sys_state(
+                self.autopilot.landed_state(),
+            ));
+        }
         for m in msgs {
             if !Self::lose(&mut self.rng_wall, self.cfg.faults.loss_downlink) {
                 out.mavlink.push(m);

@@ -5,6 +5,14 @@
 //! checked against a recording of real PX4 SIH (`../shared/data/px4_sih_offboard_link.jsonl.gz`,
 //! `tests/sitl_px4_recording.rs`): the same stream set and default rates, SET_MESSAGE_INTERVAL
 //! and REQUEST_MESSAGE, TIMESYNC, the parameter protocol, OFFBOARD on the first setpoint.
+//! The ArduPilot profile answers as ArduCopter (master of 2025-09) does on a serial port, as
+//! checked on its own SITL: nothing but HEARTBEAT (and a TIMESYNC every 10 s) until asked;
+//! SET_MESSAGE_INTERVAL per message and REQUEST_DATA_STREAM per stream group; no ODOMETRY
+//! ("No ap_message for mavlink id (331)", DENIED); the EKF's boot, arming refused with
+//! "Arm: AHRS: EKF3 still initialising" before `[sitl.ardupilot] arming_ready_s` and no
+//! LOCAL_POSITION_NED before `ekf_position_s`; GUIDED / GUIDED_NOGPS with GUID_OPTIONS and
+//! GUID_TIMEOUT; DISARM_DELAY's auto-disarm of a vehicle left on the ground; LAND disarming on
+//! touchdown. `message_interval = false` answers as firmware before 4.0 (UNSUPPORTED).
 //!
 //! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
 //!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs, parameters).

@@ -99,6 +99,15 @@ pub struct ArduPilotParams {
     pub land_speed_mps: f64,
     pub wpnav_speed_up_mps: f64,
     pub wpnav_speed_dn_mps: f64,
+    /// Simulated seconds from boot before arming can pass (ArduCopter refuses with
+    /// "Arm: AHRS: EKF3 still initialising" until its EKF has aligned: about 5 s in its SITL).
+    pub arming_ready_s: f64,
+    /// Simulated seconds from boot before the EKF has a position (no LOCAL_POSITION_NED
+    /// before, even when asked: about 40 s in ArduCopter's SITL, until "EKF3 IMU0 is using GPS").
+    pub ekf_position_s: f64,
+    /// MAV_CMD_SET_MESSAGE_INTERVAL answered (ArduPilot 4.0 on); false answers UNSUPPORTED, as
+    /// older firmware does, so only REQUEST_DATA_STREAM's groups stream anything.
+    pub message_interval: bool,
 }
 
 impl ArduPilotParams {
@@ -222,6 +231,8 @@ impl Validate for SitlConfig {
         c.range(&p, "land_speed_mps", a.land_speed_mps, 0.1, 5.0);
         c.range(&p, "wpnav_speed_up_mps", a.wpnav_speed_up_mps, 0.1, 10.0);
         c.range(&p, "wpnav_speed_dn_mps", a.wpnav_speed_dn_mps, 0.1, 10.0);
+        c.range(&p, "arming_ready_s", a.arming_ready_s, 0.0, 3600.0);
+        c.range(&p, "ekf_position_s", a.ekf_position_s, 0.0, 3600.0);
         let p = join_key(prefix, "ground");
         let g = &self.ground;
         c.range(

@@ -12,8 +12,15 @@
 //! whatever its interval (it is the lockstep client's clock), so it is not scheduled here; and
 //! ODOMETRY goes out in every burst until a client sets its interval, so a lockstep client that
 //! never asked for a rate still gets the state of every step it pays for with a setpoint.
+//!
+//! The ArduPilot profile streams as ArduCopter does on a serial port whose stream-rate
+//! parameters are 0 (checked on ArduCopter's SITL): nothing but HEARTBEAT and a TIMESYNC every
+//! 10 s until a client asks, by SET_MESSAGE_INTERVAL for one message or REQUEST_DATA_STREAM for
+//! a stream group, which sets every message of the group to the group's rate (over any interval
+//! set before). It has no ODOMETRY. `[sitl.rates]` are PX4's defaults and do not apply.
 
 use super::settings::RatesConfig;
+use crate::link::mavlink_map::AutopilotKind;
 use mavlink::dialects::common::*;
 use mavlink::MessageData;
 
@@ -76,6 +83,22 @@ impl StreamKind {
         Self::ALL.into_iter().find(|k| k.message_id() == id)
     }
 
+    /// ArduPilot's stream group (REQUEST_DATA_STREAM's `req_stream_id`, its MAV<n>_ rate
+    /// parameters) carrying this message, as its GCS_MAVLink_Parameters.cpp lists them; `None`
+    /// for a message in no group (set only by SET_MESSAGE_INTERVAL).
+    #[allow(deprecated)]
+    pub fn ardupilot_group(self) -> Option<MavDataStream> {
+        match self {
+            StreamKind::SysStatus => Some(MavDataStream::MAV_DATA_STREAM_EXTENDED_STATUS),
+            StreamKind::LocalPositionNed => Some(MavDataStream::MAV_DATA_STREAM_POSITION),
+            StreamKind::Attitude => Some(MavDataStream::MAV_DATA_STREAM_EXTRA1),
+            StreamKind::SystemTime | StreamKind::BatteryStatus => {
+                Some(MavDataStream::MAV_DATA_STREAM_EXTRA3)
+            }
+            _ => None,
+        }
+    }
+
     /// State telemetry: what the downlink delay applies to (and a scenario's `drop_state`).
     pub fn is_state(self) -> bool {
         matches!(
@@ -133,18 +156,31 @@ struct Stream {
 #[derive(Debug, Clone)]
 pub struct Streams {
     list: Vec<Stream>,
+    kind: AutopilotKind,
 }
+
+/// ArduCopter's own TIMESYNC, sent unasked on every link, Hz (one in 10 s on its SITL).
+pub const ARDUPILOT_TIMESYNC_HZ: f64 = 0.1;
 
 fn period_of(hz: f64) -> Option<f64> {
     (hz > 0.0 && hz.is_finite()).then(|| 1.0 / hz)
 }
 
 impl Streams {
-    pub fn new(rates: &RatesConfig) -> Self {
+    /// The streams of the `profile`: PX4's at `rates`, or ArduPilot's (HEARTBEAT at
+    /// `rates.heartbeat_hz` and TIMESYNC, nothing else until asked).
+    pub fn new(rates: &RatesConfig, profile: AutopilotKind) -> Self {
         let list = StreamKind::ALL
             .into_iter()
             .map(|kind| {
-                let p = period_of(kind.configured_hz(rates));
+                let hz = match (profile, kind) {
+                    (AutopilotKind::Px4, _) | (_, StreamKind::Heartbeat) => {
+                        kind.configured_hz(rates)
+                    }
+                    (AutopilotKind::Ardupilot, StreamKind::Timesync) => ARDUPILOT_TIMESYNC_HZ,
+                    (AutopilotKind::Ardupilot, _) => 0.0,
+                };
+                let p = period_of(hz);
                 Stream {
                     kind,
                     default_period: p,
@@ -154,7 +190,36 @@ impl Streams {
                 }
             })
             .collect();
-        Self { list }
+        Self {
+            list,
+            kind: profile,
+        }
+    }
+
+    /// Does the profile have this message at all (ArduPilot has no ODOMETRY)?
+    pub fn has(&self, kind: StreamKind) -> bool {
+        !(self.kind == AutopilotKind::Ardupilot && kind == StreamKind::Odometry)
+    }
+
+    /// ArduPilot's REQUEST_DATA_STREAM at simulated time `t`: every message of `group`
+    /// (MAV_DATA_STREAM_ALL: of every group) at `hz`, or off when `hz` is 0 or `start` false.
+    /// Returns how many of the emulator's streams the group holds.
+    #[allow(deprecated)]
+    pub fn request_group(&mut self, group: MavDataStream, hz: u16, start: bool, t: f64) -> usize {
+        let period = (start && hz > 0).then(|| 1.0 / hz as f64);
+        let mut n = 0;
+        for s in &mut self.list {
+            let Some(g) = s.kind.ardupilot_group() else {
+                continue;
+            };
+            if g == group || group == MavDataStream::MAV_DATA_STREAM_ALL {
+                s.period = period;
+                s.requested = true;
+                s.next_t = t;
+                n += 1;
+            }
+        }
+        n
     }
 
     fn get(&self, kind: StreamKind) -> &Stream {
@@ -174,7 +239,9 @@ impl Streams {
         interval_us: f32,
         t: f64,
     ) -> Result<(), IntervalError> {
-        let kind = StreamKind::from_message_id(message_id).ok_or(IntervalError::NoSuchStream)?;
+        let kind = StreamKind::from_message_id(message_id)
+            .filter(|k| self.has(*k))
+            .ok_or(IntervalError::NoSuchStream)?;
         if kind == StreamKind::Heartbeat {
             return Err(IntervalError::NoSuchStream);
         }
@@ -200,7 +267,7 @@ impl Streams {
 
     /// The interval MAV_CMD_GET_MESSAGE_INTERVAL reports, us: -1 = off, 0 = no such stream.
     pub fn interval_us(&self, message_id: u32) -> i32 {
-        match StreamKind::from_message_id(message_id) {
+        match StreamKind::from_message_id(message_id).filter(|k| self.has(*k)) {
             None => 0,
             Some(k) => match self.get(k).period {
                 None => -1,
@@ -292,7 +359,7 @@ mod tests {
 
     #[test]
     fn default_rates_over_ten_seconds_in_realtime_steps() {
-        let mut s = Streams::new(&rates());
+        let mut s = Streams::new(&rates(), AutopilotKind::Px4);
         let c = counts(&mut s, 0.005, 2000, false);
         for (k, want) in [
             (StreamKind::Attitude, 1000),
@@ -312,7 +379,7 @@ mod tests {
 
     #[test]
     fn lockstep_caps_at_the_step_and_odometry_is_in_every_burst_until_asked() {
-        let mut s = Streams::new(&rates());
+        let mut s = Streams::new(&rates(), AutopilotKind::Px4);
         // 100 Hz ATTITUDE at 50 Hz steps: every step, never twice in one.
         let c = counts(&mut s, 0.02, 500, true);
         assert_eq!(count(&c, StreamKind::Attitude), 500);
@@ -337,7 +404,7 @@ mod tests {
 
     #[test]
     fn set_interval_stop_default_and_refusals() {
-        let mut s = Streams::new(&rates());
+        let mut s = Streams::new(&rates(), AutopilotKind::Px4);
         let id = HIGHRES_IMU_DATA::ID;
         s.set_interval(id, 10_000.0, 1.0).unwrap();
         assert_eq!(s.interval_us(id), 10_000);
@@ -363,6 +430,47 @@ mod tests {
         );
         assert_eq!(s.interval_us(GLOBAL_POSITION_INT_DATA::ID), 0);
         assert_eq!(s.interval_us(u32::MAX), 0);
+    }
+
+    #[test]
+    #[allow(deprecated)]
+    fn ardupilot_streams_nothing_until_asked_and_groups_set_every_member() {
+        let mut s = Streams::new(&rates(), AutopilotKind::Ardupilot);
+        let c = counts(&mut s, 0.005, 4000, false);
+        for (k, n) in c {
+            let want = match k {
+                StreamKind::Heartbeat => 20,
+                StreamKind::Timesync => 2,
+                _ => 0,
+            };
+            assert!((n as i64 - want).abs() <= 1, "{k:?}: {n} in 20 s unasked");
+        }
+        assert_eq!(
+            s.set_interval(ODOMETRY_DATA::ID, 20_000.0, 0.0),
+            Err(IntervalError::NoSuchStream),
+            "ArduPilot has no ODOMETRY"
+        );
+        assert_eq!(s.interval_us(ODOMETRY_DATA::ID), 0);
+        // One message by interval, then its group at 2 Hz sets it (and only its group).
+        s.set_interval(LOCAL_POSITION_NED_DATA::ID, 20_000.0, 20.0)
+            .unwrap();
+        s.set_interval(ATTITUDE_QUATERNION_DATA::ID, 20_000.0, 20.0)
+            .unwrap();
+        let n = s.request_group(MavDataStream::MAV_DATA_STREAM_POSITION, 2, true, 20.0);
+        assert_eq!(n, 1);
+        assert_eq!(s.interval_us(LOCAL_POSITION_NED_DATA::ID), 500_000);
+        assert_eq!(
+            s.interval_us(ATTITUDE_QUATERNION_DATA::ID),
+            20_000,
+            "in no group"
+        );
+        assert_eq!(s.interval_us(ATTITUDE_DATA::ID), -1, "EXTRA1 not asked");
+        s.request_group(MavDataStream::MAV_DATA_STREAM_ALL, 4, true, 21.0);
+        assert_eq!(s.interval_us(ATTITUDE_DATA::ID), 250_000);
+        assert_eq!(s.interval_us(SYS_STATUS_DATA::ID), 250_000);
+        s.request_group(MavDataStream::MAV_DATA_STREAM_ALL, 4, false, 22.0);
+        assert_eq!(s.interval_us(LOCAL_POSITION_NED_DATA::ID), -1, "stopped");
+        assert_eq!(s.interval_us(ATTITUDE_QUATERNION_DATA::ID), 20_000);
     }
 
     #[test]
