@@ -120,7 +120,9 @@ fn ardupilot_waits_for_its_ekf_saying_what_it_lacks() {
     assert!(
         line.contains("ATTITUDE_QUATERNION: asked 50 Hz (accepted), ")
             && !line.contains("ATTITUDE_QUATERNION: asked 50 Hz (accepted), nothing")
-            && line.contains("estimator: AHRS healthy (SYS_STATUS), last said \"EKF3 IMU0 tilt alignment complete\""),
+            && line.contains(
+                "estimator: AHRS healthy (SYS_STATUS), last said \"EKF3 IMU0 origin set\""
+            ),
         "{line}"
     );
     o.assert_event("EKF3 IMU0 is using GPS");

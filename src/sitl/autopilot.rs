@@ -125,9 +125,21 @@ impl Autopilot {
         self.px4() || t + 1e-9 >= self.cfg.ardupilot.ekf_position_s
     }
 
-    /// ArduPilot's EKF aligned at `t` (SYS_STATUS reports the AHRS healthy, arming can pass).
-    pub fn ekf_running(&self, t: f64) -> bool {
+    /// ArduPilot's EKF aligned at `t`: arming can pass.
+    pub fn ekf_aligned(&self, t: f64) -> bool {
         self.px4() || t + 1e-9 >= self.cfg.ardupilot.arming_ready_s
+    }
+
+    /// When ArduPilot's EKF sets its origin, halfway from alignment to a position (its SITL:
+    /// 19 s, between 5 s and 40 s): SYS_STATUS reports the AHRS healthy from then on.
+    fn ekf_origin_s(&self) -> f64 {
+        let a = &self.cfg.ardupilot;
+        0.5 * (a.arming_ready_s + a.ekf_position_s.max(a.arming_ready_s))
+    }
+
+    /// SYS_STATUS's AHRS health at `t` (PX4's SIH: at once).
+    pub fn ahrs_healthy(&self, t: f64) -> bool {
+        self.px4() || t + 1e-9 >= self.ekf_origin_s()
     }
 
     /// ArduPilot's boot STATUSTEXTs, each once when simulated time reaches it (texts as
@@ -137,15 +149,13 @@ impl Autopilot {
             return;
         }
         let a = &self.cfg.ardupilot;
-        let stages: [(f64, &[&str]); 2] = [
+        let stages: [(f64, &[&str]); 3] = [
             (
                 a.arming_ready_s,
                 &["EKF3 IMU0 initialised", "EKF3 IMU0 tilt alignment complete"],
             ),
-            (
-                a.ekf_position_s,
-                &["EKF3 IMU0 origin set", "EKF3 IMU0 is using GPS"],
-            ),
+            (self.ekf_origin_s(), &["EKF3 IMU0 origin set"]),
+            (a.ekf_position_s, &["EKF3 IMU0 is using GPS"]),
         ];
         while let Some((at, texts)) = stages.get(self.boot_stage as usize).copied() {
             if t + 1e-9 < at {
@@ -461,7 +471,7 @@ impl Autopilot {
 
     fn arming_refusal(&self, t: f64) -> Option<String> {
         let px4 = self.px4();
-        if !self.ekf_running(t) {
+        if !self.ekf_aligned(t) {
             // ArduCopter with ARMING_CHECK 0 still waits for its EKF (its SITL, 4 s from boot).
             return Some("Arm: AHRS: EKF3 still initialising".into());
         }
@@ -1033,13 +1043,16 @@ mod tests {
             a.out.last(),
             Some(MavMessage::COMMAND_ACK(ack)) if ack.result == MavResult::MAV_RESULT_FAILED
         ));
-        assert!(!a.ekf_running(1.0) && !a.has_position(1.0));
+        assert!(!a.ekf_aligned(1.0) && !a.has_position(1.0));
         a.after_step(4.0, true, &[]);
         assert!(a
             .events
             .iter()
             .any(|e| e.contains("tilt alignment complete")));
-        assert!(a.ekf_running(4.0) && !a.has_position(4.0));
+        assert!(a.ekf_aligned(4.0) && !a.ahrs_healthy(4.0) && !a.has_position(4.0));
+        a.after_step(12.0, true, &[]);
+        assert!(a.events.iter().any(|e| e.contains("origin set")));
+        assert!(a.ahrs_healthy(12.0) && !a.has_position(12.0));
         a.handle(4.0, &arm, 255, 190, &rest());
         assert!(a.armed, "{:?}", a.events);
         a.after_step(20.0, true, &[]);
@@ -1060,7 +1073,7 @@ mod tests {
         );
         // PX4's estimator is there from the start.
         let p = autopilot(AutopilotKind::Px4);
-        assert!(p.has_position(0.0) && p.ekf_running(0.0));
+        assert!(p.has_position(0.0) && p.ekf_aligned(0.0));
     }
 
     #[test]

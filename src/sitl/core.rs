@@ -489,7 +489,8 @@ impl SitlCore {
             100,
             drop,
             self.stats.bad_frames.min(u16::MAX as u64) as u16,
-            self.ardupilot().then(|| self.autopilot.ekf_running(self.t)),
+            self.ardupilot()
+                .then(|| self.autopilot.ahrs_healthy(self.t)),
         )
     }
 
