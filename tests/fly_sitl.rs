@@ -701,3 +701,138 @@ fn learned_policy_tracks_velocity() {
     assert!(o.ok, "{}", o.context());
     assert!(metric(&o, "velocity_error_mps") < 1.5, "{}", o.context());
 }
+
+/// One MAVLink 2 frame of `msg` from (`sys`, `comp`).
+fn frame(sys: u8, comp: u8, seq: u8, msg: &mavlink::dialects::common::MavMessage) -> Vec<u8> {
+    let mut buf = Vec::new();
+    let header = mavlink::MavHeader {
+        system_id: sys as u32,
+        component_id: comp,
+        sequence: seq,
+    };
+    mavlink::write_versioned_msg(&mut buf, mavlink::MavlinkVersion::V2, header, msg)
+        .expect("encode");
+    buf
+}
+
+#[test]
+fn spoofed_frames_from_another_port_and_system_change_nothing() {
+    // Issue 18's attacker on the same network, through a whole flight: the autopilot's own
+    // ids from another port (a disarmed HEARTBEAT in POSCTL, a position a million metres off,
+    // IN_PROGRESS and DENIED acks for what the daemon asks), and a ground station (system 255)
+    // flooding HEARTBEATs at 500 Hz and sending the daemon a command.
+    use mavlink::dialects::common::*;
+    use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+    let f = Flight::new("spoofed");
+    // In real time, so the attack runs through the whole flight (a lockstep one is over in
+    // about a second).
+    f.set("fly.trigger", "\"clock\"");
+    let mut sitl = f.sitl(&["--realtime"], f.daemon_port);
+    let mut fly = f.fly(&[]);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let daemon = format!("127.0.0.1:{}", f.daemon_port);
+    let attacker = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let spoof = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            let gcs = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            gcs.set_read_timeout(Some(Duration::from_millis(1)))
+                .unwrap();
+            let posctl = mavlink_map::heartbeat(
+                FlightMode::Px4(Px4Mode::Posctl),
+                false,
+                MavState::MAV_STATE_STANDBY,
+            );
+            let far = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: 1,
+                x: 1e6,
+                ..Default::default()
+            });
+            let ack = |command, result| {
+                MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                    command,
+                    result,
+                    target_system: 1,
+                    target_component: 191,
+                    ..Default::default()
+                })
+            };
+            let spoofs = [
+                posctl,
+                far,
+                ack(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    MavResult::MAV_RESULT_IN_PROGRESS,
+                ),
+                ack(
+                    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                    MavResult::MAV_RESULT_IN_PROGRESS,
+                ),
+                ack(
+                    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                    MavResult::MAV_RESULT_DENIED,
+                ),
+            ];
+            let command = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                param1: 148.0,
+                target_system: 1,
+                target_component: 191,
+                ..Default::default()
+            });
+            let (mut seq, mut acks) = (0u8, 0u32);
+            // The spoofer starts once the daemon has locked onto the emulator (its HEARTBEAT
+            // comes at once, then every second); the ground station floods from the start.
+            let spoof_from = std::time::Instant::now() + Duration::from_millis(1500);
+            let mut buf = [0u8; 512];
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                seq = seq.wrapping_add(1);
+                let hb = mavlink_map::onboard_heartbeat();
+                let _ = gcs.send_to(&frame(255, 190, seq, &hb), &daemon);
+                if seq % 25 == 0 && std::time::Instant::now() > spoof_from {
+                    for m in &spoofs {
+                        let _ = spoof.send_to(&frame(1, 1, seq, m), &daemon);
+                    }
+                    let _ = gcs.send_to(&frame(255, 190, seq, &command), &daemon);
+                }
+                if let Ok(n) = gcs.recv(&mut buf) {
+                    quadpilot::link::codec::decode_datagram(
+                        &buf[..n],
+                        |f| {
+                            if let MavMessage::COMMAND_ACK(a) = f.msg {
+                                assert_eq!(a.result, MavResult::MAV_RESULT_UNSUPPORTED);
+                                assert_eq!((a.target_system, a.target_component), (255, 190));
+                                acks += 1;
+                            }
+                        },
+                        |_| {},
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            acks
+        })
+    };
+    let status = fly.wait(LIMIT);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let acks = attacker.join().unwrap();
+    sitl.terminate(Duration::from_secs(5));
+    let o = f.outcome(status, &fly, &sitl);
+    assert_clean_hover(&o);
+    let ignored = o.log.events_containing("not from the autopilot");
+    assert!(!ignored.is_empty(), "{}", o.context());
+    assert!(
+        ignored
+            .iter()
+            .any(|(_, e)| e.contains("with the autopilot's system and component ids")),
+        "{}",
+        o.context()
+    );
+    assert!(acks > 0, "the ground station's command was answered");
+    assert!(
+        o.fly_out
+            .contains("locked onto the autopilot (system 1, component 1)"),
+        "{}",
+        o.context()
+    );
+}

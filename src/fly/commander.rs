@@ -60,9 +60,14 @@ struct Pending {
     label: &'static str,
     attempts: u32,
     last_sent: f64,
-    /// An IN_PROGRESS ack arrived: keep waiting, do not resend.
-    in_progress: bool,
+    /// When an IN_PROGRESS ack arrived: keep waiting, do not resend, for up to
+    /// [`IN_PROGRESS_TIMEOUT_S`].
+    in_progress_since: Option<f64>,
 }
+
+/// How long a command the autopilot answered IN_PROGRESS may take to finish, s: then it counts
+/// as unanswered (none of the daemon's commands takes more than a fraction of a second).
+pub const IN_PROGRESS_TIMEOUT_S: f64 = 5.0;
 
 /// Retry policy and the queue of commands.
 #[derive(Debug, Clone)]
@@ -93,7 +98,7 @@ impl Commander {
             label,
             attempts: 0,
             last_sent: f64::NEG_INFINITY,
-            in_progress: false,
+            in_progress_since: None,
         });
     }
 
@@ -120,7 +125,21 @@ impl Commander {
         let Some(p) = self.queue.front_mut() else {
             return (None, None);
         };
-        if p.in_progress || now - p.last_sent < self.retry_s {
+        if let Some(since) = p.in_progress_since {
+            if now - since <= IN_PROGRESS_TIMEOUT_S {
+                return (None, None);
+            }
+            // IN_PROGRESS and then nothing: the command's outcome never came.
+            let p = self.queue.pop_front().expect("front exists");
+            return (
+                None,
+                Some(Outcome::TimedOut {
+                    label: p.label,
+                    attempts: p.attempts,
+                }),
+            );
+        }
+        if now - p.last_sent < self.retry_s {
             return (None, None);
         }
         if p.attempts >= self.max_attempts {
@@ -152,7 +171,7 @@ impl Commander {
                 Some(Outcome::Accepted { label: p.label })
             }
             MavResult::MAV_RESULT_IN_PROGRESS => {
-                p.in_progress = true;
+                p.in_progress_since.get_or_insert(now);
                 None
             }
             // "Try again later": resend on the normal schedule.
@@ -288,6 +307,19 @@ mod tests {
             0.05,
         );
         assert_eq!(c.poll(1.0), (None, None), "no resend while in progress");
+        let mut waiting = c.clone();
+        assert_eq!(waiting.poll(5.0), (None, None));
+        assert_eq!(
+            waiting.poll(5.1),
+            (
+                None,
+                Some(Outcome::TimedOut {
+                    label: "mode",
+                    attempts: 1
+                })
+            ),
+            "IN_PROGRESS is not forever"
+        );
         let dropped = c.preempt(Profile::px4().arm(false, true, (1, 1)), "kill");
         assert_eq!(dropped, vec!["mode"]);
         let (k, _) = c.poll(1.0);

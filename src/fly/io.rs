@@ -73,6 +73,11 @@ pub struct IoStats {
     pub timesync_rtt_ns: Option<i64>,
     /// TIMESYNC requests of the autopilot answered.
     pub timesync_answered: u64,
+    /// Frames from anyone but the autopilot (another system or component, or another address
+    /// on UDP): ignored.
+    pub foreign_frames: u64,
+    /// Commands addressed to the daemon, answered MAV_RESULT_UNSUPPORTED.
+    pub commands_answered: u64,
 }
 
 const LATENCY_SAMPLES: usize = 1 << 20;
@@ -96,6 +101,10 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     };
     e.log.event(&format!("link {endpoint} open"));
     let target = (s.link.target_system, s.link.target_component);
+    let us = (s.link.system_id, s.link.component_id);
+    conn.lock_onto(target.0, target.1);
+    let mut strangers = Strangers::default();
+    let mut replies = ReplyBudget::default();
     let mut commander = Commander::new(s.link.command_timeout_s, s.link.command_retries + 1);
     let mut stats = IoStats {
         latency_us: Vec::with_capacity(LATENCY_SAMPLES.min(1 << 16)),
@@ -137,9 +146,30 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                 };
                 let t = now(s.epoch);
-                if f.header.system_id == target.0 as u32 {
-                    link_t = t;
+                let stranger = conn.last_stranger();
+                let sender = (f.header.system_id as u8, f.header.component_id);
+                // A command addressed to us gets its COMMAND_ACK (the command protocol), from
+                // whoever it came, at a bounded rate: the daemon takes no commands on the link.
+                if let Some(ack) = answer_command(&f.msg, us, sender) {
+                    if replies.allow(t) {
+                        stats.commands_answered += 1;
+                        let _ = match stranger {
+                            Some(addr) => conn.send_to(&ack, addr).await,
+                            None => conn.send(&ack).await,
+                        };
+                    }
                 }
+                // Only the autopilot (its system and component, and on UDP the address of its
+                // first HEARTBEAT) moves state, mode, armed, ACKs or where setpoints go.
+                if stranger.is_some() || sender != target {
+                    stats.foreign_frames += 1;
+                    if let Some(line) = strangers.note(&f, sender, stranger, target, t) {
+                        tracing::warn!("{line}");
+                        e.log.event(&line);
+                    }
+                    continue;
+                }
+                link_t = t;
                 match &f.msg {
                     MavMessage::HEARTBEAT(hb) => {
                         match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
@@ -171,7 +201,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                             Err(_) => {}
                         }
                     }
-                    MavMessage::COMMAND_ACK(ack) => {
+                    MavMessage::COMMAND_ACK(ack) if addressed_to(ack.target_system, ack.target_component, us) => {
                         if let Some(o) = commander.on_ack(ack, t) {
                             finished(&o, &mut report, &mut s.streams, target, &mut fallbacks, &mut e);
                         }
@@ -490,6 +520,101 @@ impl TimeSync {
             if offset >= 0 { "+" } else { "-" },
             offset.unsigned_abs() as f64 * 1e-9,
             rtt as f64 * 1e-6
+        ))
+    }
+}
+
+/// The COMMAND_ACK for a COMMAND_LONG or COMMAND_INT addressed to the daemon (`us`, or its
+/// whole system with component 0): UNSUPPORTED, addressed back to `sender`.
+fn answer_command(msg: &MavMessage, us: (u8, u8), sender: (u8, u8)) -> Option<MavMessage> {
+    let (command, sys, comp) = match msg {
+        MavMessage::COMMAND_LONG(c) => (c.command, c.target_system, c.target_component),
+        MavMessage::COMMAND_INT(c) => (c.command, c.target_system, c.target_component),
+        _ => return None,
+    };
+    (sys == us.0 && (comp == us.1 || comp == 0)).then(|| {
+        mavlink_map::command_ack(
+            command,
+            MavResult::MAV_RESULT_UNSUPPORTED,
+            sender.0,
+            sender.1,
+        )
+    })
+}
+
+/// An ACK for us: addressed to our system and component, or (older firmware) to nobody.
+fn addressed_to(sys: u8, comp: u8, us: (u8, u8)) -> bool {
+    (sys == 0 || sys == us.0) && (comp == 0 || comp == us.1)
+}
+
+/// Answers to commands, at most [`ReplyBudget::PER_S`] a second (a flood of commands must not
+/// become a flood of answers).
+#[derive(Debug, Default)]
+struct ReplyBudget {
+    window: f64,
+    used: u32,
+}
+
+impl ReplyBudget {
+    const PER_S: u32 = 10;
+
+    fn allow(&mut self, t: f64) -> bool {
+        if t - self.window >= 1.0 {
+            self.window = t;
+            self.used = 0;
+        }
+        self.used += 1;
+        self.used <= Self::PER_S
+    }
+}
+
+/// Frames from anyone but the autopilot: counted, and said at most every
+/// [`Strangers::EVERY_S`] (the first at once).
+#[derive(Debug, Default)]
+struct Strangers {
+    since_line: u64,
+    /// Of those, frames with the autopilot's own ids from another address (a second autopilot
+    /// on the network, or a spoofer; or, if it came first, the link locked onto the wrong one).
+    impostors: u64,
+    next_line: f64,
+}
+
+impl Strangers {
+    const EVERY_S: f64 = 10.0;
+
+    fn note(
+        &mut self,
+        f: &crate::link::codec::Frame,
+        sender: (u8, u8),
+        addr: Option<std::net::SocketAddr>,
+        target: (u8, u8),
+        t: f64,
+    ) -> Option<String> {
+        self.since_line += 1;
+        self.impostors += (sender == target) as u64;
+        if t < self.next_line {
+            return None;
+        }
+        self.next_line = t + Self::EVERY_S;
+        let n = std::mem::take(&mut self.since_line);
+        let impostors = match std::mem::take(&mut self.impostors) {
+            0 => String::new(),
+            k => format!(
+                " ({k} of them with the autopilot's system and component ids, from another \
+                 address than the one the link locked onto: a second autopilot or a spoofer)"
+            ),
+        };
+        let from = match addr {
+            Some(a) => format!(" at {a}, not the autopilot's address"),
+            None => String::new(),
+        };
+        Some(format!(
+            "ignored {n} frame(s) not from the autopilot{impostors} since the last such line; newest: {} from \
+             system {} component {}{from} (frames from others never change state, mode, ACKs or \
+             where setpoints go)",
+            mavlink::Message::message_name(&f.msg),
+            sender.0,
+            sender.1
         ))
     }
 }

@@ -177,6 +177,8 @@ pub struct LinkStats {
     pub unknown_messages: u64,
     /// Outgoing frames dropped because no peer is known yet (udpin/tcpin before first contact).
     pub unsent: u64,
+    /// UDP frames from an address other than the autopilot's, once the link locked onto it.
+    pub stranger_frames: u64,
     pub last_error: Option<String>,
 }
 
@@ -206,8 +208,11 @@ enum Transport {
     Udp {
         socket: UdpSocket,
         peer: Option<SocketAddr>,
-        /// udpout: the peer is fixed; udpin: it follows the last sender.
+        /// udpout: the peer is fixed; udpin: it is learnt from the autopilot's frames (see
+        /// [`MavConnection::lock_onto`]).
         learn_peer: bool,
+        /// The autopilot's address once its first HEARTBEAT came (udpout: the peer).
+        locked: Option<SocketAddr>,
     },
     TcpIn {
         listener: TcpListener,
@@ -226,10 +231,16 @@ pub struct MavConnection {
     transport: Transport,
     encoder: Encoder,
     decoder: StreamDecoder,
-    pending: VecDeque<Frame>,
+    /// Frames decoded and not yet returned, each with the stranger's address it came from.
+    pending: VecDeque<(Frame, Option<SocketAddr>)>,
     rx_buf: Vec<u8>,
     tx_buf: Vec<u8>,
     stats: LinkStats,
+    /// The autopilot's (system, component): its first HEARTBEAT locks a UDP link's address.
+    autopilot: Option<(u8, u8)>,
+    /// Where the frame [`Self::recv`] returned last came from, when not from the autopilot's
+    /// address.
+    last_stranger: Option<SocketAddr>,
 }
 
 impl MavConnection {
@@ -243,6 +254,7 @@ impl MavConnection {
                     socket: UdpSocket::bind(addr).await.map_err(ctx)?,
                     peer: None,
                     learn_peer: true,
+                    locked: None,
                 }
             }
             Endpoint::UdpOut(h) => {
@@ -256,6 +268,7 @@ impl MavConnection {
                     socket: UdpSocket::bind(any).await.map_err(ctx)?,
                     peer: Some(peer),
                     learn_peer: false,
+                    locked: Some(peer),
                 }
             }
             Endpoint::TcpIn(h) => {
@@ -282,11 +295,40 @@ impl MavConnection {
             rx_buf: vec![0u8; 4096],
             tx_buf: Vec::with_capacity(512),
             stats: LinkStats::default(),
+            autopilot: None,
+            last_stranger: None,
         })
     }
 
     pub fn endpoint(&self) -> &Endpoint {
         &self.endpoint
+    }
+
+    /// Trust only the autopilot (`system`, `component`): on udpin, its first HEARTBEAT fixes the
+    /// address setpoints go to and frames are taken from; until then replies go to the newest
+    /// sender of that system and component. Frames from any other address are still returned
+    /// (so a command to us can be answered) but marked by [`Self::last_stranger`], and never
+    /// move the peer. TCP and serial links have one peer by nature.
+    pub fn lock_onto(&mut self, system: u8, component: u8) {
+        self.autopilot = Some((system, component));
+    }
+
+    /// The address the last frame [`Self::recv`] returned came from, if that was not the
+    /// autopilot's (a stranger on a UDP link).
+    pub fn last_stranger(&self) -> Option<SocketAddr> {
+        self.last_stranger
+    }
+
+    /// Send one message to `addr` (UDP only; the answer to a stranger's command).
+    pub async fn send_to(&mut self, msg: &MavMessage, addr: SocketAddr) -> io::Result<bool> {
+        let Transport::Udp { socket, .. } = &mut self.transport else {
+            return Ok(false);
+        };
+        self.tx_buf.clear();
+        self.encoder.encode_into(msg, &mut self.tx_buf);
+        socket.send_to(&self.tx_buf, addr).await?;
+        self.stats.frames_out += 1;
+        Ok(true)
     }
 
     pub fn stats(&self) -> &LinkStats {
@@ -316,8 +358,9 @@ impl MavConnection {
     /// The next valid frame. Bad frames are counted and skipped. Cancel-safe.
     pub async fn recv(&mut self) -> io::Result<Frame> {
         loop {
-            if let Some(f) = self.pending.pop_front() {
+            if let Some((f, stranger)) = self.pending.pop_front() {
                 self.stats.frames_in += 1;
+                self.last_stranger = stranger;
                 return Ok(f);
             }
             match &mut self.transport {
@@ -325,19 +368,45 @@ impl MavConnection {
                     socket,
                     peer,
                     learn_peer,
+                    locked,
                 } => {
                     let (n, from) = socket.recv_from(&mut self.rx_buf).await?;
-                    let before = self.pending.len();
                     let stats = &mut self.stats;
                     let pending = &mut self.pending;
+                    let mut from_strangers = 0u64;
+                    let autopilot = self.autopilot;
+                    let endpoint = &self.endpoint;
                     decode_datagram(
                         &self.rx_buf[..n],
-                        |f| pending.push_back(f),
+                        |f| {
+                            let ids = (f.header.system_id as u8, f.header.component_id);
+                            let from_autopilot = autopilot.is_none_or(|a| a == ids);
+                            match *locked {
+                                Some(addr) if addr != from => {
+                                    from_strangers += 1;
+                                    pending.push_back((f, Some(from)));
+                                    return;
+                                }
+                                Some(_) => {}
+                                None if *learn_peer && from_autopilot => {
+                                    *peer = Some(from);
+                                    if autopilot.is_some()
+                                        && matches!(f.msg, MavMessage::HEARTBEAT(_))
+                                    {
+                                        *locked = Some(from);
+                                        tracing::info!(
+                                            "{endpoint}: locked onto the autopilot (system {}, component {}) at {from}",
+                                            ids.0, ids.1
+                                        );
+                                    }
+                                }
+                                None => {}
+                            }
+                            pending.push_back((f, None));
+                        },
                         |e| stats.bad(&e),
                     );
-                    if *learn_peer && self.pending.len() > before {
-                        *peer = Some(from);
-                    }
+                    stats.stranger_frames += from_strangers;
                 }
                 Transport::TcpIn { listener, stream } => {
                     let s = match stream {
@@ -390,7 +459,7 @@ impl MavConnection {
     fn drain_decoder(&mut self) {
         while let Some(r) = self.decoder.next_frame() {
             match r {
-                Ok(f) => self.pending.push_back(f),
+                Ok(f) => self.pending.push_back((f, None)),
                 Err(e) => self.stats.bad(&e),
             }
         }
@@ -517,6 +586,8 @@ impl MavConnection {
             rx_buf: vec![0u8; 4096],
             tx_buf: Vec::with_capacity(512),
             stats: LinkStats::default(),
+            autopilot: None,
+            last_stranger: None,
         })
     }
 }
@@ -627,6 +698,78 @@ mod tests {
             .unwrap()
             .unwrap();
         assert_eq!(back.header.system_id, 1);
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn udp_in_locks_onto_the_autopilots_first_heartbeat() {
+        let mut daemon = MavConnection::open(&"udpin:127.0.0.1:0".parse().unwrap(), 1, 191)
+            .await
+            .unwrap();
+        daemon.lock_onto(1, 1);
+        let port = daemon.local_addr().unwrap().port();
+        let to = format!("udpout:127.0.0.1:{port}");
+        let mut autopilot = MavConnection::open(&to.parse().unwrap(), 1, 1)
+            .await
+            .unwrap();
+        let mut spoofer = MavConnection::open(&to.parse().unwrap(), 1, 1)
+            .await
+            .unwrap();
+        let mut gcs = MavConnection::open(&to.parse().unwrap(), 255, 190)
+            .await
+            .unwrap();
+        let port_of = |c: &MavConnection| c.local_addr().unwrap().port();
+        // A ground station before the autopilot: taken in, but no peer learnt from it.
+        gcs.send(&mavlink_map::onboard_heartbeat()).await.unwrap();
+        recv_within_5s(&mut daemon).await;
+        assert_eq!(daemon.last_stranger(), None);
+        assert!(!daemon
+            .send(&mavlink_map::onboard_heartbeat())
+            .await
+            .unwrap());
+        // The autopilot's HEARTBEAT locks the link onto its address.
+        let hb = mavlink_map::heartbeat(
+            mavlink_map::FlightMode::Px4(mavlink_map::Px4Mode::AutoLoiter),
+            false,
+            mavlink::dialects::common::MavState::MAV_STATE_STANDBY,
+        );
+        autopilot.send(&hb).await.unwrap();
+        recv_within_5s(&mut daemon).await;
+        assert_eq!(daemon.last_stranger(), None);
+        // The same ids from another port: returned, marked, and the peer does not move.
+        spoofer.send(&hb).await.unwrap();
+        spoofer.send(&hb).await.unwrap();
+        for _ in 0..2 {
+            recv_within_5s(&mut daemon).await;
+            let from = daemon.last_stranger().map(|a| a.port());
+            assert_eq!(from, Some(port_of(&spoofer)));
+        }
+        assert_eq!(daemon.stats().stranger_frames, 2);
+        assert!(daemon
+            .send(&mavlink_map::onboard_heartbeat())
+            .await
+            .unwrap());
+        let back = recv_within_5s(&mut autopilot).await;
+        assert_eq!(
+            back.header.component_id, 191,
+            "setpoints still go to the autopilot"
+        );
+        let nothing = tokio::time::timeout(Duration::from_millis(200), spoofer.recv()).await;
+        assert!(nothing.is_err(), "nothing goes to the spoofer");
+        // A reply to a stranger is possible on purpose (a command's ACK).
+        let gcs_addr: std::net::SocketAddr =
+            format!("127.0.0.1:{}", port_of(&gcs)).parse().unwrap();
+        daemon
+            .send_to(&mavlink_map::onboard_heartbeat(), gcs_addr)
+            .await
+            .unwrap();
+        assert_eq!(recv_within_5s(&mut gcs).await.header.system_id, 1);
+    }
+
+    async fn recv_within_5s(c: &mut MavConnection) -> Frame {
+        tokio::time::timeout(Duration::from_secs(5), c.recv())
+            .await
+            .expect("a frame within 5 s")
+            .expect("receive")
     }
 
     #[tokio::test(flavor = "current_thread")]
