@@ -277,10 +277,10 @@ impl ClassicalController {
         self.last_reference = None;
     }
 
-    /// Land mode detected touchdown: the height above `land.ground_z_m` fell to
-    /// `land.touchdown_height_m`, or the descent stalled (vertical speed above
-    /// `-stall_speed_mps` for `stall_time_s`, once descending for `stall_after_s`), as on
-    /// ground contact. Thrust is idle from then on.
+    /// Land mode detected touchdown: the descent stalled (vertical speed above
+    /// `-stall_speed_mps` for `stall_time_s`), as on ground contact, once descending for
+    /// `stall_after_s` or at once when the height above `land.ground_z_m` is down to
+    /// `land.touchdown_height_m`. Thrust is idle from then on.
     pub fn landed(&self) -> bool {
         self.landed
     }
@@ -296,15 +296,15 @@ impl ClassicalController {
             return;
         }
         let l = &self.cfg.land;
-        if s.p.z - l.ground_z_m <= l.touchdown_height_m {
-            self.landed = true;
-            return;
-        }
-        if self.hold.is_none() {
+        // At the ground's height the descent goes on until it stalls on the ground: an
+        // estimate a few centimetres low (ArduCopter's EKF near the ground) must not cut the
+        // thrust in the air (a 3 cm drop at 0.3 m/s lands at 0.8 m/s).
+        let down_there = s.p.z - l.ground_z_m <= l.touchdown_height_m;
+        if self.hold.is_none() && !down_there {
             return; // still braking: not descending, so no stall to see
         }
         let started = *self.land_started.get_or_insert(s.t);
-        if s.t - started >= l.stall_after_s && s.v.z > -l.stall_speed_mps {
+        if (down_there || s.t - started >= l.stall_after_s) && s.v.z > -l.stall_speed_mps {
             let since = *self.stall_since.get_or_insert(s.t);
             if s.t - since >= l.stall_time_s {
                 self.landed = true;

@@ -6,7 +6,9 @@
 //! Pure state machine: the I/O side feeds it time, acks and status texts, and sends what
 //! [`Commander::poll`] hands out.
 
-use mavlink::dialects::common::{MavCmd, MavResult, COMMAND_ACK_DATA, COMMAND_LONG_DATA};
+use mavlink::dialects::common::{
+    MavCmd, MavResult, MavSeverity, COMMAND_ACK_DATA, COMMAND_LONG_DATA,
+};
 use std::collections::VecDeque;
 
 /// How a command ended.
@@ -192,9 +194,13 @@ impl Commander {
         }
     }
 
-    /// A STATUSTEXT arrived (kept to explain the next refusal).
-    pub fn on_statustext(&mut self, text: &str, now: f64) {
-        self.last_text = Some((now, text.to_string()));
+    /// A STATUSTEXT arrived: kept to explain the next refusal when it is a warning or worse
+    /// (PX4's "Arming denied: ..." and ArduPilot's "Arm: ..." are CRITICAL; an INFO such as
+    /// ArduPilot SITL's "SIM Hit ground at 0.5 m/s" explains nothing).
+    pub fn on_statustext(&mut self, text: &str, severity: MavSeverity, now: f64) {
+        if (severity as u8) <= MavSeverity::MAV_SEVERITY_WARNING as u8 {
+            self.last_text = Some((now, text.to_string()));
+        }
     }
 
     /// The command id of the one in flight (to match acks in logs).
@@ -248,7 +254,11 @@ mod tests {
         let mut c = Commander::new(0.5, 5);
         c.submit(Profile::px4().arm(true, false, (1, 1)), "arm");
         c.poll(0.0);
-        c.on_statustext("Arming denied: Resolve system health failures first", 0.1);
+        c.on_statustext(
+            "Arming denied: Resolve system health failures first",
+            MavSeverity::MAV_SEVERITY_CRITICAL,
+            0.1,
+        );
         let out = c
             .on_ack(
                 &ack(
@@ -260,6 +270,28 @@ mod tests {
             .unwrap();
         let d = out.describe();
         assert!(d.contains("refused") && d.contains("Arming denied"), "{d}");
+        // An unrelated INFO just before a refusal with no text of its own explains nothing.
+        c.submit(Profile::px4().arm(false, false, (1, 1)), "disarm");
+        c.poll(1.0);
+        c.on_statustext(
+            "SIM Hit ground at 0.5 m/s",
+            MavSeverity::MAV_SEVERITY_INFO,
+            1.01,
+        );
+        let out = c
+            .on_ack(
+                &ack(
+                    MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                    MavResult::MAV_RESULT_FAILED,
+                ),
+                1.02,
+            )
+            .unwrap();
+        assert!(
+            !out.describe().contains("SIM Hit ground"),
+            "{}",
+            out.describe()
+        );
     }
 
     #[test]

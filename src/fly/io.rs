@@ -226,7 +226,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     }
                     MavMessage::STATUSTEXT(st) => {
                         let text = statustext_str(st);
-                        commander.on_statustext(&text, t);
+                        commander.on_statustext(&text, st.severity, t);
                         if f.header.system_id == target.0 as u32 {
                             s.streams.on_statustext(&text, t);
                         }

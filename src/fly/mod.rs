@@ -568,13 +568,14 @@ pub fn run(args: Args) -> crate::Result<()> {
     } else {
         None
     };
+    let controller = l.program.fly.controller;
     let daemon = start(l, log_path)?;
     let signals = spawn_signal_handler(daemon.commands.clone())?;
     let report = daemon.wait();
     drop(signals);
     drop(sitl);
     let report = report?;
-    print_report(&report);
+    print_report(&report, controller);
     if args.plot || args.sitl {
         let png = report.log_path.with_extension("png");
         crate::plot::flightlog::plot_file(&report.log_path, &png)?;
@@ -591,12 +592,19 @@ pub fn run(args: Args) -> crate::Result<()> {
     }
 }
 
-fn print_report(r: &Report) {
+fn print_report(r: &Report, controller: config::ControllerKind) {
     println!("flight log: {} ({} rows)", r.log_path.display(), r.log_rows);
+    // "Policy" authority is the task controller, whichever flies the task.
+    let authority = match (r.ending.verdict.authority, controller) {
+        (safety::Authority::Policy, config::ControllerKind::Classical) => {
+            "the task's classical controller".to_string()
+        }
+        (safety::Authority::Policy, config::ControllerKind::Policy) => "the policy".to_string(),
+        (a, _) => format!("{a:?}"),
+    };
     println!(
-        "ended: {} (authority {:?}: {})",
+        "ended: {} (authority {authority}: {})",
         r.ending.why,
-        r.ending.verdict.authority,
         r.ending.verdict.describe()
     );
     if let Some(m) = &r.metrics {
