@@ -452,7 +452,8 @@ fn failsafe_nan_policy_output_hovers_then_lands() {
     let policy = f.cfg.path("broken.onnx");
     write_nan_policy(&policy);
     f.set("fly.controller", "\"policy\"")
-        .set("fly.policy", &format!("{:?}", policy.display().to_string()));
+        .set("fly.policy", &format!("{:?}", policy.display().to_string()))
+        .set("fly.policy_sha256", "\"\"");
     let o = f.run(&["--lockstep"], &[], LIMIT);
     assert_failsafe(&o, "policy output not finite");
     o.assert_event("authority policy -> hover");
@@ -624,7 +625,8 @@ fn fly_task(
         .set("fly.task_duration_s", "12.0")
         .set("fly.stabilize_entry_s", "1.0");
     if let Some(p) = policy {
-        f.set("fly.policy", &format!("{:?}", p.display().to_string()));
+        f.set("fly.policy", &format!("{:?}", p.display().to_string()))
+            .set("fly.policy_sha256", "\"\"");
     }
     for (k, v) in extra {
         f.set(k, v);
@@ -834,5 +836,40 @@ fn spoofed_frames_from_another_port_and_system_change_nothing() {
             .contains("locked onto the autopilot (system 1, component 1)"),
         "{}",
         o.context()
+    );
+}
+
+#[test]
+fn a_policy_file_that_is_not_the_pinned_one_is_refused_before_anything_flies() {
+    // A copy of the shipped file with one byte changed: [fly] policy_sha256 (the shipped config
+    // pins the shipped file) refuses it before it is even parsed.
+    let f = Flight::new("pinned");
+    let shipped =
+        std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/policies/mtrl.onnx")).unwrap();
+    let mut tampered = shipped.clone();
+    let at = tampered.len() / 2;
+    tampered[at] ^= 0x80;
+    let path = f.cfg.path("tampered.onnx");
+    std::fs::write(&path, &tampered).unwrap();
+    f.set("fly.controller", "\"policy\"")
+        .set("fly.policy", &format!("{:?}", path.display().to_string()));
+    let mut fly = f.fly(&[]);
+    let status = fly.wait(Duration::from_secs(20));
+    let out = fly.output();
+    assert!(!status.success(), "{out}");
+    assert!(
+        out.contains("is not the one [fly] policy_sha256 names")
+            && out.contains(&quadpilot::fly::sha256_hex(&tampered)),
+        "{out}"
+    );
+    assert!(!f.log_path().exists(), "nothing flew, so no flight log");
+    // A pin that is not a SHA-256 is a config error naming the key.
+    f.set("fly.policy_sha256", "\"abc\"");
+    let mut fly = f.fly(&[]);
+    assert!(!fly.wait(Duration::from_secs(20)).success());
+    assert!(
+        fly.output().contains("fly.policy_sha256"),
+        "{}",
+        fly.output()
     );
 }

@@ -168,3 +168,19 @@ fn a_short_flight_per_task_on_fresh_starts() {
     assert_eq!(track.crash_rate, 0.0, "track crashed: {track:?}");
     assert!(track.velocity_error_mps.unwrap() < 2.0, "track: {track:?}");
 }
+
+#[test]
+fn the_shipped_config_pins_the_shipped_file() {
+    // A retrained policy must come with its new hash in config/quadpilot.toml, or fly refuses it.
+    if !shipped() {
+        return;
+    }
+    let program = quadpilot::config::ProgramFile::load_default().unwrap();
+    assert_eq!(program.fly.policy, "policies/mtrl.onnx");
+    let bytes = std::fs::read(policy_path()).unwrap();
+    assert_eq!(
+        program.fly.policy_sha256,
+        quadpilot::fly::sha256_hex(&bytes),
+        "config/quadpilot.toml [fly] policy_sha256 is not the SHA-256 of policies/mtrl.onnx"
+    );
+}

@@ -38,6 +38,8 @@ pub struct FlyConfig {
     pub task: TaskKind,
     /// Policy file, relative to the working directory (`--policy` overrides).
     pub policy: String,
+    /// SHA-256 of `policy`, lowercase hex; "" pins nothing.
+    pub policy_sha256: String,
     pub controller: ControllerKind,
     pub trigger: Trigger,
     /// Spin (instead of sleeping) this long before each deadline, µs (normal scheduling only).
@@ -124,6 +126,7 @@ impl Default for FlyConfig {
         Self {
             task: TaskKind::Stabilize,
             policy: "policies/mtrl.onnx".into(),
+            policy_sha256: String::new(),
             controller: ControllerKind::Policy,
             trigger: Trigger::Clock,
             spin_us: 200,
@@ -177,6 +180,17 @@ impl Validate for FlyConfig {
                 prefix,
                 "policy",
                 "must name a policy file when controller = \"policy\"",
+            );
+        }
+        let h = &self.policy_sha256;
+        if !h.is_empty() && (h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit())) {
+            c.fail(
+                prefix,
+                "policy_sha256",
+                format!(
+                    "{h:?} is not a SHA-256; allowed: 64 hex digits (`sha256sum FILE`), or \"\" \
+                     for no pin"
+                ),
             );
         }
         c.range_u(prefix, "spin_us", self.spin_us as u64, 0, 5000);

@@ -135,7 +135,16 @@ pub fn load(args: &Args) -> crate::Result<Loaded> {
         f.task = t;
     }
     if let Some(p) = &args.policy {
-        f.policy = p.display().to_string();
+        let same = same_file(Path::new(p), Path::new(&f.policy));
+        let p = p.display().to_string();
+        if !same && !f.policy_sha256.is_empty() {
+            tracing::warn!(
+                "--policy {p} overrides [fly] policy {}: its policy_sha256 pin is not checked",
+                f.policy
+            );
+            f.policy_sha256.clear();
+        }
+        f.policy = p;
     }
     if let Some(c) = args.controller {
         f.controller = c;
@@ -179,6 +188,7 @@ fn task_controller(l: &Loaded) -> crate::Result<(Box<dyn Controller>, f64, Strin
                     path.display()
                 );
             }
+            check_policy_hash(&path, &f.policy_sha256)?;
             let policy = OnnxPolicy::load(&path, &Expectations::for_vehicle(&l.vehicle))?;
             let rate = policy.metadata().control_rate_hz;
             let what = format!(
@@ -200,6 +210,45 @@ fn task_controller(l: &Loaded) -> crate::Result<(Box<dyn Controller>, f64, Strin
             ))
         }
     }
+}
+
+/// The policy file is the one `[fly] policy_sha256` names ("" pins nothing).
+pub fn check_policy_hash(path: &Path, want: &str) -> crate::Result<()> {
+    if want.is_empty() {
+        return Ok(());
+    }
+    let bytes = std::fs::read(path)
+        .map_err(|e| anyhow::anyhow!("reading policy file {}: {e}", path.display()))?;
+    let got = sha256_hex(&bytes);
+    if !got.eq_ignore_ascii_case(want) {
+        anyhow::bail!(
+            "policy file {} is not the one [fly] policy_sha256 names: its SHA-256 is {got}, the \
+             config says {want}; refusing to fly it (the file changed, or it is another file). If \
+             this file is intended, set policy_sha256 to its hash (`sha256sum {}`)",
+            path.display(),
+            path.display()
+        );
+    }
+    tracing::info!("policy file {}: SHA-256 {got} as pinned", path.display());
+    Ok(())
+}
+
+/// Do `a` and `b` name the same file (as the paths are written, or once resolved)?
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    a == b
+        || matches!(
+            (std::fs::canonicalize(a), std::fs::canonicalize(b)),
+            (Ok(x), Ok(y)) if x == y
+        )
+}
+
+/// SHA-256 of `bytes`, lowercase hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// A running daemon's handles (for tests and the operator socket).

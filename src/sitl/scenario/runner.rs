@@ -224,6 +224,10 @@ fn program_for_run(
         ResolvedController::Classical => p.fly.controller = ControllerKind::Classical,
         ResolvedController::Policy(path) => {
             p.fly.controller = ControllerKind::Policy;
+            // `[fly] policy_sha256` pins the configured file; a scenario's own file is not it.
+            if !crate::fly::same_file(path, std::path::Path::new(&p.fly.policy)) {
+                p.fly.policy_sha256.clear();
+            }
             p.fly.policy = path.display().to_string();
         }
     }
