@@ -41,6 +41,8 @@ pub struct IoSetup {
     pub publish_on_system_time: bool,
     /// The state streams to ask for and check.
     pub streams: StreamMonitor,
+    /// What state can be true (`[safety.plausible]`).
+    pub plausible: super::plausible::PlausibleConfig,
     pub epoch: Instant,
 }
 
@@ -78,6 +80,8 @@ pub struct IoStats {
     pub foreign_frames: u64,
     /// Commands addressed to the daemon, answered MAV_RESULT_UNSUPPORTED.
     pub commands_answered: u64,
+    /// State samples refused as implausible (`[safety.plausible]`).
+    pub implausible_states: u64,
 }
 
 const LATENCY_SAMPLES: usize = 1 << 20;
@@ -104,6 +108,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     let us = (s.link.system_id, s.link.component_id);
     conn.lock_onto(target.0, target.1);
     let mut strangers = Strangers::default();
+    let mut plausible = Plausible::new(s.plausible.clone());
     let mut replies = ReplyBudget::default();
     let mut commander = Commander::new(s.link.command_timeout_s, s.link.command_retries + 1);
     let mut stats = IoStats {
@@ -248,6 +253,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                         }
                         if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
                             st.t = t;
+                            if !plausible.take(&st, &e.log) {
+                                continue;
+                            }
                             if s.publish_on_system_time {
                                 pending_state = Some(st);
                             } else {
@@ -268,6 +276,9 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                         let (p, q) = o.pose_enu_flu(*world);
                         let pose = MocapPose { frame: packet.frame_number, p, q };
                         if let Some(st) = s.source.feed(Input::Mocap(&pose), t) {
+                            if !plausible.take(&QuadState { t, ..st }, &e.log) {
+                                continue;
+                            }
                             stats.state_samples += 1;
                             e.state.publish(Some(st));
                             if let Some(m) = forward(s.forward, &st, s.epoch) {
@@ -360,6 +371,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
         }
     }
     stats.link_bad_frames = conn.stats().bad_frames;
+    stats.implausible_states = plausible.check.refused;
     Ok(stats)
 }
 
@@ -521,6 +533,47 @@ impl TimeSync {
             offset.unsigned_abs() as f64 * 1e-9,
             rtt as f64 * 1e-6
         ))
+    }
+}
+
+/// The plausibility check of every assembled state, its refusals logged (the first at once,
+/// then at most every 2 s with the count).
+struct Plausible {
+    check: super::plausible::Plausibility,
+    next_line: f64,
+    since_line: u64,
+}
+
+impl Plausible {
+    fn new(cfg: super::plausible::PlausibleConfig) -> Self {
+        Self {
+            check: super::plausible::Plausibility::new(cfg),
+            next_line: f64::NEG_INFINITY,
+            since_line: 0,
+        }
+    }
+
+    /// `true` to publish `st`; a refused sample counts as missing.
+    fn take(&mut self, st: &QuadState, log: &LogSender) -> bool {
+        let Err(why) = self.check.check(st) else {
+            return true;
+        };
+        self.since_line += 1;
+        if st.t >= self.next_line {
+            self.next_line = st.t + 2.0;
+            let line = format!(
+                "implausible state refused ({} since the last such line, {} in all): {why}; \
+                 the last trusted state stands (p = [{:.2}, {:.2}, {:.2}] in the refused sample)",
+                std::mem::take(&mut self.since_line),
+                self.check.refused,
+                st.p.x,
+                st.p.y,
+                st.p.z
+            );
+            tracing::warn!("{line}");
+            log.event(&line);
+        }
+        false
     }
 }
 

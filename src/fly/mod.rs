@@ -25,6 +25,7 @@ pub mod io;
 pub mod latest;
 pub mod metrics;
 pub mod pilot;
+pub mod plausible;
 pub mod profile;
 pub mod realtime;
 pub mod safety;
@@ -362,6 +363,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         streams = streams.with_state_period(1.0 / f.mocap.rate_hz);
     }
     let io_setup_link = l.program.link.clone();
+    let plausible = l.program.safety.plausible.clone();
     let forward = f.forward_mocap;
     let publish_on_system_time =
         f.trigger == Trigger::Lockstep && f.state_source == SourceKind::Autopilot;
@@ -385,6 +387,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                         forward,
                         publish_on_system_time,
                         streams,
+                        plausible,
                         epoch,
                     },
                     io::IoEnds {
@@ -671,6 +674,14 @@ fn print_report(r: &Report, controller: config::ControllerKind) {
         "loop: {} ticks, {} overruns, {} skipped deadlines",
         r.loop_stats.ticks, r.loop_stats.overruns, r.loop_stats.skipped_deadlines
     );
+    let io = &r.io_stats;
+    if io.implausible_states + io.foreign_frames + io.commands_answered > 0 {
+        println!(
+            "link: {} state samples refused as implausible, {} frames not from the autopilot \
+             ignored, {} commands to the daemon answered UNSUPPORTED",
+            io.implausible_states, io.foreign_frames, io.commands_answered
+        );
+    }
 }
 
 /// SIGINT / SIGTERM become `Command::Shutdown` (hover, land, disarm, exit); a second signal

@@ -182,6 +182,8 @@ pub struct SafetyConfig {
     /// turns and hard braking by design), deg. At least `tilt_max_deg`.
     pub agile_tilt_max_deg: f64,
     pub tilt_action: FailsafeAction,
+    /// What state can be true ([`super::plausible`]).
+    pub plausible: super::plausible::PlausibleConfig,
 }
 
 impl Default for SafetyConfig {
@@ -200,6 +202,7 @@ impl Default for SafetyConfig {
             tilt_max_deg: 80.0,
             agile_tilt_max_deg: 120.0,
             tilt_action: FailsafeAction::Hover,
+            plausible: super::plausible::PlausibleConfig::default(),
         }
     }
 }
@@ -217,6 +220,8 @@ impl SafetyConfig {
 
 impl Validate for SafetyConfig {
     fn validate(&self, c: &mut Checker, prefix: &str) {
+        self.plausible
+            .validate(c, &crate::config::join_key(prefix, "plausible"));
         c.range(prefix, "state_timeout_s", self.state_timeout_s, 0.005, 5.0);
         c.range(
             prefix,

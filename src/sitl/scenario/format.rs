@@ -135,6 +135,8 @@ pub enum FaultKind {
     RestoreLink,
     /// SIGKILL the daemon (no landing of its own: the autopilot's failsafe must act).
     KillDaemon,
+    /// The next position sample reaches the daemon 1 km off (a glitching estimator).
+    GlitchState,
 }
 
 impl FaultKind {
@@ -144,6 +146,7 @@ impl FaultKind {
             FaultKind::CutLink => "cut_link",
             FaultKind::RestoreLink => "restore_link",
             FaultKind::KillDaemon => "kill_daemon",
+            FaultKind::GlitchState => "glitch_state",
         }
     }
 }

@@ -29,6 +29,9 @@ pub enum LinkMode {
     DropState = 1,
     /// Drop everything, both ways.
     Cut = 2,
+    /// The next position sample (ODOMETRY or LOCAL_POSITION_NED) goes on 1 km off in x (a
+    /// glitching estimator, a corrupted datagram), then everything passes again.
+    GlitchState = 3,
 }
 
 /// What the relay has seen of the autopilot (also while not forwarding it).
@@ -77,6 +80,9 @@ pub struct Cue {
     /// that time (an operator command) then lands on that tick however loaded the machine is.
     pub hold: bool,
 }
+
+/// How far [`LinkMode::GlitchState`] moves the sample, m.
+pub const GLITCH_M: f32 = 1000.0;
 
 /// Longest a held cue waits for [`LinkProxy::release`].
 pub const HOLD_LIMIT: Duration = Duration::from_secs(5);
@@ -198,12 +204,34 @@ impl LinkProxy {
                                     for _ in 0..held {
                                         let _ = release_rx.recv_timeout(HOLD_LIMIT);
                                     }
+                                    let glitched = match (m, &f.msg) {
+                                        (3, MavMessage::ODOMETRY(o)) => {
+                                            let mut o = o.clone();
+                                            o.x += GLITCH_M;
+                                            Some(MavMessage::ODOMETRY(o))
+                                        }
+                                        (3, MavMessage::LOCAL_POSITION_NED(p)) => {
+                                            let mut p = p.clone();
+                                            p.x += GLITCH_M;
+                                            Some(MavMessage::LOCAL_POSITION_NED(p))
+                                        }
+                                        _ => None,
+                                    };
                                     let forward = match m {
-                                        0 => true,
+                                        0 | 3 => true,
                                         1 => !is_state(&f.msg),
                                         _ => false,
                                     };
-                                    if forward {
+                                    if let Some(g) = glitched {
+                                        let _ = mavlink::write_versioned_msg(
+                                            &mut out,
+                                            mavlink::MavlinkVersion::V2,
+                                            f.header,
+                                            &g,
+                                        );
+                                        mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
+                                        m = LinkMode::Pass as u8;
+                                    } else if forward {
                                         out.extend_from_slice(&buf[at..at + used]);
                                     }
                                     at += used;

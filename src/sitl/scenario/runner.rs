@@ -348,6 +348,7 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
                 Step::Inject(FaultKind::CutLink) => Some(LinkMode::Cut),
                 Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
+                Step::Inject(FaultKind::GlitchState) => Some(LinkMode::GlitchState),
                 // Cut at the exact time, so the kill that follows acts then too.
                 Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
                 Step::Operator(..) => None,
