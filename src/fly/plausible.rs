@@ -176,7 +176,7 @@ mod tests {
         assert!(p.check(&at(0.0, 0.0, 10.0)).is_ok());
         // 20 ms later at 10 m/s: 0.2 m on, within noise.
         assert!(p.check(&at(0.02, 0.21, 10.0)).is_ok());
-        let far = p.check(&at(0.04, 1000.0, 10.0));
+        let far = p.check(&at(0.04, 500.0, 10.0));
         assert!(matches!(far, Err(Implausible::Jump { .. })), "{far:?}");
         let absurd = p.check(&at(0.04, 1e6, 10.0));
         assert!(matches!(absurd, Err(Implausible::Absurd(_))), "{absurd:?}");
