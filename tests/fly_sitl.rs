@@ -873,3 +873,66 @@ fn a_policy_file_that_is_not_the_pinned_one_is_refused_before_anything_flies() {
         fly.output()
     );
 }
+
+/// `quadpilot ctl --format json status` on `sock`: the status object, or Null.
+fn ctl_status(sock: &std::path::Path) -> serde_json::Value {
+    let out = std::process::Command::new(BIN)
+        .arg("ctl")
+        .arg("--socket")
+        .arg(sock)
+        .args(["--format", "json", "status"])
+        .env("QUADPILOT_LOG", "warn")
+        .output()
+        .expect("running quadpilot ctl");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .next()
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| v["status"].clone())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+#[test]
+fn status_and_log_agree_when_the_autopilot_takes_over() {
+    // A ground station switches PX4 to AUTO.LAND mid-task: the daemon hands over, and `ctl
+    // status` says authority autopilot with the reason, as the flight log does.
+    use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+    let f = Flight::new("taken-over");
+    f.set("fly.trigger", "\"clock\"")
+        .set("fly.task_duration_s", "30.0");
+    let mut sitl = f.sitl(&["--realtime"], f.daemon_port);
+    let mut fly = f.fly(&[]);
+    let end = std::time::Instant::now() + Duration::from_secs(30);
+    while ctl_status(&f.socket())["phase"] != "task" {
+        assert!(
+            std::time::Instant::now() < end,
+            "no task phase\n{}",
+            fly.output()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let gcs = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let land = mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::AutoLand), 1, 1);
+    gcs.send_to(&frame(255, 190, 1, &land), ("127.0.0.1", f.sitl_port))
+        .unwrap();
+    let end = std::time::Instant::now() + Duration::from_secs(10);
+    let st = loop {
+        let st = ctl_status(&f.socket());
+        if st["authority"] == "autopilot" || std::time::Instant::now() > end {
+            break st;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(st["authority"], "autopilot", "{st}");
+    assert!(
+        st["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("left offboard (now AUTO.LAND)")),
+        "{st}"
+    );
+    let status = fly.wait(LIMIT);
+    sitl.terminate(Duration::from_secs(5));
+    let o = f.outcome(status, &fly, &sitl);
+    o.assert_event("authority policy -> autopilot: the autopilot left offboard (now AUTO.LAND)");
+    assert!(o.landed_and_disarmed(), "{}", o.context());
+}

@@ -735,6 +735,18 @@ impl Pilot {
                         ap.mode_name
                     ),
                 );
+                self.s.gate.autopilot_took_over(ap.mode_name);
+                let v = self.s.gate.verdict();
+                log.event(
+                    t,
+                    format_args!(
+                        "authority {} -> {}: {}",
+                        authority_name(self.verdict.authority),
+                        authority_name(v.authority),
+                        ReasonText(v)
+                    ),
+                );
+                self.verdict = v;
                 self.set_phase(Phase::HandedOver { since: self.wall }, t, log);
                 return self.after_flight(t, inp, &ap, state_t, out, log);
             }

@@ -62,6 +62,10 @@ pub enum Reason {
     },
     /// The operator asked for hover or land (not a fault).
     OperatorRequest,
+    /// The autopilot left the offboard mode by itself (a pilot's switch, its own failsafe).
+    AutopilotTookOver {
+        mode: &'static str,
+    },
 }
 
 impl fmt::Display for Reason {
@@ -86,6 +90,12 @@ impl fmt::Display for Reason {
             ),
             Reason::Tilt { tilt_deg } => write!(f, "tilt {tilt_deg:.1} deg over the limit"),
             Reason::OperatorRequest => write!(f, "operator request"),
+            Reason::AutopilotTookOver { mode } => {
+                write!(
+                    f,
+                    "the autopilot left offboard (now {mode}) and has control"
+                )
+            }
         }
     }
 }
@@ -428,6 +438,15 @@ impl SafetyGate {
                 reason: Some(Reason::OperatorRequest),
             };
         }
+    }
+
+    /// The autopilot took control by leaving the offboard mode: the verdict says so (status and
+    /// log agree), whatever the gate had decided before.
+    pub fn autopilot_took_over(&mut self, mode: &'static str) {
+        self.latched = Verdict {
+            authority: Authority::Autopilot,
+            reason: Some(Reason::AutopilotTookOver { mode }),
+        };
     }
 
     /// The operator hands control back to the policy. Refused (returns the reason) while the
