@@ -120,12 +120,27 @@ fn land_mode_detects_touchdown_and_idles() {
         (st.p.xy() - nalgebra::Vector2::new(1.0, -1.0)).norm() < 0.05,
         "drifted"
     );
+    // At the ground's height the height alone is not touchdown (an estimate a few cm low
+    // must not cut the thrust in the air): the descent goes on until the ground stops it.
     let a = ctrl.act(&ControlInput {
         state: &st,
         task: &ctx,
         a_prev,
     });
-    assert!(ctrl.landed());
+    assert!(!ctrl.landed(), "touchdown on the height alone");
+    let mut on_ground = st;
+    on_ground.p.z = 0.0;
+    on_ground.v = Vector3::zeros();
+    let mut a = a;
+    for k in 1..=30 {
+        on_ground.t = st.t + k as f64 * 0.02;
+        a = ctrl.act(&ControlInput {
+            state: &on_ground,
+            task: &ctx,
+            a_prev: a,
+        });
+    }
+    assert!(ctrl.landed(), "stopped by the ground for 0.6 s");
     assert_eq!(a, [-1.0, 0.0, 0.0, 0.0], "idle after touchdown");
 
     // On real ground the height may never read zero: a stalled descent is touchdown too.

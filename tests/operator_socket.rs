@@ -642,7 +642,8 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
         .set("fly.stream_before_mode_s", "1.2")
         .set("operator.mode", "0o666")
         .set("operator.allowed_uids", "[0]")
-        .set("operator.max_clients", "8");
+        .set("operator.max_clients", "8")
+        .set("operator.idle_timeout_s", "2.5");
     let sock = f.socket();
     // A leftover socket from a crashed daemon is replaced.
     drop(std::os::unix::net::UnixListener::bind(&sock).unwrap());
@@ -746,8 +747,22 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
     );
     assert!(sent.load(Ordering::Relaxed) > 0);
 
-    // More clients than max_clients: the one too many is told so.
+    // A client that sends nothing is closed after idle_timeout_s, saying why.
     drop((wr, rd));
+    {
+        let s = UnixStream::connect(&sock).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(6))).unwrap();
+        let mut r = std::io::BufReader::new(s);
+        let mut l = String::new();
+        let t0 = Instant::now();
+        std::io::BufRead::read_line(&mut r, &mut l).unwrap();
+        let a: Value = serde_json::from_str(&l).unwrap_or(Value::Null);
+        assert_eq!(a["error"]["code"], "idle_timeout", "{l}");
+        let waited = t0.elapsed().as_secs_f64();
+        assert!((2.0..4.5).contains(&waited), "closed after {waited:.2} s");
+    }
+
+    // More clients than max_clients: the one too many is told so.
     std::thread::sleep(Duration::from_millis(1200)); // the flooders' slots drain
     let mut held = Vec::new();
     let refused = loop {
@@ -769,15 +784,21 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
         assert!(held.len() <= 8, "more than max_clients were served");
     };
     assert_eq!(refused["error"]["code"], "too_many_clients", "{refused}");
-    assert_eq!(
-        held.len(),
-        7,
-        "8 allowed, one of them the test's status connection"
+    assert!(
+        refused["error"]["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("kept for kill, hover and land")),
+        "{refused}"
     );
-    drop(held);
-    std::thread::sleep(Duration::from_millis(100));
-
+    assert!(
+        (7..=8).contains(&held.len()),
+        "8 allowed, one of them the test's status connection (closed if idle): {}",
+        held.len()
+    );
+    // The socket is full of clients that hold their slots: kill still gets through, on a
+    // slot kept for kill, hover and land.
     ctl_ok(&sock, &["kill"]);
+    drop(held);
     drop(c);
     let code = fly.wait(Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(200));

@@ -32,6 +32,8 @@ pub struct OperatorConfig {
     pub client_queue: u32,
     /// A client that does not take a line within this is dropped, s.
     pub write_timeout_s: f64,
+    /// A client that sends nothing for this long (and watches nothing) is closed, s.
+    pub idle_timeout_s: f64,
     /// Highest `watch` rate, Hz.
     pub max_watch_hz: f64,
     /// Allowed `height` targets, world ENU z, m.
@@ -86,6 +88,7 @@ impl Validate for OperatorConfig {
         c.range_u(prefix, "burst", self.burst as u64, 1, 10000);
         c.range_u(prefix, "client_queue", self.client_queue as u64, 1, 4096);
         c.range(prefix, "write_timeout_s", self.write_timeout_s, 0.01, 60.0);
+        c.range(prefix, "idle_timeout_s", self.idle_timeout_s, 0.1, 3600.0);
         c.range(prefix, "max_watch_hz", self.max_watch_hz, 0.1, 1000.0);
         c.range_all(
             prefix,

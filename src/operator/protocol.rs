@@ -119,6 +119,8 @@ pub enum ErrorCode {
     NotAllowed,
     /// `max_clients` are connected.
     TooManyClients,
+    /// The client sent nothing for `[operator] idle_timeout_s`.
+    IdleTimeout,
 }
 
 impl ErrorCode {
@@ -135,6 +137,7 @@ impl ErrorCode {
             ErrorCode::NotFlying => "not_flying",
             ErrorCode::NotAllowed => "not_allowed",
             ErrorCode::TooManyClients => "too_many_clients",
+            ErrorCode::IdleTimeout => "idle_timeout",
         }
     }
 }

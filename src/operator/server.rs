@@ -292,7 +292,9 @@ async fn accept_loop(
             continue;
         }
         let n = shared.clients.fetch_add(1, Ordering::AcqRel);
-        if n >= shared.cfg.max_clients as usize {
+        // Past max_clients, RESERVED_SLOTS more connections are taken for kill, hover and land.
+        let reserved = n >= shared.cfg.max_clients as usize;
+        if n >= shared.cfg.max_clients as usize + RESERVED_SLOTS {
             shared.clients.fetch_sub(1, Ordering::AcqRel);
             refusals.note(
                 &shared.log,
@@ -311,11 +313,18 @@ async fn accept_loop(
         let s = shared.clone();
         let stop = stop.clone();
         tokio::spawn(async move {
-            client(stream, s.clone(), caller, stop).await;
+            client(stream, s.clone(), caller, stop, reserved).await;
             s.clients.fetch_sub(1, Ordering::AcqRel);
         });
     }
 }
+
+/// Connections taken beyond `max_clients`, each for one kill, hover or land: a socket full of
+/// idle or misbehaving clients never locks the operator out.
+pub const RESERVED_SLOTS: usize = 2;
+
+/// How long a connection on a reserved slot may take to send its request, s.
+const RESERVED_IDLE_S: f64 = 2.0;
 
 /// Answer a refused client with one error line and close. A fresh socket's send buffer is
 /// empty, so the non-blocking write never waits.
@@ -347,8 +356,15 @@ async fn client(
     shared: Arc<Shared>,
     caller: Caller,
     mut stop: watch::Receiver<bool>,
+    reserved: bool,
 ) {
     let cfg = &shared.cfg;
+    let idle = Duration::from_secs_f64(if reserved {
+        RESERVED_IDLE_S.min(cfg.idle_timeout_s)
+    } else {
+        cfg.idle_timeout_s
+    });
+    let mut last_heard = tokio::time::Instant::now();
     let (mut rd, wr) = stream.into_split();
     let (tx, rx) = mpsc::channel::<String>(cfg.client_queue as usize);
     let writer = tokio::spawn(write_loop(
@@ -384,6 +400,31 @@ async fn client(
                 Frame::Line(l) if is_blank(&l) => continue,
                 Frame::Line(l) => match parse_request(&l, &shared.limits) {
                     Err(e) => e.to_line(),
+                    Ok(p)
+                        if reserved
+                            && !matches!(
+                                p.request,
+                                Request::Kill | Request::Hover | Request::Land
+                            ) =>
+                    {
+                        let e = ProtoError::new(
+                            ErrorCode::TooManyClients,
+                            format!(
+                                "{} clients are connected, the most [operator] max_clients allows; \
+                                 this connection is on a slot kept for kill, hover and land",
+                                cfg.max_clients
+                            ),
+                        );
+                        let _ = tx.try_send(e.to_line());
+                        flush = true;
+                        break 'client;
+                    }
+                    Ok(p) if reserved => {
+                        // One safety command on a reserved slot, then the slot is free again.
+                        let _ = tx.try_send(carry_out(&shared, &p, caller));
+                        flush = true;
+                        break 'client;
+                    }
                     Ok(p) => {
                         if let Request::Watch { hz } = p.request {
                             // The parser bounds hz; a period that still cannot be a
@@ -417,8 +458,23 @@ async fn client(
                     break;
                 }
                 Err(_) => break,
-                Ok(n) => framer.push(&buf[..n]),
+                Ok(n) => {
+                    last_heard = tokio::time::Instant::now();
+                    framer.push(&buf[..n]);
+                }
             },
+            _ = tokio::time::sleep_until(last_heard + idle), if watch_every.is_none() => {
+                let e = ProtoError::new(
+                    ErrorCode::IdleTimeout,
+                    format!(
+                        "nothing received for {:.1} s ([operator] idle_timeout_s); closing",
+                        idle.as_secs_f64()
+                    ),
+                );
+                let _ = tx.try_send(e.to_line());
+                flush = true;
+                break;
+            }
             _ = async {
                 match watch_every.as_mut() {
                     Some(i) => { i.tick().await; }
@@ -525,6 +581,7 @@ mod tests {
             burst: 100,
             client_queue: 8,
             write_timeout_s: 0.5,
+            idle_timeout_s: 30.0,
             max_watch_hz: 50.0,
             height_range_m: [0.5, 15.0],
         }
