@@ -132,33 +132,28 @@ impl Commander {
                 return (None, None);
             }
             // IN_PROGRESS and then nothing: the command's outcome never came.
-            let p = self.queue.pop_front().expect("front exists");
-            return (
-                None,
-                Some(Outcome::TimedOut {
-                    label: p.label,
-                    attempts: p.attempts,
-                }),
-            );
+            return (None, self.give_up());
         }
         if now - p.last_sent < self.retry_s {
             return (None, None);
         }
         if p.attempts >= self.max_attempts {
-            let p = self.queue.pop_front().expect("front exists");
-            return (
-                None,
-                Some(Outcome::TimedOut {
-                    label: p.label,
-                    attempts: p.attempts,
-                }),
-            );
+            return (None, self.give_up());
         }
         let mut cmd = p.cmd.clone();
         cmd.confirmation = p.attempts.min(255) as u8;
         p.attempts += 1;
         p.last_sent = now;
         (Some(cmd), None)
+    }
+
+    /// The command in flight timed out: dropped, the next one goes.
+    fn give_up(&mut self) -> Option<Outcome> {
+        let p = self.queue.pop_front()?;
+        Some(Outcome::TimedOut {
+            label: p.label,
+            attempts: p.attempts,
+        })
     }
 
     /// A COMMAND_ACK arrived. Acks for other commands (or for nobody) are ignored.

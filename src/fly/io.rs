@@ -43,6 +43,8 @@ pub struct IoSetup {
     pub streams: StreamMonitor,
     /// What state can be true (`[safety.plausible]`).
     pub plausible: super::plausible::PlausibleConfig,
+    /// Vicon camera rate, Hz: frame numbers / this is the motion-capture sample time.
+    pub mocap_rate_hz: f64,
     pub epoch: Instant,
 }
 
@@ -253,7 +255,10 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                         }
                         if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
                             st.t = t;
-                            if !plausible.take(&st, &e.log) {
+                            // Judged on the autopilot's own clock: a lockstep SITL's runs
+                            // faster than the wall, a late datagram's sample is still its own.
+                            let sample_t = autopilot_time_s(msg).unwrap_or(t);
+                            if !plausible.take(&QuadState { t: sample_t, ..st }, &e.log) {
                                 continue;
                             }
                             if s.publish_on_system_time {
@@ -276,7 +281,8 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                         let (p, q) = o.pose_enu_flu(*world);
                         let pose = MocapPose { frame: packet.frame_number, p, q };
                         if let Some(st) = s.source.feed(Input::Mocap(&pose), t) {
-                            if !plausible.take(&QuadState { t, ..st }, &e.log) {
+                            let sample_t = packet.frame_number as f64 / s.mocap_rate_hz;
+                            if !plausible.take(&QuadState { t: sample_t, ..st }, &e.log) {
                                 continue;
                             }
                             stats.state_samples += 1;
@@ -533,6 +539,17 @@ impl TimeSync {
             offset.unsigned_abs() as f64 * 1e-9,
             rtt as f64 * 1e-6
         ))
+    }
+}
+
+/// The sample time a state message carries, s on the autopilot's clock.
+fn autopilot_time_s(msg: &MavMessage) -> Option<f64> {
+    match msg {
+        MavMessage::ODOMETRY(m) => Some(m.time_usec as f64 * 1e-6),
+        MavMessage::LOCAL_POSITION_NED(m) => Some(m.time_boot_ms as f64 * 1e-3),
+        MavMessage::ATTITUDE_QUATERNION(m) => Some(m.time_boot_ms as f64 * 1e-3),
+        MavMessage::HIGHRES_IMU(m) => Some(m.time_usec as f64 * 1e-6),
+        _ => None,
     }
 }
 

@@ -388,6 +388,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                         publish_on_system_time,
                         streams,
                         plausible,
+                        mocap_rate_hz: f.mocap.rate_hz,
                         epoch,
                     },
                     io::IoEnds {

@@ -996,7 +996,6 @@ impl Pilot {
         }
     }
 
-    /// Phases after the vehicle left our hands: disarming, handed over, killed, done.
     /// The autopilot disarmed the vehicle before it lifted off: its auto-disarm of a vehicle
     /// left on the ground (thrust came too late, or cannot lift it). Arm again, a bounded
     /// number of times.
@@ -1044,6 +1043,7 @@ impl Pilot {
         self.after_flight(t, inp, ap, state_t, out, log)
     }
 
+    /// Phases after the vehicle left our hands: disarming, handed over, killed, done.
     fn after_flight(
         &mut self,
         t: f64,
