@@ -11,8 +11,24 @@ struct Cli {
     /// Log filter (tracing's EnvFilter syntax), e.g. `info` or `quadpilot=debug`.
     #[arg(long, global = true, default_value = "info", env = "QUADPILOT_LOG")]
     log: String,
+    /// Log lines as text (colour only on a terminal, never with NO_COLOR set) or as JSON
+    /// objects, one a line (for journald and log shippers).
+    #[arg(
+        long,
+        global = true,
+        value_enum,
+        default_value = "text",
+        env = "QUADPILOT_LOG_FORMAT"
+    )]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
 }
 
 #[derive(Debug, Subcommand)]
@@ -41,10 +57,17 @@ fn main() {
         eprintln!("error: --log {:?}: {e}", cli.log);
         std::process::exit(2);
     });
-    tracing_subscriber::fmt()
+    // ANSI colour codes only for a person at a terminal (journald would store them).
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr())
+        && std::env::var_os("NO_COLOR").is_none();
+    let logs = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
-        .init();
+        .with_ansi(ansi);
+    match cli.log_format {
+        LogFormat::Text => logs.init(),
+        LogFormat::Json => logs.json().init(),
+    }
     let result = match cli.command {
         Command::Fly(a) => fly::run(a),
         Command::Sitl(a) => sitl::run(a),

@@ -936,3 +936,33 @@ fn status_and_log_agree_when_the_autopilot_takes_over() {
     o.assert_event("authority policy -> autopilot: the autopilot left offboard (now AUTO.LAND)");
     assert!(o.landed_and_disarmed(), "{}", o.context());
 }
+
+#[test]
+fn logs_are_json_on_request_and_never_coloured_off_a_terminal() {
+    // For journald and log shippers: `--log-format json` gives one JSON object a line, and
+    // text logs written to a pipe carry no ANSI colour codes.
+    let f = Flight::new("log-format");
+    for (format, json) in [("json", true), ("text", false)] {
+        let mut fly = f.fly(&["--log-format", format]);
+        std::thread::sleep(Duration::from_millis(1500));
+        fly.signal("INT");
+        let status = fly.wait(Duration::from_secs(10));
+        let out = fly.output();
+        assert!(status.success(), "{out}");
+        assert!(!out.contains('\u{1b}'), "ANSI codes in a pipe: {out}");
+        let logged: Vec<&str> = out
+            .lines()
+            .filter(|l| l.contains("flying stabilize"))
+            .collect();
+        assert_eq!(logged.len(), 1, "{out}");
+        let parsed = serde_json::from_str::<serde_json::Value>(logged[0]);
+        assert_eq!(parsed.is_ok(), json, "{format}: {}", logged[0]);
+        if let Ok(v) = parsed {
+            assert_eq!(v["level"], "INFO", "{v}");
+            assert!(v["fields"]["message"]
+                .as_str()
+                .unwrap()
+                .starts_with("flying stabilize"));
+        }
+    }
+}

@@ -831,12 +831,21 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
         .unwrap()];
     let calm = jitter_us(&log, start, a, 1.0 / rate);
     let flooded = jitter_us(&log, a, b, 1.0 / rate);
+    // The host's own noise varies over seconds on a shared 2-vCPU machine: the calm ticks
+    // before the flood and those of the 2 s after it (an idle client connected) both measure it.
+    let after = jitter_us(&log, b, b + 2.0, 1.0 / rate);
     let (pc, pf) = (p99(calm.clone()), p99(flooded.clone()));
+    let pa = if after.is_empty() {
+        pc
+    } else {
+        p99(after.clone())
+    };
     let fifo = o.event("control thread: SCHED_FIFO");
     println!(
-        "period jitter p99 at {rate} Hz (SCHED_FIFO: {fifo}): calm {pc:.0} us over {} ticks, flooded {pf:.0} us over {} ticks",
+        "period jitter p99 at {rate} Hz (SCHED_FIFO: {fifo}): calm {pc:.0} us over {} ticks, flooded {pf:.0} us over {} ticks, calm after {pa:.0} us over {} ticks",
         calm.len(),
-        flooded.len()
+        flooded.len(),
+        after.len()
     );
     assert!(
         flooded.len() as f64 > 0.8 * rate * (b - a),
@@ -847,11 +856,12 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
     // the flood must not add to that noise: same flight, calm ticks against flooded ones.
     if pf >= 200.0 {
         eprintln!(
-            "p99 jitter {pf:.0} us under the flood is over 200 us; the calm ticks of the same flight gave {pc:.0} us (SCHED_FIFO: {fifo})"
+            "p99 jitter {pf:.0} us under the flood is over 200 us; the calm ticks of the same flight gave {pc:.0} us before and {pa:.0} us after (SCHED_FIFO: {fifo})"
         );
+        let noise = pc.max(pa);
         assert!(
-            pf <= 1.5 * pc + 100.0,
-            "the flood raised the p99 period jitter from {pc:.0} us to {pf:.0} us"
+            pf <= 1.5 * noise + 100.0,
+            "the flood raised the p99 period jitter from {noise:.0} us (calm, before {pc:.0} / after {pa:.0}) to {pf:.0} us"
         );
     }
 }

@@ -364,7 +364,9 @@ async fn client(
     } else {
         cfg.idle_timeout_s
     });
-    let mut last_heard = tokio::time::Instant::now();
+    // One timer for the client's life, pushed back on every read (not one per wake-up).
+    let idle_timer = tokio::time::sleep(idle);
+    tokio::pin!(idle_timer);
     let (mut rd, wr) = stream.into_split();
     let (tx, rx) = mpsc::channel::<String>(cfg.client_queue as usize);
     let writer = tokio::spawn(write_loop(
@@ -459,11 +461,11 @@ async fn client(
                 }
                 Err(_) => break,
                 Ok(n) => {
-                    last_heard = tokio::time::Instant::now();
+                    idle_timer.as_mut().reset(tokio::time::Instant::now() + idle);
                     framer.push(&buf[..n]);
                 }
             },
-            _ = tokio::time::sleep_until(last_heard + idle), if watch_every.is_none() => {
+            _ = &mut idle_timer, if watch_every.is_none() => {
                 let e = ProtoError::new(
                     ErrorCode::IdleTimeout,
                     format!(
