@@ -257,7 +257,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                             st.t = t;
                             // Judged on the autopilot's own clock: a lockstep SITL's runs
                             // faster than the wall, a late datagram's sample is still its own.
-                            let sample_t = autopilot_time_s(msg).unwrap_or(t);
+                            let sample_t = streams::sample_time_s(msg).map_or(t, |(_, at)| at);
                             if !plausible.take(&QuadState { t: sample_t, ..st }, &e.log) {
                                 continue;
                             }
@@ -539,17 +539,6 @@ impl TimeSync {
             offset.unsigned_abs() as f64 * 1e-9,
             rtt as f64 * 1e-6
         ))
-    }
-}
-
-/// The sample time a state message carries, s on the autopilot's clock.
-fn autopilot_time_s(msg: &MavMessage) -> Option<f64> {
-    match msg {
-        MavMessage::ODOMETRY(m) => Some(m.time_usec as f64 * 1e-6),
-        MavMessage::LOCAL_POSITION_NED(m) => Some(m.time_boot_ms as f64 * 1e-3),
-        MavMessage::ATTITUDE_QUATERNION(m) => Some(m.time_boot_ms as f64 * 1e-3),
-        MavMessage::HIGHRES_IMU(m) => Some(m.time_usec as f64 * 1e-6),
-        _ => None,
     }
 }
 

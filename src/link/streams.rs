@@ -426,14 +426,8 @@ impl StreamMonitor {
 
     /// A message from the autopilot arrived at `wall`; `true` if it is one of ours.
     pub fn on_message(&mut self, msg: &MavMessage, wall: f64) -> bool {
-        let (id, t) = match msg {
-            MavMessage::ODOMETRY(m) => (ODOMETRY, m.time_usec as f64 * 1e-6),
-            MavMessage::LOCAL_POSITION_NED(m) => (LOCAL_POSITION_NED, m.time_boot_ms as f64 * 1e-3),
-            MavMessage::ATTITUDE_QUATERNION(m) => {
-                (ATTITUDE_QUATERNION, m.time_boot_ms as f64 * 1e-3)
-            }
-            MavMessage::HIGHRES_IMU(m) => (HIGHRES_IMU, m.time_usec as f64 * 1e-6),
-            _ => return false,
+        let Some((id, t)) = sample_time_s(msg) else {
+            return false;
         };
         match self.streams.iter_mut().find(|s| s.id == id) {
             Some(s) => {
@@ -552,6 +546,18 @@ impl StreamMonitor {
             self.describe_estimator(wall)
         ))
     }
+}
+
+/// A state message's id and the time it carries, s on the autopilot's clock (what stream rates
+/// and state plausibility are judged on); `None` for any other message.
+pub fn sample_time_s(msg: &MavMessage) -> Option<(u32, f64)> {
+    Some(match msg {
+        MavMessage::ODOMETRY(m) => (ODOMETRY, m.time_usec as f64 * 1e-6),
+        MavMessage::LOCAL_POSITION_NED(m) => (LOCAL_POSITION_NED, m.time_boot_ms as f64 * 1e-3),
+        MavMessage::ATTITUDE_QUATERNION(m) => (ATTITUDE_QUATERNION, m.time_boot_ms as f64 * 1e-3),
+        MavMessage::HIGHRES_IMU(m) => (HIGHRES_IMU, m.time_usec as f64 * 1e-6),
+        _ => return None,
+    })
 }
 
 /// ArduPilot's stream group (REQUEST_DATA_STREAM, and its MAV<n>_ / SR<n>_ parameter) of a
