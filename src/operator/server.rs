@@ -449,7 +449,11 @@ async fn client(
             }
         }
         let room = framer.room();
+        // Biased, in this order: a read that is ready always wins over the idle timer, so a
+        // daemon thread that was starved for a while (a loaded host) never closes a client
+        // whose request is already waiting in the socket.
         tokio::select! {
+            biased;
             _ = stop.changed() => break,
             // The writer gave up (write timeout or a closed socket).
             _ = tx.closed() => break,
@@ -465,7 +469,8 @@ async fn client(
                     framer.push(&buf[..n]);
                 }
             },
-            _ = &mut idle_timer, if watch_every.is_none() => {
+            // Not idle while requests wait for the budget (pace) either.
+            _ = &mut idle_timer, if watch_every.is_none() && pace.is_none() => {
                 let e = ProtoError::new(
                     ErrorCode::IdleTimeout,
                     format!(

@@ -16,12 +16,10 @@ use std::time::{Duration, Instant};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_quadpilot");
 
-/// A free UDP port on loopback (bound and released; the race with other tests is negligible).
+/// A free UDP port on loopback for a process under test (below the ephemeral range, never the
+/// same twice in this test binary).
 pub fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .and_then(|s| s.local_addr())
-        .map(|a| a.port())
-        .expect("a free UDP port")
+    quadpilot::sitl::scenario::runner::free_udp_port().expect("a free UDP port")
 }
 
 /// A child process killed (SIGKILL) on drop unless it already exited.
@@ -100,10 +98,27 @@ impl Proc {
 }
 
 impl Drop for Proc {
+    /// A failing test shows how each of its processes ended and the tail of its output, so a
+    /// failure seen only in CI can be read from the CI log.
     fn drop(&mut self) {
-        if self.child.try_wait().ok().flatten().is_none() {
+        let exited = self.child.try_wait().ok().flatten();
+        if exited.is_none() {
             let _ = self.child.kill();
             let _ = self.child.wait();
+        }
+        if std::thread::panicking() {
+            let out = self.output();
+            let tail: Vec<&str> = out.lines().rev().take(40).collect();
+            let how = match exited {
+                Some(s) => format!("had exited ({s})"),
+                None => "was still running (killed)".to_string(),
+            };
+            eprintln!(
+                "--- {} {how}; the last {} lines of its output:\n{}",
+                self.name,
+                tail.len(),
+                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+            );
         }
     }
 }

@@ -181,8 +181,30 @@ impl Drop for Proc {
     }
 }
 
-/// A free UDP port on loopback (bound and released; the daemon must be told a fixed port).
-fn free_port() -> std::io::Result<u16> {
+/// A free UDP port on loopback for another process to take (the daemon must be told a fixed
+/// port), chosen below the kernel's ephemeral range: a port from `bind(:0)`, once released, can
+/// be handed to any socket that sends before binding (an auto-bind) in the window before the
+/// daemon binds it, and the daemon then rightly refuses to start. Never the same port twice in
+/// one process.
+pub fn free_udp_port() -> std::io::Result<u16> {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    // Linux's default ephemeral range starts at 32768; read the real one where there is one.
+    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse::<u32>().ok())
+        .unwrap_or(32768)
+        .clamp(2048, 65535);
+    let (first, span) = (1024u32, low - 1024);
+    let start = std::process::id().wrapping_mul(7919) % span;
+    for _ in 0..span {
+        let k = NEXT.fetch_add(1, Ordering::Relaxed);
+        let port = (first + (start + k * 13) % span) as u16;
+        if UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    // Nothing free below the ephemeral range: take any.
     Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
@@ -320,8 +342,8 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let daemon_port = free_port()?;
-    let vicon_port = free_port()?;
+    let daemon_port = free_udp_port()?;
+    let vicon_port = free_udp_port()?;
     let daemon_addr: SocketAddr = format!("127.0.0.1:{daemon_port}").parse()?;
     // The flight's timeline: injections and operator steps, due on the emulator's clock.
     let mut steps: Vec<(f64, Step)> = s
