@@ -966,3 +966,93 @@ fn logs_are_json_on_request_and_never_coloured_off_a_terminal() {
         }
     }
 }
+
+/// A key file, owner-only.
+fn write_key(path: &std::path::Path, hex_byte: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::write(path, format!("{}\n", hex_byte.repeat(32))).unwrap();
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).unwrap();
+}
+
+#[test]
+fn a_signed_link_flies_with_the_right_key_and_refuses_an_autopilot_without_it() {
+    // MAVLink 2 signing ([link] signing_key): with the emulator holding the same key the flight
+    // is the usual one, every frame signed both ways; with an emulator that has no key, or
+    // another, the daemon takes nothing from it and says why while it waits; a key file others
+    // can read is refused before anything opens.
+    let f = Flight::new("signed");
+    let key = f.cfg.path("link.key");
+    write_key(&key, "a7");
+    let other = f.cfg.path("other.key");
+    write_key(&other, "3c");
+    f.set(
+        "link.signing_key",
+        &format!("{:?}", key.display().to_string()),
+    );
+    let key_arg = key.display().to_string();
+    let o = f.run(&["--signing-key", &key_arg], &[], LIMIT);
+    assert_clean_hover(&o);
+    assert!(
+        !o.log.events_containing("signed (key").is_empty(),
+        "{}",
+        o.context()
+    );
+    assert!(
+        o.sitl_out.contains("mavlink signing on (key"),
+        "{}",
+        o.context()
+    );
+    assert!(
+        !o.fly_out.contains("refused by link signing"),
+        "{}",
+        o.context()
+    );
+
+    // The autopilot has no key, then another one: nothing is taken from it.
+    f.set("link.streams.report_s", "0.5");
+    let other_arg = other.display().to_string();
+    for (args, what) in [
+        (vec![], "unsigned"),
+        (vec!["--signing-key", other_arg.as_str()], "badly signed"),
+    ] {
+        let mut sitl = f.sitl(&args, f.daemon_port);
+        let mut fly = f.fly(&[]);
+        let end = std::time::Instant::now() + Duration::from_secs(20);
+        while !fly
+            .output()
+            .contains("is the same key set up on the autopilot?")
+            && std::time::Instant::now() < end
+        {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        fly.terminate(Duration::from_secs(5));
+        sitl.terminate(Duration::from_secs(5));
+        let out = fly.output();
+        assert!(
+            out.contains("is the same key set up on the autopilot?"),
+            "{out}"
+        );
+        assert!(out.contains("no HEARTBEAT from the autopilot"), "{out}");
+        assert!(
+            out.lines().any(|l| l.contains("refused by link signing")
+                && l.contains(if what == "unsigned" {
+                    "not signed"
+                } else {
+                    "another key"
+                })),
+            "{what}: {out}"
+        );
+        assert!(!out.contains("locked onto the autopilot"), "{out}");
+    }
+
+    // A key file group or others can read is refused, naming the key and the fix.
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let mut fly = f.fly(&[]);
+    assert!(!fly.wait(Duration::from_secs(20)).success());
+    let out = fly.output();
+    assert!(
+        out.contains("[link] signing_key") && out.contains("chmod 600"),
+        "{out}"
+    );
+}

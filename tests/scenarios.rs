@@ -37,6 +37,11 @@ const REQUIRED: &[&str] = &[
     "wrong-vehicle-policy",
     "packet-loss",
     "mass-mismatch",
+    // Trust on the wire (issue 18).
+    "state-glitch",
+    "spoofed-frames",
+    "signed-link",
+    "idle-clients",
 ];
 
 #[test]

@@ -38,3 +38,44 @@ fn pymavlink_drives_the_px4_profile_and_a_gcs_watches() {
     assert!(stdout.contains("PASS: all pymavlink checks"), "{stdout}");
     println!("{stdout}");
 }
+
+/// MAVLink 2 signing as a ground station sets it up on PX4, checked by pymavlink's own signing
+/// (tests/py/sitl_signing.py): SETUP_SIGNING, signed frames both ways, unsigned / wrong-key /
+/// replayed commands not answered, signing off again.
+#[test]
+fn pymavlink_sets_up_signing_and_the_emulator_refuses_what_is_not_signed() {
+    if !checker::python_has("pymavlink") {
+        checker::unavailable("python3 with pymavlink not found (pip install pymavlink)");
+        return;
+    }
+    let sitl = harness::Sitl::start("pymavlink-signing", &["--realtime"]);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/sitl_signing.py");
+    let (status, stdout, stderr) = checker::run_python(
+        &[script, "--sitl", &sitl.addr],
+        &[("MAVLINK20", "1")],
+        Duration::from_secs(60),
+    );
+    if status.code() == Some(77) {
+        checker::unavailable(&stdout);
+        return;
+    }
+    let emulator = sitl.stderr();
+    assert!(
+        status.success(),
+        "pymavlink signing checks failed:\n{stdout}\n{stderr}\n--- sitl ---\n{emulator}"
+    );
+    assert!(stdout.contains("PASS: all signing checks"), "{stdout}");
+    // The emulator said why it refused each kind.
+    for what in [
+        "signing on (key",
+        "not signed",
+        "signed with another key",
+        "a replay",
+    ] {
+        assert!(
+            emulator.contains(what),
+            "no {what:?} in the emulator's log:\n{emulator}"
+        );
+    }
+    println!("{stdout}");
+}

@@ -45,6 +45,8 @@ pub struct IoSetup {
     pub plausible: super::plausible::PlausibleConfig,
     /// Vicon camera rate, Hz: frame numbers / this is the motion-capture sample time.
     pub mocap_rate_hz: f64,
+    /// MAVLink 2 signing of the autopilot link (`[link] signing_key`).
+    pub signer: Option<std::sync::Arc<crate::link::signing::Signer>>,
     pub epoch: Instant,
 }
 
@@ -71,6 +73,8 @@ pub struct IoStats {
     pub state_samples: u64,
     pub mocap_bad: u64,
     pub link_bad_frames: u64,
+    /// Frames the link's signing refused.
+    pub refused_signing: crate::link::signing::SigningStats,
     /// The autopilot's clock minus ours, ns, from the last TIMESYNC round trip.
     pub timesync_offset_ns: Option<i64>,
     /// Round trip of that TIMESYNC, ns.
@@ -105,7 +109,17 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             return Err(err);
         }
     };
-    e.log.event(&format!("link {endpoint} open"));
+    match s.signer.take() {
+        Some(signer) => {
+            e.log.event(&format!(
+                "link {endpoint} open, signed (key {}, link id {}): unsigned frames are refused",
+                crate::link::signing::key_id(&signer.key().0),
+                s.link.signing_link_id
+            ));
+            conn.sign_with(signer);
+        }
+        None => e.log.event(&format!("link {endpoint} open")),
+    }
     let target = (s.link.target_system, s.link.target_component);
     let us = (s.link.system_id, s.link.component_id);
     conn.lock_onto(target.0, target.1);
@@ -137,6 +151,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     let mut link_t = f64::NEG_INFINITY;
     let mut timesync = TimeSync::default();
     let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
+    let mut refusals = SigningRefusals::default();
     let mut fallbacks: Vec<MavMessage> = Vec::new();
     loop {
         tokio::select! {
@@ -345,8 +360,12 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
         }
         // The streams: judged, reported while pending, and their period handed to the loop.
         let t = now(s.epoch);
+        if let Some(line) = refusals.due(t, conn.stats(), false) {
+            tracing::warn!("{line}");
+            e.log.event(&line);
+        }
         if last_status.is_none() {
-            if let Some(line) = heartbeat_wait.due(t, &endpoint, target.0) {
+            if let Some(line) = heartbeat_wait.due(t, &endpoint, target.0, &conn.stats().refused) {
                 tracing::info!("{line}");
                 e.log.event(&line);
             }
@@ -376,7 +395,17 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             }
         }
     }
+    // What the rate limits held back, said once at the end.
+    if let Some(line) = strangers.line(now(s.epoch), true) {
+        tracing::warn!("{line}");
+        e.log.event(&line);
+    }
+    if let Some(line) = refusals.due(now(s.epoch), conn.stats(), true) {
+        tracing::warn!("{line}");
+        e.log.event(&line);
+    }
     stats.link_bad_frames = conn.stats().bad_frames;
+    stats.refused_signing = conn.stats().refused;
     stats.implausible_states = plausible.check.refused;
     Ok(stats)
 }
@@ -636,6 +665,8 @@ struct Strangers {
     /// on the network, or a spoofer; or, if it came first, the link locked onto the wrong one).
     impostors: u64,
     next_line: f64,
+    /// The newest such frame: message, sender ids, address.
+    newest: Option<(&'static str, (u8, u8), Option<std::net::SocketAddr>)>,
 }
 
 impl Strangers {
@@ -651,7 +682,13 @@ impl Strangers {
     ) -> Option<String> {
         self.since_line += 1;
         self.impostors += (sender == target) as u64;
-        if t < self.next_line {
+        self.newest = Some((mavlink::Message::message_name(&f.msg), sender, addr));
+        self.line(t, false)
+    }
+
+    /// The line due at `t` (`flush`: whatever the time, if anything is unsaid).
+    fn line(&mut self, t: f64, flush: bool) -> Option<String> {
+        if self.since_line == 0 || (t < self.next_line && !flush) {
             return None;
         }
         self.next_line = t + Self::EVERY_S;
@@ -663,17 +700,60 @@ impl Strangers {
                  address than the one the link locked onto: a second autopilot or a spoofer)"
             ),
         };
+        let (name, sender, addr) = self.newest.take()?;
         let from = match addr {
             Some(a) => format!(" at {a}, not the autopilot's address"),
             None => String::new(),
         };
         Some(format!(
-            "ignored {n} frame(s) not from the autopilot{impostors} since the last such line; newest: {} from \
+            "ignored {n} frame(s) not from the autopilot{impostors} since the last such line; newest: {name} from \
              system {} component {}{from} (frames from others never change state, mode, ACKs or \
              where setpoints go)",
-            mavlink::Message::message_name(&f.msg),
             sender.0,
             sender.1
+        ))
+    }
+}
+
+/// Frames the link's signing refused, in the flight log at most once a second.
+#[derive(Debug, Default)]
+struct SigningRefusals {
+    logged: crate::link::signing::SigningStats,
+    next_line: f64,
+}
+
+impl SigningRefusals {
+    /// The line due at `t`, if any (`flush`: the last one, whatever the time).
+    fn due(
+        &mut self,
+        t: f64,
+        link: &crate::link::connection::LinkStats,
+        flush: bool,
+    ) -> Option<String> {
+        let now = link.refused;
+        if now == self.logged || (t < self.next_line && !flush) {
+            return None;
+        }
+        let (a, b) = (now, self.logged);
+        self.logged = now;
+        self.next_line = t + 1.0;
+        let kinds: Vec<String> = [
+            (a.unsigned - b.unsigned, "unsigned"),
+            (
+                a.bad_signature - b.bad_signature,
+                "badly signed (another key, or altered)",
+            ),
+            (a.replayed - b.replayed, "replayed"),
+        ]
+        .into_iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, what)| format!("{n} {what}"))
+        .collect();
+        Some(format!(
+            "link signing refused {} frame(s) since the last such line; newest: {} (refused \
+             frames never change state, mode, ACKs or where setpoints go)",
+            kinds.join(", "),
+            link.last_error.as_deref().unwrap_or("-")
         ))
     }
 }
@@ -697,15 +777,24 @@ impl HeartbeatWait {
         t: f64,
         endpoint: &crate::link::connection::Endpoint,
         system: u8,
+        refused: &crate::link::signing::SigningStats,
     ) -> Option<String> {
         if t < self.next {
             return None;
         }
         self.next = t + self.every_s;
-        Some(format!(
+        let mut line = format!(
             "connecting: no HEARTBEAT from the autopilot (system {system}) on {endpoint} after {t:.0} s; \
              check [link] connection, target_system, and that the autopilot sends to this address"
-        ))
+        );
+        if refused.total() > 0 {
+            line.push_str(&format!(
+                "; the link is signed ([link] signing_key) and refused {} unsigned, {} badly signed \
+                 and {} replayed frames: is the same key set up on the autopilot?",
+                refused.unsigned, refused.bad_signature, refused.replayed
+            ));
+        }
+        Some(line)
     }
 }
 

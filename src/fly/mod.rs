@@ -286,6 +286,13 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
     } else {
         None
     };
+    // The signing key is read before anything flies: a missing or unsafe key file stops here.
+    let signer = l
+        .program
+        .link
+        .signer()
+        .map_err(|e| anyhow::anyhow!("{e}"))?
+        .map(std::sync::Arc::new);
     let f = l.program.fly.clone();
     let params = l.vehicle.params();
     let map = l.vehicle.action_map();
@@ -389,6 +396,7 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
                         streams,
                         plausible,
                         mocap_rate_hz: f.mocap.rate_hz,
+                        signer,
                         epoch,
                     },
                     io::IoEnds {
@@ -676,6 +684,13 @@ fn print_report(r: &Report, controller: config::ControllerKind) {
         r.loop_stats.ticks, r.loop_stats.overruns, r.loop_stats.skipped_deadlines
     );
     let io = &r.io_stats;
+    let rs = io.refused_signing;
+    if rs.total() > 0 {
+        println!(
+            "link signing: refused {} unsigned, {} badly signed, {} replayed frames",
+            rs.unsigned, rs.bad_signature, rs.replayed
+        );
+    }
     if io.implausible_states + io.foreign_frames + io.commands_answered > 0 {
         println!(
             "link: {} state samples refused as implausible, {} frames not from the autopilot \

@@ -4,12 +4,15 @@
 //!
 //! Messages are the `mavlink` crate's common dialect; framing, checksum and resynchronisation
 //! are done here so every bad frame is seen, classified and counted (the crate's reader skips
-//! them silently). MAVLink 2 is sent; MAVLink 1 and 2 are both accepted, signed MAVLink 2
-//! frames are accepted without checking the signature (no link here is signed).
+//! them silently). MAVLink 2 is sent; MAVLink 1 and 2 are both accepted. On a signed link
+//! ([`Signer`]) every frame sent is signed and every frame received is judged by its signature
+//! ([`DecodeError::Refused`] when it fails); without one, signed frames are read like any other.
 
+use super::signing::{Signer, Verdict};
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 use std::fmt;
+use std::sync::Arc;
 
 const STX_V1: u8 = 0xFE;
 const STX_V2: u8 = 0xFD;
@@ -44,6 +47,8 @@ pub enum DecodeError {
     BadPayload { msgid: u32, reason: String },
     /// A MAVLink 2 incompatibility flag we do not support.
     UnsupportedFlags { flags: u8 },
+    /// A well-formed frame that the link's signing refused (unsigned, badly signed, replayed).
+    Refused { msgid: u32, verdict: Verdict },
 }
 
 impl fmt::Display for DecodeError {
@@ -67,6 +72,15 @@ impl fmt::Display for DecodeError {
                     f,
                     "unsupported MAVLink 2 incompatibility flags {flags:#04x}"
                 )
+            }
+            DecodeError::Refused { msgid, verdict } => {
+                let why = match verdict {
+                    Verdict::Unsigned => "not signed",
+                    Verdict::BadSignature => "signed with another key (or altered)",
+                    Verdict::Replayed => "a replay (its signature timestamp is not new)",
+                    Verdict::Signed | Verdict::AllowedUnsigned => "accepted",
+                };
+                write!(f, "message id {msgid} refused by link signing: {why}")
             }
         }
     }
@@ -180,8 +194,15 @@ pub fn decode_one(buf: &[u8]) -> Step {
 
 /// Decode every frame in one datagram (PX4 packs several per datagram). Bad candidates are
 /// reported to `on_error` and skipped; the rest of the datagram is still read.
-pub fn decode_datagram(
+pub fn decode_datagram(buf: &[u8], on_frame: impl FnMut(Frame), on_error: impl FnMut(DecodeError)) {
+    decode_datagram_signed(buf, None, on_frame, on_error)
+}
+
+/// [`decode_datagram`] on a link that may be signed: with a `signer`, a frame its signature
+/// does not pass goes to `on_error` as [`DecodeError::Refused`].
+pub fn decode_datagram_signed(
     mut buf: &[u8],
+    signer: Option<&Signer>,
     mut on_frame: impl FnMut(Frame),
     mut on_error: impl FnMut(DecodeError),
 ) {
@@ -189,7 +210,10 @@ pub fn decode_datagram(
     while !buf.is_empty() {
         match decode_one(buf) {
             Step::Frame(f, n) => {
-                on_frame(*f);
+                match judge(signer, &buf[..n], &f) {
+                    Ok(()) => on_frame(*f),
+                    Err(e) => on_error(e),
+                }
                 buf = &buf[n..];
             }
             Step::Bad(e, n) => {
@@ -215,17 +239,37 @@ pub fn decode_datagram(
     }
 }
 
+/// A decoded frame's bytes judged by the link's signing, if any.
+fn judge(signer: Option<&Signer>, bytes: &[u8], f: &Frame) -> Result<(), DecodeError> {
+    let Some(s) = signer else {
+        return Ok(());
+    };
+    let msgid = f.msg.message_id();
+    match s.verify(bytes, msgid) {
+        Verdict::Signed | Verdict::AllowedUnsigned => Ok(()),
+        verdict => Err(DecodeError::Refused { msgid, verdict }),
+    }
+}
+
 /// Reassembles frames from a byte stream (TCP, serial) delivered in arbitrary chunks.
 #[derive(Debug, Default)]
 pub struct StreamDecoder {
     buf: Vec<u8>,
+    signer: Option<Arc<Signer>>,
 }
 
 impl StreamDecoder {
     pub fn new() -> Self {
         Self {
             buf: Vec::with_capacity(4 * MAX_FRAME),
+            signer: None,
         }
+    }
+
+    /// Judge every frame by `signer` (see [`decode_datagram_signed`]).
+    pub fn with_signer(mut self, signer: Option<Arc<Signer>>) -> Self {
+        self.signer = signer;
+        self
     }
 
     pub fn push(&mut self, bytes: &[u8]) {
@@ -240,8 +284,9 @@ impl StreamDecoder {
             }
             match decode_one(&self.buf) {
                 Step::Frame(f, n) => {
+                    let judged = judge(self.signer.as_deref(), &self.buf[..n], &f);
                     self.buf.drain(..n);
-                    return Some(Ok(*f));
+                    return Some(judged.map(|()| *f));
                 }
                 Step::Bad(e, n) => {
                     self.buf.drain(..n.max(1));
@@ -256,6 +301,8 @@ impl StreamDecoder {
 /// Writes our messages as MAVLink 2 frames with our ids and a running sequence number.
 #[derive(Debug, Clone)]
 pub struct Encoder {
+    /// Signs every frame when the link is signed.
+    signer: Option<Arc<Signer>>,
     pub system_id: u8,
     pub component_id: u8,
     seq: u8,
@@ -264,10 +311,26 @@ pub struct Encoder {
 impl Encoder {
     pub fn new(system_id: u8, component_id: u8) -> Self {
         Self {
+            signer: None,
             system_id,
             component_id,
             seq: 0,
         }
+    }
+
+    /// Sign every frame with `signer`.
+    pub fn with_signer(mut self, signer: Arc<Signer>) -> Self {
+        self.signer = Some(signer);
+        self
+    }
+
+    /// Start or stop signing (the emulator, when SETUP_SIGNING changes its key).
+    pub fn set_signer(&mut self, signer: Option<Arc<Signer>>) {
+        self.signer = signer;
+    }
+
+    pub fn signer(&self) -> Option<&Arc<Signer>> {
+        self.signer.as_ref()
     }
 
     /// One frame, ready for the wire.
@@ -279,7 +342,14 @@ impl Encoder {
         };
         self.seq = self.seq.wrapping_add(1);
         let mut raw = MAVLinkV2MessageRaw::new();
-        raw.serialize_message(header, msg);
+        if let Some(s) = &self.signer {
+            // The flag is covered by the checksum: set before serialising, signed after.
+            *raw.incompatibility_flags_mut() = super::signing::IFLAG_SIGNED;
+            raw.serialize_message(header, msg);
+            s.sign(&mut raw);
+        } else {
+            raw.serialize_message(header, msg);
+        }
         raw
     }
 

@@ -6,7 +6,8 @@
 //! counted in [`LinkStats`] and logged, never fatal. `recv` is cancel-safe, so it can sit in a
 //! `tokio::select!` next to timers.
 
-use super::codec::{decode_datagram, DecodeError, Encoder, Frame, StreamDecoder};
+use super::codec::{decode_datagram_signed, DecodeError, Encoder, Frame, StreamDecoder};
+use super::signing::Signer;
 use mavlink::dialects::common::MavMessage;
 use std::collections::VecDeque;
 use std::fmt;
@@ -14,6 +15,7 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::str::FromStr;
+use std::sync::Arc;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream, UdpSocket};
 use tokio::sync::mpsc;
@@ -179,6 +181,8 @@ pub struct LinkStats {
     pub unsent: u64,
     /// UDP frames from an address other than the autopilot's, once the link locked onto it.
     pub stranger_frames: u64,
+    /// Frames a signed link refused (unsigned, another key, replayed).
+    pub refused: crate::link::signing::SigningStats,
     pub last_error: Option<String>,
 }
 
@@ -191,6 +195,19 @@ impl LinkStats {
             } else {
                 tracing::debug!("ignoring message id {msgid}");
             }
+            return;
+        }
+        if let DecodeError::Refused { verdict, .. } = e {
+            // Bounded: the first of each kind, then every 100th.
+            if self.refused.count(*verdict) {
+                tracing::warn!(
+                    unsigned = self.refused.unsigned,
+                    bad_signature = self.refused.bad_signature,
+                    replayed = self.refused.replayed,
+                    "{e}"
+                );
+            }
+            self.last_error = Some(e.to_string());
             return;
         }
         self.bad_frames += 1;
@@ -231,6 +248,8 @@ pub struct MavConnection {
     transport: Transport,
     encoder: Encoder,
     decoder: StreamDecoder,
+    /// The link's signing ([`Self::sign_with`]): every frame out signed, every frame in judged.
+    signer: Option<Arc<Signer>>,
     /// Frames decoded and not yet returned, each with the stranger's address it came from.
     pending: VecDeque<(Frame, Option<SocketAddr>)>,
     rx_buf: Vec<u8>,
@@ -291,6 +310,7 @@ impl MavConnection {
             transport,
             encoder: Encoder::new(system_id, component_id),
             decoder: StreamDecoder::new(),
+            signer: None,
             pending: VecDeque::with_capacity(16),
             rx_buf: vec![0u8; 4096],
             tx_buf: Vec::with_capacity(512),
@@ -302,6 +322,14 @@ impl MavConnection {
 
     pub fn endpoint(&self) -> &Endpoint {
         &self.endpoint
+    }
+
+    /// Sign every frame sent with `signer` and refuse every frame received that its signature
+    /// does not pass (counted in [`LinkStats::refused`], logged at a bounded rate).
+    pub fn sign_with(&mut self, signer: Arc<Signer>) {
+        self.encoder = self.encoder.clone().with_signer(signer.clone());
+        self.decoder = std::mem::take(&mut self.decoder).with_signer(Some(signer.clone()));
+        self.signer = Some(signer);
     }
 
     /// Trust only the autopilot (`system`, `component`): on udpin, its first HEARTBEAT fixes the
@@ -376,8 +404,9 @@ impl MavConnection {
                     let mut from_strangers = 0u64;
                     let autopilot = self.autopilot;
                     let endpoint = &self.endpoint;
-                    decode_datagram(
+                    decode_datagram_signed(
                         &self.rx_buf[..n],
+                        self.signer.as_deref(),
                         |f| {
                             let ids = (f.header.system_id as u8, f.header.component_id);
                             let from_autopilot = autopilot.is_none_or(|a| a == ids);
@@ -415,7 +444,7 @@ impl MavConnection {
                             let (s, from) = listener.accept().await?;
                             s.set_nodelay(true)?;
                             tracing::info!("{}: client {from} connected", self.endpoint);
-                            self.decoder = StreamDecoder::new();
+                            self.decoder = StreamDecoder::new().with_signer(self.signer.clone());
                             stream.insert(s)
                         }
                     };
@@ -582,6 +611,7 @@ impl MavConnection {
             transport: serial_transport(port)?,
             encoder: Encoder::new(system_id, component_id),
             decoder: StreamDecoder::new(),
+            signer: None,
             pending: VecDeque::with_capacity(16),
             rx_buf: vec![0u8; 4096],
             tx_buf: Vec::with_capacity(512),

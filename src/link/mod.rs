@@ -5,6 +5,7 @@
 //! - [`codec`]: MAVLink 2 frames <-> bytes, every bad frame classified (no I/O).
 //! - [`mavlink_map`]: messages <-> domain types (modes, setpoints, state), pure functions.
 //! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
+//! - [`signing`]: MAVLink 2 message signing: the key file, signing and judging frames.
 //! - [`streams`]: the state streams the daemon asks the autopilot for, and their measured rates.
 //! - [`connection`]: connection strings and the tokio transports (UDP, TCP, serial).
 //! - [`vicon`]: the Vicon Tracker UDP Object Stream codec.
@@ -13,6 +14,7 @@
 pub mod codec;
 pub mod connection;
 pub mod mavlink_map;
+pub mod signing;
 pub mod streams;
 pub mod thrust_curve;
 pub mod vicon;

@@ -29,6 +29,13 @@ pub struct LinkConfig {
     /// `[link.streams]`: the state streams asked for at connect and the rates they must keep.
     pub streams: super::streams::StreamsConfig,
     pub vicon: ViconInputConfig,
+    /// MAVLink 2 signing: the link's secret key file ("" = unsigned). When set, every frame
+    /// sent is signed and every unsigned, badly signed or replayed frame received is refused.
+    #[serde(default)]
+    pub signing_key: String,
+    /// The signature's link id (MAVLink's per-link number, 0..=255).
+    #[serde(default)]
+    pub signing_link_id: u8,
 }
 
 /// `[link.vicon]`: where the Vicon Tracker UDP Object Stream arrives.
@@ -43,6 +50,21 @@ pub struct ViconInputConfig {
 }
 
 impl LinkConfig {
+    /// The link's signing, read from [`Self::signing_key`] (`None`: unsigned). The daemon lets
+    /// nothing through unsigned.
+    pub fn signer(&self) -> Result<Option<super::signing::Signer>, String> {
+        if self.signing_key.is_empty() {
+            return Ok(None);
+        }
+        let key = super::signing::LinkKey::load(std::path::Path::new(&self.signing_key))
+            .map_err(|e| format!("[link] signing_key: {e}"))?;
+        Ok(Some(super::signing::Signer::new(
+            key,
+            self.signing_link_id,
+            &[],
+        )))
+    }
+
     /// The parsed connection string (validated at load, so this only fails on hand-built
     /// structs).
     pub fn endpoint(&self) -> Result<Endpoint, super::connection::EndpointError> {

@@ -54,6 +54,7 @@ pub mod params;
 pub mod scenario;
 pub mod server;
 mod settings;
+pub mod signing;
 pub mod streams;
 pub mod vehicle;
 
@@ -119,6 +120,9 @@ pub struct Args {
     /// Stop after this many simulated seconds (the truth log is flushed).
     #[arg(long)]
     pub duration_s: Option<f64>,
+    /// MAVLink 2 signing key file, as if set up on the vehicle (overrides sitl.signing_key).
+    #[arg(long, value_name = "PATH")]
+    pub signing_key: Option<PathBuf>,
 }
 
 /// What `quadpilot sitl` does besides emulating.
@@ -177,6 +181,9 @@ pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)>
     }
     if let Some(a) = args.offboard_loss {
         cfg.px4.offboard_loss_action = a;
+    }
+    if let Some(k) = &args.signing_key {
+        cfg.signing_key = k.to_string_lossy().into_owned();
     }
     for f in &args.faults {
         cfg.apply_fault_override(f).map_err(anyhow::Error::msg)?;
@@ -248,6 +255,15 @@ pub fn run(args: Args) -> crate::Result<()> {
     } else {
         None
     };
+    let key = if cfg.signing_key.is_empty() {
+        None
+    } else {
+        Some(
+            crate::link::signing::LinkKey::load(Path::new(&cfg.signing_key))
+                .map_err(|e| anyhow::anyhow!("sitl.signing_key: {e}"))?,
+        )
+    };
+    let signing = signing::EmulatorSigning::new(cfg.profile, key);
     let mut core = core::SitlCore::new(cfg.clone(), &vehicle_file);
     if let Some(path) = &cfg.log_path {
         let f = std::fs::File::create(path)
@@ -258,7 +274,8 @@ pub fn run(args: Args) -> crate::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let server = server::Server::bind(core, bind, peers, vicon_target, args.duration_s).await?;
+        let server =
+            server::Server::bind(core, bind, peers, vicon_target, args.duration_s, signing).await?;
         let addr = server.local_addr()?;
         let mut o = std::io::stdout().lock();
         let c = &server.core;
@@ -305,6 +322,10 @@ pub fn run(args: Args) -> crate::Result<()> {
             )?;
         }
         writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
+        match server.signing_key_id() {
+            Some(id) => writeln!(o, "mavlink signing on (key {id}): unsigned frames refused")?,
+            None => writeln!(o, "mavlink signing off (a SETUP_SIGNING can set a key)")?,
+        }
         o.flush()?;
         drop(o);
         let core = server.run().await?;

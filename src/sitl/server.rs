@@ -5,7 +5,10 @@
 
 use super::core::{Intake, Outbox, SitlCore};
 use super::settings::ClockMode;
-use crate::link::codec::{decode_datagram, Encoder};
+use super::signing::{EmulatorSigning, SetupOutcome};
+use crate::link::codec::{decode_datagram_signed, DecodeError, Encoder};
+use crate::link::signing::key_id;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
@@ -22,6 +25,7 @@ pub struct Server {
     peers: Vec<SocketAddr>,
     static_peers: usize,
     encoder: Encoder,
+    signing: EmulatorSigning,
     rx: Vec<u8>,
     tx: Vec<u8>,
     duration_s: Option<f64>,
@@ -34,6 +38,7 @@ impl Server {
         peers: Vec<SocketAddr>,
         vicon_target: Option<SocketAddr>,
         duration_s: Option<f64>,
+        signing: EmulatorSigning,
     ) -> std::io::Result<Self> {
         let socket = UdpSocket::bind(bind)
             .await
@@ -49,8 +54,13 @@ impl Server {
             }
             None => None,
         };
-        let encoder = Encoder::new(core.cfg.system_id, core.cfg.component_id);
+        let mut encoder = Encoder::new(core.cfg.system_id, core.cfg.component_id);
+        encoder.set_signer(signing.signer().cloned());
+        if let Some(s) = signing.signer() {
+            tracing::info!("MAVLink 2 signing on (key {})", key_id(&s.key().0));
+        }
         Ok(Self {
+            signing,
             core,
             socket,
             vicon_socket,
@@ -65,6 +75,11 @@ impl Server {
 
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.socket.local_addr()
+    }
+
+    /// The signing key's id while signing is on.
+    pub fn signing_key_id(&self) -> Option<String> {
+        self.signing.signer().map(|s| key_id(&s.key().0))
     }
 
     pub fn peers(&self) -> &[SocketAddr] {
@@ -117,6 +132,41 @@ impl Server {
         }
     }
 
+    /// SETUP_SIGNING, answered as the profile's stack does.
+    fn setup_signing(
+        &mut self,
+        m: &mavlink::dialects::common::SETUP_SIGNING_DATA,
+        from: SocketAddr,
+    ) {
+        let c = &self.core.cfg;
+        let for_us = (m.target_system == c.system_id || m.target_system == 0)
+            && (m.target_component == c.component_id || m.target_component == 0);
+        match self.signing.on_setup(m, for_us, self.core.autopilot.armed) {
+            SetupOutcome::NotForUs => {}
+            SetupOutcome::Refused { text } => {
+                tracing::warn!("SETUP_SIGNING from {from} refused");
+                if let Some(t) = text {
+                    self.core
+                        .autopilot
+                        .statustext(MavSeverity::MAV_SEVERITY_WARNING, t);
+                }
+            }
+            SetupOutcome::KeySet(id) => {
+                tracing::info!("SETUP_SIGNING from {from}: signing on (key {id})");
+                self.encoder.set_signer(self.signing.signer().cloned());
+            }
+            SetupOutcome::Off => {
+                tracing::info!("SETUP_SIGNING from {from}: signing off");
+                self.encoder.set_signer(None);
+            }
+        }
+    }
+
+    /// Frames refused for their signature so far.
+    pub fn signing_refused(&self) -> crate::link::signing::SigningStats {
+        self.signing.refused
+    }
+
     fn log_events(&mut self) {
         for e in self.core.drain_events() {
             tracing::info!(t = format!("{:.3}", self.core.t), "{e}");
@@ -163,10 +213,26 @@ impl Server {
                     };
                     let mut frames = Vec::new();
                     let mut bad = 0u64;
-                    decode_datagram(&self.rx[..n], |f| frames.push(f), |e| {
+                    let mut refused = Vec::new();
+                    let signer = self.signing.signer().cloned();
+                    decode_datagram_signed(&self.rx[..n], signer.as_deref(), |f| frames.push(f), |e| {
+                        if let DecodeError::Refused { verdict, .. } = e {
+                            refused.push((verdict, e));
+                            return;
+                        }
                         bad += 1;
                         tracing::debug!("bad frame from {from}: {e}");
                     });
+                    for (v, e) in refused {
+                        if self.signing.refused.count(v) {
+                            tracing::warn!(
+                                unsigned = self.signing.refused.unsigned,
+                                bad_signature = self.signing.refused.bad_signature,
+                                replayed = self.signing.refused.replayed,
+                                "from {from}: {e}"
+                            );
+                        }
+                    }
                     if bad > 0 {
                         self.core.stats.bad_frames += bad;
                         if self.core.stats.bad_frames == bad || self.core.stats.bad_frames.is_multiple_of(100) {
@@ -177,6 +243,11 @@ impl Server {
                         self.learn(from);
                     }
                     for f in &frames {
+                        if let MavMessage::SETUP_SIGNING(m) = &f.msg {
+                            self.setup_signing(m, from);
+                            self.core.drain_responses(&mut out);
+                            continue;
+                        }
                         let intake = self.core.intake(f);
                         self.core.drain_responses(&mut out);
                         if intake == Intake::Setpoint {
@@ -217,6 +288,15 @@ impl Server {
             }
         }
         self.log_events();
+        let r = self.signing.refused;
+        if r.total() > 0 {
+            tracing::info!(
+                unsigned = r.unsigned,
+                bad_signature = r.bad_signature,
+                replayed = r.replayed,
+                "frames refused by MAVLink signing"
+            );
+        }
         self.core.flush_log()?;
         Ok(self.core)
     }

@@ -57,6 +57,10 @@ pub struct SitlConfig {
     pub ground: GroundConfig,
     pub faults: FaultConfig,
     pub vicon: ViconOutputConfig,
+    /// MAVLink 2 signing key file, as if set up on the vehicle ("" = no key; a SETUP_SIGNING
+    /// message can still set one). Same forms as `[link] signing_key`.
+    #[serde(default)]
+    pub signing_key: String,
 }
 
 /// Telemetry rates, Hz of simulated time; 0 turns a stream off (until a client's

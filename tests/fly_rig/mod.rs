@@ -8,7 +8,7 @@
 use quadpilot::flightlog::{self, Table};
 use quadpilot::sitl::scenario::measure::Truth;
 use quadpilot::sitl::scenario::proxy::{Cue, LinkProxy};
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::Receiver;

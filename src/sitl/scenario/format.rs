@@ -36,6 +36,8 @@ const RUNNER_KEYS: &[(&str, &str)] = &[
     ("sitl.log_path", "the truth log goes to the output folder"),
     ("sitl.faults", "set [sitl.faults] in the scenario"),
     ("sitl.vicon.target", "the runner picks free loopback ports"),
+    ("link.signing_key", "set sitl.signed in the scenario"),
+    ("sitl.signing_key", "set sitl.signed in the scenario"),
     ("fly.task", "set flight.task in the scenario"),
     (
         "fly.task_duration_s",
@@ -93,6 +95,9 @@ pub struct SitlSection {
     pub seed: u64,
     /// Keys of `[sitl.faults]` of config/quadpilot.toml (the rest keep their values there).
     pub faults: toml::Table,
+    /// The link is MAVLink 2 signed: the runner makes a key for the run and sets it up on both
+    /// ends (`[link] signing_key`, `[sitl] signing_key`).
+    pub signed: bool,
 }
 
 impl Default for SitlSection {
@@ -102,6 +107,7 @@ impl Default for SitlSection {
             clock: ClockMode::Lockstep,
             seed: 1,
             faults: toml::Table::new(),
+            signed: false,
         }
     }
 }
@@ -137,6 +143,21 @@ pub enum FaultKind {
     KillDaemon,
     /// The next position sample reaches the daemon 1 km off (a glitching estimator).
     GlitchState,
+    /// The autopilot's first HEARTBEAT (disarmed, on the ground) reaches the daemon again from
+    /// the autopilot's address, bytes unchanged: a replay.
+    Replay,
+    /// A disarmed HEARTBEAT and a position 1 km off in the autopilot's name, from its address,
+    /// once unsigned and once signed with another key.
+    Forge,
+    /// Another system (id 42) from the autopilot's address, and the autopilot's ids from
+    /// another port: a disarmed HEARTBEAT, 5 armed POSCTL ones, a position 1 km off and an
+    /// IN_PROGRESS COMMAND_ACK each.
+    Spoof,
+    /// A ground station on another port floods the daemon for 1 s: HEARTBEATs and commands
+    /// addressed to it, about 5000 frames a second.
+    GcsFlood,
+    /// Eight operator-socket clients connect and send nothing for the rest of the flight.
+    IdleClients,
 }
 
 impl FaultKind {
@@ -147,6 +168,11 @@ impl FaultKind {
             FaultKind::RestoreLink => "restore_link",
             FaultKind::KillDaemon => "kill_daemon",
             FaultKind::GlitchState => "glitch_state",
+            FaultKind::Replay => "replay",
+            FaultKind::Forge => "forge",
+            FaultKind::Spoof => "spoof",
+            FaultKind::GcsFlood => "gcs_flood",
+            FaultKind::IdleClients => "idle_clients",
         }
     }
 }

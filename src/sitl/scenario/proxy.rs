@@ -32,6 +32,55 @@ pub enum LinkMode {
     /// The next position sample (ODOMETRY or LOCAL_POSITION_NED) goes on 1 km off in x (a
     /// glitching estimator, a corrupted datagram), then everything passes again.
     GlitchState = 3,
+    /// The autopilot's first HEARTBEAT (on the ground, disarmed), its bytes unchanged, goes to
+    /// the daemon once more (a replay), then everything passes.
+    Replay = 4,
+    /// Frames forged in the autopilot's name go to the daemon from the autopilot's address: a
+    /// disarmed HEARTBEAT and a position 1 km off, once unsigned and once signed with another
+    /// key; then everything passes.
+    Forge = 5,
+    /// Frames of another system (id [`SPOOF_SYSTEM`]) go to the daemon from the autopilot's
+    /// address: a disarmed HEARTBEAT, 5 armed POSCTL ones, a position 1 km off, an IN_PROGRESS
+    /// COMMAND_ACK; then everything passes.
+    SpoofSystem = 6,
+}
+
+/// The system id of [`LinkMode::SpoofSystem`]'s frames.
+pub const SPOOF_SYSTEM: u8 = 42;
+
+/// Frames in the autopilot's name (or of system `system`), encoded by `enc`: what a spoofer
+/// sends. `like` is a HEARTBEAT of the autopilot (its type and mode).
+pub fn spoofed_frames(
+    enc: &mut crate::link::codec::Encoder,
+    like: &mavlink::dialects::common::HEARTBEAT_DATA,
+    out: &mut Vec<u8>,
+) {
+    use mavlink::dialects::common::*;
+    let mut disarmed = like.clone();
+    disarmed.base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    enc.encode_into(&MavMessage::HEARTBEAT(disarmed), out);
+    let mut posctl = like.clone();
+    posctl.base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    posctl.custom_mode = 3 << 16; // PX4 POSCTL
+    for _ in 0..5 {
+        enc.encode_into(&MavMessage::HEARTBEAT(posctl.clone()), out);
+    }
+    enc.encode_into(
+        &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: u32::MAX / 2,
+            x: 1.0e6,
+            ..Default::default()
+        }),
+        out,
+    );
+    enc.encode_into(
+        &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            result: MavResult::MAV_RESULT_IN_PROGRESS,
+            ..Default::default()
+        }),
+        out,
+    );
 }
 
 /// What the relay has seen of the autopilot (also while not forwarding it).
@@ -122,6 +171,27 @@ fn observe(o: &mut Observed, m: &MavMessage) {
     o.last_frame = Some(Instant::now());
 }
 
+/// What [`LinkMode::Replay`], [`LinkMode::Forge`] and [`LinkMode::SpoofSystem`] add to the
+/// downlink, given the autopilot's first HEARTBEAT as sent (`bytes`) and as read.
+fn inject(mode: u8, bytes: &[u8], first: &crate::link::codec::Frame, out: &mut Vec<u8>) {
+    use crate::link::codec::Encoder;
+    use crate::link::signing::{LinkKey, Signer};
+    let MavMessage::HEARTBEAT(hb) = &first.msg else {
+        return;
+    };
+    let (sys, comp) = (first.header.system_id as u8, first.header.component_id);
+    match mode {
+        4 => out.extend_from_slice(bytes),
+        5 => {
+            spoofed_frames(&mut Encoder::new(sys, comp), hb, out);
+            let wrong = Arc::new(Signer::new(LinkKey([0x5a; 32]), 0, &[]));
+            spoofed_frames(&mut Encoder::new(sys, comp).with_signer(wrong), hb, out);
+        }
+        6 => spoofed_frames(&mut Encoder::new(SPOOF_SYSTEM, comp), hb, out),
+        _ => {}
+    }
+}
+
 /// The relay. The emulator sends to [`LinkProxy::sitl_side`]; the daemon listens on the port
 /// given to [`LinkProxy::start`] and is answered from the other socket.
 pub struct LinkProxy {
@@ -154,6 +224,8 @@ impl LinkProxy {
         let observed = Arc::new(Mutex::new(Observed::default()));
         // The emulator's address, learned from its first datagram (it binds port 0).
         let sitl_addr: Arc<Mutex<Option<SocketAddr>>> = Arc::new(Mutex::new(None));
+        // The autopilot's first HEARTBEAT, as sent (for Replay) and as read (for Forge).
+        let mut first_heartbeat: Option<(Vec<u8>, crate::link::codec::Frame)> = None;
 
         let down = {
             let (a, b) = (to_sitl.clone(), to_daemon.clone());
@@ -204,6 +276,17 @@ impl LinkProxy {
                                     for _ in 0..held {
                                         let _ = release_rx.recv_timeout(HOLD_LIMIT);
                                     }
+                                    if first_heartbeat.is_none()
+                                        && matches!(f.msg, MavMessage::HEARTBEAT(_))
+                                    {
+                                        first_heartbeat =
+                                            Some((buf[at..at + used].to_vec(), (*f).clone()));
+                                    }
+                                    if let (4..=6, Some((bytes, hb))) = (m, &first_heartbeat) {
+                                        inject(m, bytes, hb, &mut out);
+                                        mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
+                                        m = LinkMode::Pass as u8;
+                                    }
                                     let glitched = match (m, &f.msg) {
                                         (3, MavMessage::ODOMETRY(o)) => {
                                             let mut o = o.clone();
@@ -218,7 +301,7 @@ impl LinkProxy {
                                         _ => None,
                                     };
                                     let forward = match m {
-                                        0 | 3 => true,
+                                        0 | 3..=6 => true,
                                         1 => !is_state(&f.msg),
                                         _ => false,
                                     };

@@ -208,6 +208,78 @@ pub fn free_udp_port() -> std::io::Result<u16> {
     Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
+/// A fresh random signing key for one run, owner-only (`link.key` in the run's folder).
+fn write_run_key(dir: &Path) -> crate::Result<PathBuf> {
+    use rand::Rng;
+    use std::io::Write;
+    let key: [u8; 32] = rand::rng().random();
+    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    let path = dir.join("link.key");
+    let mut o = std::fs::OpenOptions::new();
+    o.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut o, 0o600);
+    o.open(&path)
+        .and_then(|mut f| writeln!(f, "{hex}"))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// The autopilot's ids from a port that is not the autopilot's (see [`FaultKind::Spoof`]).
+fn spoof_from_another_port(daemon: SocketAddr) -> crate::Result<()> {
+    use mavlink::dialects::common::*;
+    let like = HEARTBEAT_DATA {
+        custom_mode: 6 << 16,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    };
+    let mut out = Vec::new();
+    super::proxy::spoofed_frames(&mut crate::link::codec::Encoder::new(1, 1), &like, &mut out);
+    let s = UdpSocket::bind("127.0.0.1:0")?;
+    s.send_to(&out, daemon)?;
+    Ok(())
+}
+
+/// A ground station flooding the daemon from its own port for 1 s (see [`FaultKind::GcsFlood`]).
+fn gcs_flood(daemon: SocketAddr) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        use mavlink::dialects::common::*;
+        let Ok(s) = UdpSocket::bind("127.0.0.1:0") else {
+            return;
+        };
+        let mut enc = crate::link::codec::Encoder::new(255, 190);
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_GCS,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        });
+        let cmd = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            target_system: 1,
+            target_component: 191,
+            command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            param1: 0.0,
+            ..Default::default()
+        });
+        let end = Instant::now() + Duration::from_secs(1);
+        let mut out = Vec::with_capacity(512);
+        while Instant::now() < end {
+            out.clear();
+            for _ in 0..5 {
+                enc.encode_into(&hb, &mut out);
+            }
+            enc.encode_into(&cmd, &mut out);
+            let _ = s.send_to(&out, daemon);
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    })
+}
+
 /// The run's program file: the scenario's, with the runner's addresses (link, mocap, operator
 /// socket) and the scenario's own keys set.
 fn program_for_run(
@@ -371,6 +443,10 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 Step::Inject(FaultKind::CutLink) => Some(LinkMode::Cut),
                 Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
                 Step::Inject(FaultKind::GlitchState) => Some(LinkMode::GlitchState),
+                Step::Inject(FaultKind::Replay) => Some(LinkMode::Replay),
+                Step::Inject(FaultKind::Forge) => Some(LinkMode::Forge),
+                Step::Inject(FaultKind::Spoof) => Some(LinkMode::SpoofSystem),
+                Step::Inject(FaultKind::GcsFlood | FaultKind::IdleClients) => None,
                 // Cut at the exact time, so the kill that follows acts then too.
                 Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
                 Step::Operator(..) => None,
@@ -381,7 +457,15 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         .collect();
     let (proxy, due) = LinkProxy::start(daemon_addr, cues).context("starting the link relay")?;
     let socket = operator_socket_path(&dir, &s.name);
-    let program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side(), &socket);
+    let mut program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side(), &socket);
+    if s.file.sitl.signed {
+        let key = write_run_key(&dir)?;
+        program.link.signing_key = key.display().to_string();
+        program.sitl.signing_key = key.display().to_string();
+    }
+    // Operator clients that connect and say nothing (IdleClients), held to the end.
+    let mut idle_clients = Vec::new();
+    let mut floods = Vec::new();
     let program_path = write_config(s, &dir, &program)?;
     let (flight_csv, truth_csv) = (dir.join("flight.csv"), dir.join("truth.csv"));
     let (fly_out, sitl_out) = (dir.join("fly.log"), dir.join("sitl.log"));
@@ -439,6 +523,21 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 tl.killed = true;
                 break;
             }
+            Step::Inject(FaultKind::Spoof) => {
+                // The proxy sent the other system's half; the other port's half is ours.
+                if let Err(e) = spoof_from_another_port(daemon_addr) {
+                    tl.fired[id].3 = Some(format!("{e:#}"));
+                }
+            }
+            Step::Inject(FaultKind::GcsFlood) => floods.push(gcs_flood(daemon_addr)),
+            Step::Inject(FaultKind::IdleClients) => {
+                for _ in 0..8 {
+                    match std::os::unix::net::UnixStream::connect(&socket) {
+                        Ok(c) => idle_clients.push(c),
+                        Err(e) => tl.fired[id].3 = Some(format!("operator socket: {e}")),
+                    }
+                }
+            }
             Step::Inject(_) => {}
             // The reason names the step as errors in the file do, for the flight log.
             Step::Operator(k, c) => {
@@ -456,6 +555,10 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         }
     }
 
+    drop(idle_clients);
+    for f in floods {
+        let _ = f.join();
+    }
     // The daemon is gone: wait for the autopilot to be down and disarmed (its own failsafe
     // may still be landing), then let the truth log record a few steps on the ground.
     let settle_end = Instant::now() + SETTLE_LIMIT;
