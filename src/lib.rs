@@ -9,6 +9,7 @@ pub mod eval;
 pub mod flightlog;
 pub mod fly;
 pub mod frames;
+pub mod fuzz;
 pub mod link;
 pub mod operator;
 pub mod physics;
