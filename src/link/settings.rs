@@ -31,10 +31,8 @@ pub struct LinkConfig {
     pub vicon: ViconInputConfig,
     /// MAVLink 2 signing: the link's secret key file ("" = unsigned). When set, every frame
     /// sent is signed and every unsigned, badly signed or replayed frame received is refused.
-    #[serde(default)]
     pub signing_key: String,
     /// The signature's link id (MAVLink's per-link number, 0..=255).
-    #[serde(default)]
     pub signing_link_id: u8,
 }
 

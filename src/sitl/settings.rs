@@ -59,7 +59,6 @@ pub struct SitlConfig {
     pub vicon: ViconOutputConfig,
     /// MAVLink 2 signing key file, as if set up on the vehicle ("" = no key; a SETUP_SIGNING
     /// message can still set one). Same forms as `[link] signing_key`.
-    #[serde(default)]
     pub signing_key: String,
 }
 
