@@ -142,21 +142,34 @@ pub fn operator_request(data: &[u8]) {
     }
 }
 
-/// One TOML text as each config file the program reads (parsed and validated).
+/// The config files [`config_files`] reads, by its first byte (modulo their number).
+pub const CONFIG_FILES: &[&str] = &[
+    "quadpilot.toml",
+    "quadrotor.toml",
+    "tasks.toml",
+    "classical.toml",
+    "tracks/figure8.toml",
+];
+
+/// A TOML text (after a first byte that picks the file, [`CONFIG_FILES`]) parsed and validated
+/// as that config file, as the program loads it.
 pub fn config_files(data: &[u8]) {
     use std::path::Path;
-    let Ok(text) = std::str::from_utf8(data) else {
+    let Some((&which, rest)) = data.split_first() else {
+        return;
+    };
+    let Ok(text) = std::str::from_utf8(rest) else {
         return;
     };
     let p = Path::new("fuzz.toml");
-    let _ = crate::config::parse::<crate::config::ProgramFile>(p, text).map_err(|e| e.to_string());
-    let _ =
-        crate::config::parse::<crate::physics::QuadrotorFile>(p, text).map_err(|e| e.to_string());
-    let _ = crate::config::parse::<crate::tasks::TasksFile>(p, text).map_err(|e| e.to_string());
-    let _ =
-        crate::config::parse::<crate::control::ClassicalConfig>(p, text).map_err(|e| e.to_string());
-    let _ =
-        crate::config::parse::<crate::tasks::track::TrackFile>(p, text).map_err(|e| e.to_string());
+    let e = match which as usize % CONFIG_FILES.len() {
+        0 => crate::config::parse::<crate::config::ProgramFile>(p, text).err(),
+        1 => crate::config::parse::<crate::physics::QuadrotorFile>(p, text).err(),
+        2 => crate::config::parse::<crate::tasks::TasksFile>(p, text).err(),
+        3 => crate::config::parse::<crate::control::ClassicalConfig>(p, text).err(),
+        _ => crate::config::parse::<crate::tasks::track::TrackFile>(p, text).err(),
+    };
+    drop(e.map(|e| e.to_string()));
 }
 
 /// A policy file's `metadata_props`, as `key=value` lines, parsed and checked against the

@@ -90,7 +90,7 @@ fn every_fuzz_target_survives_its_corpus_and_mutations_of_it() {
         }
         // Under a second per target on this 2-core machine.
         let per_target = match *name {
-            "config_files" => 4_000,
+            "config_files" => 20_000,
             "policy_metadata" => 40_000,
             _ => 200_000,
         };
@@ -250,15 +250,10 @@ fn write_seed_corpus() {
     }
 
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for f in [
-        "quadpilot.toml",
-        "quadrotor.toml",
-        "tasks.toml",
-        "classical.toml",
-        "tracks/figure8.toml",
-    ] {
-        let text = std::fs::read(root.join("config").join(f)).unwrap();
-        put("config_files", &f.replace('/', "-"), &text);
+    for (i, f) in quadpilot::fuzz::CONFIG_FILES.iter().enumerate() {
+        let mut bytes = vec![i as u8];
+        bytes.extend(std::fs::read(root.join("config").join(f)).unwrap());
+        put("config_files", &f.replace('/', "-"), &bytes);
     }
 
     let q = quadpilot::physics::QuadrotorFile::load(&root.join("config/quadrotor.toml")).unwrap();
