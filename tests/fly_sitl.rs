@@ -1008,6 +1008,23 @@ fn a_signed_link_flies_with_the_right_key_and_refuses_an_autopilot_without_it() 
         o.context()
     );
 
+    // An autopilot whose signing clock is ten minutes behind (PX4 after a reboot signs from its
+    // key file's timestamp): its frames are refused as old until the daemon's signed HEARTBEAT
+    // moves its clock on; then the flight is the usual one.
+    let o = f.run(
+        &["--signing-key", &key_arg, "--signing-clock-behind-s", "600"],
+        &[],
+        LIMIT,
+    );
+    assert_clean_hover(&o);
+    assert!(
+        !o.log
+            .events_containing("its timestamps are more than a minute behind ours")
+            .is_empty(),
+        "{}",
+        o.context()
+    );
+
     // The autopilot has no key, then another one: nothing is taken from it.
     f.set("link.streams.report_s", "0.5");
     let other_arg = other.display().to_string();

@@ -109,13 +109,16 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             return Err(err);
         }
     };
+    let signed_link = s.signer.is_some();
     match s.signer.take() {
         Some(signer) => {
-            e.log.event(&format!(
+            let line = format!(
                 "link {endpoint} open, signed (key {}, link id {}): unsigned frames are refused",
                 crate::link::signing::key_id(&signer.key().0),
                 s.link.signing_link_id
-            ));
+            );
+            tracing::info!("{line}");
+            e.log.event(&line);
             conn.sign_with(signer);
         }
         None => e.log.event(&format!("link {endpoint} open")),
@@ -152,6 +155,8 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
     let mut timesync = TimeSync::default();
     let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
     let mut refusals = SigningRefusals::default();
+    let mut clock_nudged = false;
+    let mut unsigned_told = false;
     let mut fallbacks: Vec<MavMessage> = Vec::new();
     loop {
         tokio::select! {
@@ -194,6 +199,14 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 link_t = t;
                 match &f.msg {
                     MavMessage::HEARTBEAT(hb) => {
+                        if f.signed && !signed_link && !unsigned_told {
+                            unsigned_told = true;
+                            let line = "the autopilot signs its frames (MAVLink 2 signing is set up \
+                                on it), and it refuses unsigned commands: set [link] signing_key to \
+                                its key (docs/FLY.md, \"Signing\")";
+                            tracing::warn!("{line}");
+                            e.log.event(line);
+                        }
                         match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
                             Ok(mut st) if f.header.system_id == target.0 as u32 => {
                                 for (cmd, label) in s.streams.on_heartbeat(t, target) {
@@ -332,6 +345,21 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
             }
             _ = heartbeat.tick() => {
                 let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
+                // A signed sender whose clock is behind ours: one signed HEARTBEAT moves it on.
+                if let Some(addr) = conn.clock_behind() {
+                    if conn.send_to(&mavlink_map::onboard_heartbeat(), addr).await.is_ok() {
+                        let line = format!(
+                            "link signing: {addr} signs with this key but its timestamps are more \
+                             than a minute behind ours (an autopilot whose signing clock restarted \
+                             from its stored key); sent it a signed HEARTBEAT to move its clock on"
+                        );
+                        if !clock_nudged {
+                            tracing::info!("{line}");
+                            e.log.event(&line);
+                        }
+                        clock_nudged = true;
+                    }
+                }
                 // Our own TIMESYNC request, at the heartbeat rate: the round trip gives the
                 // offset between the autopilot's clock and ours, so the logs line up.
                 let ts1 = now_ns(s.epoch);
@@ -790,9 +818,16 @@ impl HeartbeatWait {
         if refused.total() > 0 {
             line.push_str(&format!(
                 "; the link is signed ([link] signing_key) and refused {} unsigned, {} badly signed \
-                 and {} replayed frames: is the same key set up on the autopilot?",
+                 and {} replayed frames: ",
                 refused.unsigned, refused.bad_signature, refused.replayed
             ));
+            line.push_str(if refused.replayed > refused.unsigned + refused.bad_signature {
+                "they carry this key's signature with old timestamps, so the autopilot's signing \
+                 clock is behind ours (it restarted from its stored key); the daemon sends it \
+                 signed HEARTBEATs to move it on"
+            } else {
+                "is the same key set up on the autopilot?"
+            });
         }
         Some(line)
     }

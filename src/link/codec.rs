@@ -30,6 +30,8 @@ pub struct Frame {
     pub header: MavHeader,
     pub version: MavlinkVersion,
     pub msg: MavMessage,
+    /// It carried a MAVLink 2 signature (checked only on a signed link).
+    pub signed: bool,
 }
 
 /// Why a candidate frame was dropped.
@@ -48,7 +50,13 @@ pub enum DecodeError {
     /// A MAVLink 2 incompatibility flag we do not support.
     UnsupportedFlags { flags: u8 },
     /// A well-formed frame that the link's signing refused (unsigned, badly signed, replayed).
-    Refused { msgid: u32, verdict: Verdict },
+    Refused {
+        msgid: u32,
+        /// The sender the frame names (unauthenticated: it is what the frame says).
+        system: u8,
+        component: u8,
+        verdict: Verdict,
+    },
 }
 
 impl fmt::Display for DecodeError {
@@ -73,14 +81,23 @@ impl fmt::Display for DecodeError {
                     "unsupported MAVLink 2 incompatibility flags {flags:#04x}"
                 )
             }
-            DecodeError::Refused { msgid, verdict } => {
+            DecodeError::Refused {
+                msgid,
+                system,
+                component,
+                verdict,
+            } => {
                 let why = match verdict {
                     Verdict::Unsigned => "not signed",
                     Verdict::BadSignature => "signed with another key (or altered)",
                     Verdict::Replayed => "a replay (its signature timestamp is not new)",
                     Verdict::Signed | Verdict::AllowedUnsigned => "accepted",
                 };
-                write!(f, "message id {msgid} refused by link signing: {why}")
+                write!(
+                    f,
+                    "message id {msgid} from system {system} component {component} refused by \
+                     link signing: {why}"
+                )
             }
         }
     }
@@ -179,6 +196,7 @@ pub fn decode_one(buf: &[u8]) -> Step {
                 header,
                 version,
                 msg,
+                signed: v2 && buf[2] & IFLAG_SIGNED != 0,
             }),
             total,
         ),
@@ -247,7 +265,12 @@ fn judge(signer: Option<&Signer>, bytes: &[u8], f: &Frame) -> Result<(), DecodeE
     let msgid = f.msg.message_id();
     match s.verify(bytes, msgid) {
         Verdict::Signed | Verdict::AllowedUnsigned => Ok(()),
-        verdict => Err(DecodeError::Refused { msgid, verdict }),
+        verdict => Err(DecodeError::Refused {
+            msgid,
+            system: f.header.system_id as u8,
+            component: f.header.component_id,
+            verdict,
+        }),
     }
 }
 

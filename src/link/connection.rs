@@ -260,6 +260,9 @@ pub struct MavConnection {
     /// Where the frame [`Self::recv`] returned last came from, when not from the autopilot's
     /// address.
     last_stranger: Option<SocketAddr>,
+    /// Before the lock: the newest address whose frames carried this link's signature but an
+    /// old timestamp (see [`Self::clock_behind`]).
+    clock_behind: Option<SocketAddr>,
 }
 
 impl MavConnection {
@@ -317,6 +320,7 @@ impl MavConnection {
             stats: LinkStats::default(),
             autopilot: None,
             last_stranger: None,
+            clock_behind: None,
         })
     }
 
@@ -339,6 +343,16 @@ impl MavConnection {
     /// move the peer. TCP and serial links have one peer by nature.
     pub fn lock_onto(&mut self, system: u8, component: u8) {
         self.autopilot = Some((system, component));
+    }
+
+    /// Before the link locked: an address that sends frames signed with this link's key but
+    /// with timestamps more than a minute behind ours (MAVLink's replay rule for a new
+    /// stream). An autopilot whose signing clock restarted from its stored key (PX4 after a
+    /// reboot, ArduPilot without GPS time) does that until it hears a newer signed frame, and a
+    /// daemon that answers only what it accepted would wait for ever: the caller sends it a
+    /// signed HEARTBEAT, which moves its clock up to ours (nothing is taken from it).
+    pub fn clock_behind(&mut self) -> Option<SocketAddr> {
+        self.clock_behind.take()
     }
 
     /// The address the last frame [`Self::recv`] returned came from, if that was not the
@@ -404,6 +418,8 @@ impl MavConnection {
                     let mut from_strangers = 0u64;
                     let autopilot = self.autopilot;
                     let endpoint = &self.endpoint;
+                    let unlocked = locked.is_none();
+                    let clock_behind = &mut self.clock_behind;
                     decode_datagram_signed(
                         &self.rx_buf[..n],
                         self.signer.as_deref(),
@@ -433,7 +449,20 @@ impl MavConnection {
                             }
                             pending.push_back((f, None));
                         },
-                        |e| stats.bad(&e),
+                        |e| {
+                            if unlocked
+                                && matches!(
+                                    e,
+                                    DecodeError::Refused {
+                                        verdict: crate::link::signing::Verdict::Replayed,
+                                        ..
+                                    }
+                                )
+                            {
+                                *clock_behind = Some(from);
+                            }
+                            stats.bad(&e)
+                        },
                     );
                     stats.stranger_frames += from_strangers;
                 }
@@ -618,6 +647,7 @@ impl MavConnection {
             stats: LinkStats::default(),
             autopilot: None,
             last_stranger: None,
+            clock_behind: None,
         })
     }
 }

@@ -111,6 +111,10 @@ pub enum Verdict {
 pub struct Signer {
     key: LinkKey,
     data: SigningData,
+    /// An autopilot's own signing clock (10 us units since 2015), when it is not the wall
+    /// clock: the next timestamp to sign with; it moves up to any newer one received.
+    clock: Option<std::sync::Mutex<u64>>,
+    link_id: u8,
     /// Message ids accepted unsigned (PX4 and ArduPilot each let a few through).
     allow_unsigned: &'static [u32],
 }
@@ -134,8 +138,27 @@ impl Signer {
         Signer {
             key,
             data,
+            clock: None,
+            link_id,
             allow_unsigned,
         }
+    }
+
+    /// Sign with a clock of its own starting at `timestamp` (10 us since 2015-01-01) instead of
+    /// the wall clock, as PX4 does after a boot (from the key file's timestamp): it advances by
+    /// one per frame sent and jumps to any newer timestamp of a frame it accepts.
+    pub fn with_clock(mut self, timestamp: u64) -> Signer {
+        self.clock = Some(std::sync::Mutex::new(timestamp));
+        self
+    }
+
+    /// Now on the signing clock MAVLink uses: 10 us units since 2015-01-01 UTC.
+    pub fn wall_timestamp() -> u64 {
+        let us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros())
+            .unwrap_or(0);
+        (us.saturating_sub(1_420_070_400u128 * 1_000_000) / 10) as u64
     }
 
     pub fn key(&self) -> &LinkKey {
@@ -145,7 +168,18 @@ impl Signer {
     /// Sign a frame serialised with [`IFLAG_SIGNED`] set in its header (the flag is part of the
     /// checksum, so it must be set before the message is serialised).
     pub fn sign(&self, raw: &mut MAVLinkV2MessageRaw) {
-        self.data.sign_message(raw);
+        let Some(clock) = &self.clock else {
+            self.data.sign_message(raw);
+            return;
+        };
+        let mut c = clock.lock().unwrap_or_else(|e| e.into_inner());
+        raw.signature_timestamp_bytes_mut()
+            .copy_from_slice(&c.to_le_bytes()[..6]);
+        *raw.signature_link_id_mut() = self.link_id;
+        let mut sig = [0u8; 6];
+        raw.calculate_signature(&self.key.0, &mut sig);
+        raw.signature_value_mut().copy_from_slice(&sig);
+        *c += 1;
     }
 
     /// Judge one whole frame (`frame` holds exactly its bytes, as the codec found them).
@@ -164,6 +198,10 @@ impl Signer {
         };
         dst.copy_from_slice(frame);
         if self.data.verify_signature(&raw) {
+            if let Some(clock) = &self.clock {
+                let mut c = clock.lock().unwrap_or_else(|e| e.into_inner());
+                *c = (*c).max(raw.signature_timestamp() + 1);
+            }
             return Verdict::Signed;
         }
         // Refused: a wrong signature, or a right one that is not new (a replay).

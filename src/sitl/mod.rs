@@ -123,6 +123,10 @@ pub struct Args {
     /// MAVLink 2 signing key file, as if set up on the vehicle (overrides sitl.signing_key).
     #[arg(long, value_name = "PATH")]
     pub signing_key: Option<PathBuf>,
+    /// The signing clock starts this many seconds behind the wall clock, as a PX4 rebooted
+    /// with a stored key signs (default 0: the wall clock).
+    #[arg(long, value_name = "S", default_value_t = 0.0)]
+    pub signing_clock_behind_s: f64,
 }
 
 /// What `quadpilot sitl` does besides emulating.
@@ -263,7 +267,14 @@ pub fn run(args: Args) -> crate::Result<()> {
                 .map_err(|e| anyhow::anyhow!("sitl.signing_key: {e}"))?,
         )
     };
-    let signing = signing::EmulatorSigning::new(cfg.profile, key);
+    if !(0.0..=1e9).contains(&args.signing_clock_behind_s) {
+        anyhow::bail!(
+            "--signing-clock-behind-s {}: allowed 0 ..= 1e9 seconds",
+            args.signing_clock_behind_s
+        );
+    }
+    let signing = signing::EmulatorSigning::new(cfg.profile, key)
+        .with_clock_behind(args.signing_clock_behind_s);
     let mut core = core::SitlCore::new(cfg.clone(), &vehicle_file);
     if let Some(path) = &cfg.log_path {
         let f = std::fs::File::create(path)

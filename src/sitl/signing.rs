@@ -38,6 +38,8 @@ pub enum SetupOutcome {
 pub struct EmulatorSigning {
     profile: AutopilotKind,
     signer: Option<Arc<Signer>>,
+    /// The signing clock starts this far behind the wall clock, s (0: the wall clock).
+    clock_behind_s: f64,
     /// Frames refused for their signature.
     pub refused: SigningStats,
 }
@@ -47,6 +49,7 @@ impl EmulatorSigning {
         let mut s = Self {
             profile,
             signer: None,
+            clock_behind_s: 0.0,
             refused: SigningStats::default(),
         };
         if let Some(k) = key {
@@ -60,7 +63,23 @@ impl EmulatorSigning {
             AutopilotKind::Px4 => PX4_UNSIGNED,
             AutopilotKind::Ardupilot => ARDUPILOT_UNSIGNED,
         };
-        self.signer = Some(Arc::new(Signer::new(key, 0, allow)));
+        let mut s = Signer::new(key, 0, allow);
+        if self.clock_behind_s > 0.0 {
+            let behind = (self.clock_behind_s * 1e5) as u64;
+            s = s.with_clock(Signer::wall_timestamp().saturating_sub(behind));
+        }
+        self.signer = Some(Arc::new(s));
+    }
+
+    /// Sign on a clock that starts `s` behind the wall clock, as PX4's does after a reboot (it
+    /// restarts from the key file's timestamp) and ArduPilot's without GPS time: a peer that
+    /// takes only recent timestamps refuses its frames until it hears a newer signed frame.
+    pub fn with_clock_behind(mut self, s: f64) -> Self {
+        self.clock_behind_s = s;
+        if let Some(k) = self.signer.take() {
+            self.set_key(k.key().clone());
+        }
+        self
     }
 
     /// The signer while signing is on.
