@@ -8,7 +8,7 @@ use super::settings::ClockMode;
 use super::signing::{EmulatorSigning, SetupOutcome};
 use crate::link::codec::{decode_datagram_signed, DecodeError, Encoder};
 use crate::link::signing::key_id;
-use mavlink::dialects::common::{MavMessage, MavSeverity};
+use mavlink::dialects::common::MavMessage;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
@@ -145,15 +145,16 @@ impl Server {
             SetupOutcome::NotForUs => {}
             SetupOutcome::Refused { text } => {
                 tracing::warn!("SETUP_SIGNING from {from} refused");
-                if let Some(t) = text {
-                    self.core
-                        .autopilot
-                        .statustext(MavSeverity::MAV_SEVERITY_WARNING, t);
+                if let Some((sev, t)) = text {
+                    self.core.autopilot.statustext(sev, t);
                 }
             }
-            SetupOutcome::KeySet(id) => {
+            SetupOutcome::KeySet(id, text) => {
                 tracing::info!("SETUP_SIGNING from {from}: signing on (key {id})");
                 self.encoder.set_signer(self.signing.signer().cloned());
+                if let Some((sev, t)) = text {
+                    self.core.autopilot.statustext(sev, t);
+                }
             }
             SetupOutcome::Off => {
                 tracing::info!("SETUP_SIGNING from {from}: signing off");

@@ -5,14 +5,15 @@
 //!   sent is signed and frames received must be signed with it, except the few each stack lets
 //!   through unsigned: PX4 HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE and COLLISION; ArduPilot
 //!   RADIO_STATUS (and RADIO, which the common dialect does not define).
-//! - SETUP_SIGNING is refused while armed (ArduPilot says "ERROR: Won't setup signing when
-//!   armed"; PX4 only logs). Once a key is set, a SETUP_SIGNING must itself be signed with it
+//! - SETUP_SIGNING is refused while armed (ArduPilot: WARNING "ERROR: Won't setup signing when
+//!   armed"; PX4: CRITICAL "MAVLink signing: rejected while armed"). PX4 says INFO "MAVLink
+//!   signing key accepted" for a new key; ArduPilot says nothing (both seen on the real stacks). Once a key is set, a SETUP_SIGNING must itself be signed with it
 //!   (an unsigned one is refused like any unsigned frame). An all-zero key and timestamp turns
 //!   signing off. The key lives as long as the emulator (PX4 writes it to its SD card).
 
 use crate::link::mavlink_map::AutopilotKind;
 use crate::link::signing::{key_id, LinkKey, Signer, SigningStats};
-use mavlink::dialects::common::SETUP_SIGNING_DATA;
+use mavlink::dialects::common::{MavSeverity, SETUP_SIGNING_DATA};
 use std::sync::Arc;
 
 /// Message ids PX4 accepts unsigned once signing is on.
@@ -21,14 +22,16 @@ const PX4_UNSIGNED: &[u32] = &[0, 109, 246, 247];
 const ARDUPILOT_UNSIGNED: &[u32] = &[109];
 
 /// What a SETUP_SIGNING did.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum SetupOutcome {
     /// Addressed to another vehicle: ignored.
     NotForUs,
     /// Refused; the STATUSTEXT the stack sends, if it sends one.
-    Refused { text: Option<&'static str> },
-    /// Signing on (or a new key), named by [`key_id`].
-    KeySet(String),
+    Refused {
+        text: Option<(MavSeverity, &'static str)>,
+    },
+    /// Signing on (or a new key), named by [`key_id`]; the STATUSTEXT the stack sends.
+    KeySet(String, Option<(MavSeverity, &'static str)>),
     /// Signing off.
     Off,
 }
@@ -94,10 +97,16 @@ impl EmulatorSigning {
         }
         if armed {
             return SetupOutcome::Refused {
-                text: match self.profile {
-                    AutopilotKind::Ardupilot => Some("ERROR: Won't setup signing when armed"),
-                    AutopilotKind::Px4 => None,
-                },
+                text: Some(match self.profile {
+                    AutopilotKind::Ardupilot => (
+                        MavSeverity::MAV_SEVERITY_WARNING,
+                        "ERROR: Won't setup signing when armed",
+                    ),
+                    AutopilotKind::Px4 => (
+                        MavSeverity::MAV_SEVERITY_CRITICAL,
+                        "MAVLink signing: rejected while armed",
+                    ),
+                }),
             };
         }
         if m.initial_timestamp == 0 && m.secret_key.iter().all(|&b| b == 0) {
@@ -108,7 +117,14 @@ impl EmulatorSigning {
             Ok(k) => {
                 let id = key_id(&k.0);
                 self.set_key(k);
-                SetupOutcome::KeySet(id)
+                let text = match self.profile {
+                    AutopilotKind::Px4 => Some((
+                        MavSeverity::MAV_SEVERITY_INFO,
+                        "MAVLink signing key accepted",
+                    )),
+                    AutopilotKind::Ardupilot => None,
+                };
+                SetupOutcome::KeySet(id, text)
             }
             // An all-zero key with a timestamp: PX4 treats it as a key; nothing can sign
             // with it meaningfully, so refuse it.
@@ -137,7 +153,10 @@ mod tests {
         assert_eq!(
             s.on_setup(&setup(5, 1), true, true),
             SetupOutcome::Refused {
-                text: Some("ERROR: Won't setup signing when armed")
+                text: Some((
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    "ERROR: Won't setup signing when armed"
+                ))
             }
         );
         assert!(s.signer().is_none());
@@ -147,7 +166,7 @@ mod tests {
         );
         assert!(matches!(
             s.on_setup(&setup(5, 1), true, false),
-            SetupOutcome::KeySet(_)
+            SetupOutcome::KeySet(_, None)
         ));
         assert_eq!(s.signer().unwrap().key(), &LinkKey([5; 32]));
         assert_eq!(s.on_setup(&setup(0, 0), true, false), SetupOutcome::Off);

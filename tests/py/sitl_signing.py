@@ -95,6 +95,18 @@ def acked(m, timeout=1.5):
     return None
 
 
+def status_text(m, needle, timeout=2.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        try:
+            t = m.recv_match(type="STATUSTEXT", blocking=True, timeout=0.2)
+        except Exception:
+            continue
+        if t is not None and needle in t.text:
+            return True
+    return False
+
+
 def sign(m, key):
     m.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None)
 
@@ -115,6 +127,8 @@ def main():
     stamp = int((time.time() - 1420070400) * 100000)
     gcs.mav.setup_signing_send(1, 1, KEY, stamp)
     sign(gcs, KEY)
+    check(status_text(gcs, "MAVLink signing key accepted"),
+          "the key is acknowledged with PX4's STATUSTEXT")
     time.sleep(0.3)
     drain(gcs)
     good0 = gcs.mav.signing.goodsig_count
