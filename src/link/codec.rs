@@ -278,6 +278,9 @@ fn judge(signer: Option<&Signer>, bytes: &[u8], f: &Frame) -> Result<(), DecodeE
 #[derive(Debug, Default)]
 pub struct StreamDecoder {
     buf: Vec<u8>,
+    /// Where the unread bytes of `buf` start (consumed bytes are dropped at the next push,
+    /// once per chunk: resynchronising byte by byte through noise stays linear).
+    start: usize,
     signer: Option<Arc<Signer>>,
 }
 
@@ -285,6 +288,7 @@ impl StreamDecoder {
     pub fn new() -> Self {
         Self {
             buf: Vec::with_capacity(4 * MAX_FRAME),
+            start: 0,
             signer: None,
         }
     }
@@ -296,27 +300,28 @@ impl StreamDecoder {
     }
 
     pub fn push(&mut self, bytes: &[u8]) {
+        self.buf.drain(..self.start);
+        self.start = 0;
         self.buf.extend_from_slice(bytes);
     }
 
     /// The next frame or error, or `None` until more bytes arrive.
     pub fn next_frame(&mut self) -> Option<Result<Frame, DecodeError>> {
-        loop {
-            if self.buf.is_empty() {
-                return None;
+        let rest = &self.buf[self.start..];
+        if rest.is_empty() {
+            return None;
+        }
+        match decode_one(rest) {
+            Step::Frame(f, n) => {
+                let judged = judge(self.signer.as_deref(), &rest[..n], &f);
+                self.start += n;
+                Some(judged.map(|()| *f))
             }
-            match decode_one(&self.buf) {
-                Step::Frame(f, n) => {
-                    let judged = judge(self.signer.as_deref(), &self.buf[..n], &f);
-                    self.buf.drain(..n);
-                    return Some(judged.map(|()| *f));
-                }
-                Step::Bad(e, n) => {
-                    self.buf.drain(..n.max(1));
-                    return Some(Err(e));
-                }
-                Step::NeedMore { .. } => return None,
+            Step::Bad(e, n) => {
+                self.start += n.max(1).min(rest.len());
+                Some(Err(e))
             }
+            Step::NeedMore { .. } => None,
         }
     }
 }
