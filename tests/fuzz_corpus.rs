@@ -91,7 +91,7 @@ fn every_fuzz_target_survives_its_corpus_and_mutations_of_it() {
         // Under a second per target on this 2-core machine.
         let per_target = match *name {
             "config_files" => 20_000,
-            "policy_metadata" => 40_000,
+            "policy_metadata" | "mavlink_stream" | "mavlink_signed" | "mavlink_frames" => 40_000,
             _ => 200_000,
         };
         let mut rng = Rng(0x9e37_79b9_7f4a_7c15 ^ name.len() as u64);
