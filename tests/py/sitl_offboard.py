@@ -25,19 +25,12 @@ except ImportError:
     sys.exit(77)
 
 M = mavutil.mavlink
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from checks import check, fail  # noqa: E402
 HOVER = None
 WAIT = 5.0
 
 
-def fail(msg):
-    print("FAIL:", msg)
-    sys.exit(1)
-
-
-def check(cond, msg):
-    if not cond:
-        fail(msg)
-    print("ok:", msg)
 
 
 def px4_mode(custom_mode):

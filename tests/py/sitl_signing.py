@@ -27,19 +27,12 @@ except ImportError:
     sys.exit(77)
 
 M = mavutil.mavlink
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from checks import check, fail  # noqa: E402
 KEY = bytes(range(1, 33))
 WRONG = bytes([0x5A] * 32)
 
 
-def fail(msg):
-    print("FAIL:", msg)
-    sys.exit(1)
-
-
-def check(cond, msg):
-    if not cond:
-        fail(msg)
-    print("ok:", msg)
 
 
 def connect(addr, sysid):

@@ -48,22 +48,24 @@ pub enum LinkMode {
 /// The system id of [`LinkMode::SpoofSystem`]'s frames.
 pub const SPOOF_SYSTEM: u8 = 42;
 
-/// Frames in the autopilot's name (or of system `system`), encoded by `enc`: what a spoofer
-/// sends. `like` is a HEARTBEAT of the autopilot (its type and mode).
+/// Frames in the autopilot's name (or another system's, by `enc`'s ids): what a spoofer sends.
+/// `mode` is the autopilot's flight mode (the disarmed HEARTBEAT claims it); the armed ones
+/// claim PX4 POSCTL. Heartbeats are encoded by the one mapping, `mavlink_map::heartbeat`.
 pub fn spoofed_frames(
     enc: &mut crate::link::codec::Encoder,
-    like: &mavlink::dialects::common::HEARTBEAT_DATA,
+    mode: crate::link::mavlink_map::FlightMode,
     out: &mut Vec<u8>,
 ) {
+    use crate::link::mavlink_map::{heartbeat, FlightMode, Px4Mode};
     use mavlink::dialects::common::*;
-    let mut disarmed = like.clone();
-    disarmed.base_mode = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
-    enc.encode_into(&MavMessage::HEARTBEAT(disarmed), out);
-    let mut posctl = like.clone();
-    posctl.base_mode |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
-    posctl.custom_mode = 3 << 16; // PX4 POSCTL
+    enc.encode_into(&heartbeat(mode, false, MavState::MAV_STATE_STANDBY), out);
+    let posctl = heartbeat(
+        FlightMode::Px4(Px4Mode::Posctl),
+        true,
+        MavState::MAV_STATE_ACTIVE,
+    );
     for _ in 0..5 {
-        enc.encode_into(&MavMessage::HEARTBEAT(posctl.clone()), out);
+        enc.encode_into(&posctl, out);
     }
     enc.encode_into(
         &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
@@ -176,18 +178,25 @@ fn observe(o: &mut Observed, m: &MavMessage) {
 fn inject(mode: u8, bytes: &[u8], first: &crate::link::codec::Frame, out: &mut Vec<u8>) {
     use crate::link::codec::Encoder;
     use crate::link::signing::{LinkKey, Signer};
-    let MavMessage::HEARTBEAT(hb) = &first.msg else {
+    let Some(claimed) = (match &first.msg {
+        MavMessage::HEARTBEAT(hb) => parse_heartbeat(hb).map(|v| v.mode),
+        _ => None,
+    }) else {
         return;
     };
     let (sys, comp) = (first.header.system_id as u8, first.header.component_id);
     match mode {
         4 => out.extend_from_slice(bytes),
         5 => {
-            spoofed_frames(&mut Encoder::new(sys, comp), hb, out);
+            spoofed_frames(&mut Encoder::new(sys, comp), claimed, out);
             let wrong = Arc::new(Signer::new(LinkKey([0x5a; 32]), 0, &[]));
-            spoofed_frames(&mut Encoder::new(sys, comp).with_signer(wrong), hb, out);
+            spoofed_frames(
+                &mut Encoder::new(sys, comp).with_signer(wrong),
+                claimed,
+                out,
+            );
         }
-        6 => spoofed_frames(&mut Encoder::new(SPOOF_SYSTEM, comp), hb, out),
+        6 => spoofed_frames(&mut Encoder::new(SPOOF_SYSTEM, comp), claimed, out),
         _ => {}
     }
 }

@@ -227,17 +227,13 @@ fn write_run_key(dir: &Path) -> crate::Result<PathBuf> {
 
 /// The autopilot's ids from a port that is not the autopilot's (see [`FaultKind::Spoof`]).
 fn spoof_from_another_port(daemon: SocketAddr) -> crate::Result<()> {
-    use mavlink::dialects::common::*;
-    let like = HEARTBEAT_DATA {
-        custom_mode: 6 << 16,
-        mavtype: MavType::MAV_TYPE_QUADROTOR,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    };
+    use crate::link::mavlink_map::{FlightMode, Px4Mode};
     let mut out = Vec::new();
-    super::proxy::spoofed_frames(&mut crate::link::codec::Encoder::new(1, 1), &like, &mut out);
+    super::proxy::spoofed_frames(
+        &mut crate::link::codec::Encoder::new(1, 1),
+        FlightMode::Px4(Px4Mode::Offboard),
+        &mut out,
+    );
     let s = UdpSocket::bind("127.0.0.1:0")?;
     s.send_to(&out, daemon)?;
     Ok(())
