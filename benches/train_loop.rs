@@ -16,7 +16,10 @@ fn full_loop(c: &mut Criterion) {
         samples: 0,
         seed: Some(1),
         out,
-        config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/train.toml")),
+        config: Some(PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/train.toml"
+        ))),
         config_dir: Some(PathBuf::from(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/config"

@@ -125,10 +125,17 @@ pub fn join_key(prefix: &str, key: &str) -> String {
 
 /// Read, parse and validate a TOML config file.
 pub fn load<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
-        file: path.to_path_buf(),
-        key: String::new(),
-        message: format!("cannot read file: {e}"),
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        let mut message = format!("cannot read file: {e}");
+        let dir = config_dir();
+        if e.kind() == std::io::ErrorKind::NotFound && path.starts_with(&dir.path) {
+            message.push_str(&format!("; config directory: {dir}"));
+        }
+        ConfigError {
+            file: path.to_path_buf(),
+            key: String::new(),
+            message,
+        }
     })?;
     parse(path, &text)
 }
@@ -246,13 +253,129 @@ impl ProgramFile {
     }
 }
 
-/// Directory that holds `config/`: the working directory, or the crate root in tests.
-pub fn default_config_dir() -> PathBuf {
-    let here = PathBuf::from("config");
-    if here.is_dir() {
-        return here;
+/// Where the config directory was found (the lookup order of [`config_dir`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DirSource {
+    /// `--config-dir DIR`.
+    Flag,
+    /// `QUADPILOT_CONFIG_DIR`.
+    Env,
+    /// `./config` in the working directory (a checkout).
+    WorkingDir,
+    /// `/etc/quadpilot` (the installed layout).
+    System,
+    /// None of them exists; the files are looked for in `./config` and the error says so.
+    NotFound,
+}
+
+/// The config directory and how it was chosen.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigDir {
+    pub path: PathBuf,
+    pub source: DirSource,
+}
+
+/// The system-wide config directory of an installed quadpilot (the Debian package's).
+pub const SYSTEM_CONFIG_DIR: &str = "/etc/quadpilot";
+
+static FLAG_DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// Set the config directory given on the command line (`--config-dir`); first call wins.
+/// `main` calls it before any subcommand runs.
+pub fn set_config_dir(dir: PathBuf) {
+    let _ = FLAG_DIR.set(dir);
+}
+
+/// Find the config directory: `--config-dir`, then `QUADPILOT_CONFIG_DIR`, then `./config`,
+/// then `/etc/quadpilot`. Never the build tree: a copied binary reads the config of the place
+/// it runs in or of the system, not of the checkout it was compiled in. A directory named by
+/// the flag or the variable is taken as given (a missing one fails where its files are read,
+/// naming it).
+pub fn config_dir() -> ConfigDir {
+    let env = std::env::var_os("QUADPILOT_CONFIG_DIR").filter(|v| !v.is_empty());
+    lookup(
+        FLAG_DIR.get().cloned(),
+        env.map(PathBuf::from),
+        Path::new("config"),
+        Path::new(SYSTEM_CONFIG_DIR),
+    )
+}
+
+fn lookup(flag: Option<PathBuf>, env: Option<PathBuf>, local: &Path, system: &Path) -> ConfigDir {
+    let found = |path: PathBuf, source| ConfigDir { path, source };
+    if let Some(p) = flag {
+        return found(p, DirSource::Flag);
     }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config")
+    if let Some(p) = env {
+        return found(p, DirSource::Env);
+    }
+    if local.is_dir() {
+        return found(local.to_path_buf(), DirSource::WorkingDir);
+    }
+    if system.is_dir() {
+        return found(system.to_path_buf(), DirSource::System);
+    }
+    found(local.to_path_buf(), DirSource::NotFound)
+}
+
+/// The directory that holds the config files (see [`config_dir`]).
+pub fn default_config_dir() -> PathBuf {
+    config_dir().path
+}
+
+impl fmt::Display for ConfigDir {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let how = match self.source {
+            DirSource::Flag => "from --config-dir",
+            DirSource::Env => "from QUADPILOT_CONFIG_DIR",
+            DirSource::WorkingDir => "./config of the working directory",
+            DirSource::System => "the system directory",
+            DirSource::NotFound => {
+                "not found: no --config-dir, no QUADPILOT_CONFIG_DIR, no ./config, no /etc/quadpilot"
+            }
+        };
+        write!(f, "{} ({how})", self.path.display())
+    }
+}
+
+/// A path read from a config file: relative ones are relative to the folder of the file that
+/// names them (`dir`), so a config directory works wherever it is installed; `..` is folded
+/// lexically so logs show `policies/mtrl.onnx`, not `config/../policies/mtrl.onnx`. Empty stays
+/// empty (a key that names no file).
+pub fn resolve_path(dir: &Path, value: &str) -> String {
+    if value.is_empty() || Path::new(value).is_absolute() {
+        return value.to_string();
+    }
+    let mut out = PathBuf::new();
+    for part in dir.join(value).components() {
+        match part {
+            std::path::Component::CurDir => {}
+            std::path::Component::ParentDir => {
+                let last = out.components().next_back();
+                match last {
+                    Some(std::path::Component::Normal(_)) => {
+                        out.pop();
+                    }
+                    Some(std::path::Component::RootDir) => {}
+                    _ => out.push(".."),
+                }
+            }
+            other => out.push(other),
+        }
+    }
+    if out.as_os_str().is_empty() {
+        ".".into()
+    } else {
+        out.display().to_string()
+    }
+}
+
+/// The folder of a config file (`.` for a bare file name).
+pub fn folder_of(file: &Path) -> PathBuf {
+    file.parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."))
 }
 
 #[cfg(test)]
@@ -324,5 +447,60 @@ mod tests {
         let e = load::<Outer>(Path::new("/nonexistent/q.toml")).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/q.toml"));
         assert!(e.message.contains("cannot read"));
+    }
+
+    #[test]
+    fn config_dir_lookup_order_is_flag_env_local_system() {
+        let tmp = std::env::temp_dir().join(format!("qp-cfgdir-{}", std::process::id()));
+        let local = tmp.join("config");
+        let system = tmp.join("etc");
+        let none = tmp.join("none");
+        let d = |f: Option<&str>, e: Option<&str>, l: &Path, s: &Path| {
+            lookup(f.map(PathBuf::from), e.map(PathBuf::from), l, s)
+        };
+        // Nothing exists: ./config, said as not found.
+        let r = d(None, None, &local, &system);
+        assert_eq!(r.source, DirSource::NotFound);
+        assert!(r.to_string().contains("not found"), "{r}");
+        std::fs::create_dir_all(&system).unwrap();
+        assert_eq!(d(None, None, &local, &system).source, DirSource::System);
+        std::fs::create_dir_all(&local).unwrap();
+        assert_eq!(d(None, None, &local, &system).path, local);
+        assert_eq!(d(None, Some("/e"), &local, &system).source, DirSource::Env);
+        let r = d(Some("/f"), Some("/e"), &local, &system);
+        assert_eq!((r.path, r.source), (PathBuf::from("/f"), DirSource::Flag));
+        // A missing directory named on purpose is taken as given.
+        assert_eq!(
+            d(None, Some(none.to_str().unwrap()), &local, &system).path,
+            none
+        );
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+
+    #[test]
+    fn relative_paths_resolve_against_the_files_folder() {
+        let etc = Path::new("/etc/quadpilot");
+        assert_eq!(
+            resolve_path(etc, "policies/mtrl.onnx"),
+            "/etc/quadpilot/policies/mtrl.onnx"
+        );
+        assert_eq!(
+            resolve_path(Path::new("config"), "../policies/m.onnx"),
+            "policies/m.onnx"
+        );
+        assert_eq!(resolve_path(Path::new("config"), "../../x"), "../x");
+        assert_eq!(resolve_path(Path::new("/a/b"), "../../../x"), "/x");
+        assert_eq!(
+            resolve_path(etc, "/usr/share/quadpilot/p.onnx"),
+            "/usr/share/quadpilot/p.onnx"
+        );
+        assert_eq!(resolve_path(etc, ""), "");
+        assert_eq!(resolve_path(Path::new("."), "flights"), "flights");
+        assert_eq!(resolve_path(Path::new("config"), ".."), ".");
+        assert_eq!(folder_of(Path::new("quadpilot.toml")), PathBuf::from("."));
+        assert_eq!(
+            folder_of(Path::new("/etc/q/quadpilot.toml")),
+            PathBuf::from("/etc/q")
+        );
     }
 }

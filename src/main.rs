@@ -1,7 +1,11 @@
 //! The `quadpilot` command line: parse, set up logging, dispatch. Nothing else lives here.
 
 use clap::{Parser, Subcommand};
-use quadpilot::{eval, fly, operator, plot, sim, sitl, train};
+#[cfg(feature = "plot")]
+use quadpilot::plot;
+#[cfg(feature = "train")]
+use quadpilot::train;
+use quadpilot::{eval, fly, operator, sim, sitl};
 
 /// Fly quadrotors with one learned multi-task controller: train it, evaluate it, emulate the
 /// flight controller, and fly it on real hardware over MAVLink.
@@ -21,8 +25,15 @@ struct Cli {
         env = "QUADPILOT_LOG_FORMAT"
     )]
     log_format: LogFormat,
+    /// The config directory (quadpilot.toml, quadrotor.toml, tasks.toml, classical.toml,
+    /// train.toml). Without it: QUADPILOT_CONFIG_DIR, then ./config, then /etc/quadpilot.
+    #[arg(long, global = true, value_name = "DIR")]
+    config_dir: Option<std::path::PathBuf>,
+    /// Say which config directory and files would be read (and whether each exists), then exit.
+    #[arg(long)]
+    print_config_paths: bool,
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -38,17 +49,41 @@ enum Command {
     /// Emulated flight controller (PX4 or ArduPilot) over MAVLink, flying the shared physics.
     Sitl(sitl::Args),
     /// Train a multi-task policy with PPO.
+    #[cfg(feature = "train")]
     Train(train::Args),
     /// Write a training checkpoint's actor as a policy file (ONNX).
+    #[cfg(feature = "train")]
     Export(train::ExportArgs),
+    /// Not in this build (no `train` feature).
+    #[cfg(not(feature = "train"))]
+    #[command(hide = true)]
+    Train(Absent),
+    /// Not in this build (no `train` feature).
+    #[cfg(not(feature = "train"))]
+    #[command(hide = true)]
+    Export(Absent),
     /// Evaluate a policy or the classical controller with the paper's metrics.
     Eval(eval::Args),
     /// Operator client of a running daemon: task switch, references, kill, status.
     Ctl(operator::Args),
     /// Draw flight logs and training curves to PNG.
+    #[cfg(feature = "plot")]
     Plot(plot::Args),
+    /// Not in this build (no `plot` feature).
+    #[cfg(not(feature = "plot"))]
+    #[command(hide = true)]
+    Plot(Absent),
     /// A short open-loop simulated flight printed as a table.
     Sim(sim::Args),
+}
+
+/// The arguments of a subcommand this build leaves out: taken as they come, so the user hears
+/// that the subcommand is missing rather than that an option is unknown.
+#[allow(dead_code)]
+#[derive(Debug, clap::Args)]
+struct Absent {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    args: Vec<String>,
 }
 
 fn main() {
@@ -68,14 +103,35 @@ fn main() {
         LogFormat::Text => logs.init(),
         LogFormat::Json => logs.json().init(),
     }
-    let result = match cli.command {
+    if let Some(d) = cli.config_dir {
+        quadpilot::config::set_config_dir(d);
+    }
+    if cli.print_config_paths {
+        print!("{}", fly::config_paths_report());
+        return;
+    }
+    let Some(command) = cli.command else {
+        eprintln!("error: a subcommand is required\n");
+        let _ = <Cli as clap::CommandFactory>::command().print_help();
+        std::process::exit(2);
+    };
+    let result = match command {
         Command::Fly(a) => fly::run(a),
         Command::Sitl(a) => sitl::run(a),
+        #[cfg(feature = "train")]
         Command::Train(a) => train::run(a),
+        #[cfg(feature = "train")]
         Command::Export(a) => train::export_checkpoint(a),
+        #[cfg(not(feature = "train"))]
+        Command::Train(_) => Err(quadpilot::not_in_this_build("quadpilot train", "train")),
+        #[cfg(not(feature = "train"))]
+        Command::Export(_) => Err(quadpilot::not_in_this_build("quadpilot export", "train")),
         Command::Eval(a) => eval::run(a),
         Command::Ctl(a) => operator::run(a),
+        #[cfg(feature = "plot")]
         Command::Plot(a) => plot::run(a),
+        #[cfg(not(feature = "plot"))]
+        Command::Plot(_) => Err(quadpilot::not_in_this_build("quadpilot plot", "plot")),
         Command::Sim(a) => sim::run(a),
     };
     if let Err(e) = result {

@@ -8,9 +8,9 @@ use std::path::PathBuf;
 /// Command-line arguments of `quadpilot sim`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Vehicle file.
-    #[arg(long, default_value = "config/quadrotor.toml")]
-    pub vehicle: PathBuf,
+    /// Vehicle file (default: quadrotor.toml of the config directory).
+    #[arg(long, value_name = "FILE")]
+    pub vehicle: Option<PathBuf>,
     /// Flight length, s.
     #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
@@ -26,7 +26,11 @@ pub fn run(args: Args) -> crate::Result<()> {
     if !(args.every > 0.0) {
         anyhow::bail!("--every {}: must be positive", args.every);
     }
-    let file = QuadrotorFile::load(&args.vehicle)?;
+    let path = args
+        .vehicle
+        .clone()
+        .unwrap_or_else(|| crate::config::default_config_dir().join("quadrotor.toml"));
+    let file = QuadrotorFile::load(&path)?;
     let params = file.params();
     let dt = file.control_dt();
     let hover = params.hover_thrust();

@@ -20,7 +20,10 @@ fn stabilize_training_improves_the_evaluated_return() {
         samples: 400_000,
         seed: Some(3),
         out: out.clone(),
-        config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/train.toml")),
+        config: Some(PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/train.toml"
+        ))),
         config_dir: Some(PathBuf::from(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/config"
@@ -114,7 +117,10 @@ fn training_is_deterministic_for_a_seed() {
             samples: 2 * 64 * 32,
             seed: Some(9),
             out: out.clone(),
-            config: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/config/train.toml")),
+            config: Some(PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/config/train.toml"
+            ))),
             config_dir: Some(PathBuf::from(concat!(
                 env!("CARGO_MANIFEST_DIR"),
                 "/config"

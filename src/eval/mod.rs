@@ -68,7 +68,8 @@ pub struct Args {
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub trace_episode: usize,
     /// Directory holding quadrotor.toml, tasks.toml and classical.toml.
-    #[arg(long, value_name = "DIR", visible_alias = "config-dir")]
+    /// (Default: the config directory, see the global `--config-dir`.)
+    #[arg(long, value_name = "DIR")]
     pub config: Option<PathBuf>,
     /// Race this track file instead of the one tasks.toml names.
     #[arg(long, value_name = "FILE")]
@@ -122,6 +123,9 @@ pub fn load_setup(
 }
 
 pub fn run(args: Args) -> crate::Result<()> {
+    if args.plot.is_some() && !cfg!(feature = "plot") {
+        return Err(crate::not_in_this_build("eval --plot", "plot"));
+    }
     if args.episodes == 0 || args.episodes > 100_000 {
         bail!("--episodes {}: allowed 1 ..= 100000", args.episodes);
     }
@@ -193,6 +197,7 @@ pub fn run(args: Args) -> crate::Result<()> {
         if let Some(dir) = &args.csv {
             trace.write_csv(&dir.join(format!("{}.csv", task.name())))?;
         }
+        #[cfg(feature = "plot")]
         if let Some(dir) = &args.plot {
             let out = dir.join(format!("{}.png", task.name()));
             let track = (task == EvalTask::Racing).then(|| setup.tasks.track.as_ref());

@@ -51,7 +51,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Command-line arguments of `quadpilot fly`.
-#[derive(Debug, Clone, clap::Args)]
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct Args {
     /// Task to fly after takeoff: racing, stabilize, track (default: `[fly] task`).
     #[arg(long)]
@@ -123,11 +123,15 @@ pub fn load(args: &Args) -> crate::Result<Loaded> {
         .clone()
         .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
     let mut program = ProgramFile::load(&program_path)?;
-    let dir = program_path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("."));
+    let dir = crate::config::folder_of(&program_path);
+    // Paths in the program file are relative to its folder (so /etc/quadpilot works as well as
+    // a checkout's config/); paths on the command line to the working directory.
+    let resolve = |p: &mut String| *p = crate::config::resolve_path(&dir, p);
+    resolve(&mut program.fly.policy);
+    resolve(&mut program.fly.log_dir);
+    resolve(&mut program.link.signing_key);
+    resolve(&mut program.operator.socket);
+    resolve(&mut program.sitl.signing_key);
     let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
     let tasks = TasksConfig::load(&dir.join("tasks.toml"))?;
     let classical = ClassicalConfig::load(&dir.join("classical.toml"))?;
@@ -173,6 +177,62 @@ pub fn load(args: &Args) -> crate::Result<Loaded> {
         tasks,
         classical,
     })
+}
+
+/// What `quadpilot --print-config-paths` says: where the config directory was found, each
+/// file the daemon, the emulator, eval and train read there, and the files the program file
+/// names, each resolved as `fly` resolves it and marked found or missing (and why a file
+/// does not load).
+pub fn config_paths_report() -> String {
+    let dir = crate::config::config_dir();
+    let mut out = format!("config directory: {dir}\n");
+    let mark = |p: &Path| if p.exists() { "found" } else { "MISSING" };
+    let mut line = |what: &str, p: &Path, problem: Option<String>| {
+        let status = match problem {
+            Some(e) => format!("does not load: {e}"),
+            None => mark(p).to_string(),
+        };
+        out.push_str(&format!("  {what:<22} {}  ({status})\n", p.display()));
+    };
+    let program_path = dir.path.join("quadpilot.toml");
+    for f in [
+        "quadrotor.toml",
+        "tasks.toml",
+        "classical.toml",
+        "train.toml",
+    ] {
+        line(f, &dir.path.join(f), None);
+    }
+    let args = Args {
+        config: Some(program_path.clone()),
+        ..Args::default()
+    };
+    match load(&args) {
+        Ok(l) => {
+            line("quadpilot.toml", &program_path, None);
+            let f = &l.program.fly;
+            line("[fly] policy", Path::new(&f.policy), None);
+            line("[fly] log_dir", Path::new(&f.log_dir), None);
+            let key = &l.program.link.signing_key;
+            if !key.is_empty() {
+                line("[link] signing_key", Path::new(key), None);
+            }
+            line("racing track", &l.tasks.track_path, None);
+            let socket = Path::new(&l.program.operator.socket);
+            let note = if socket.exists() {
+                "a daemon's socket is there now"
+            } else {
+                "made by the daemon when it starts"
+            };
+            out.push_str(&format!(
+                "  {:<22} {}  ({note})\n",
+                "[operator] socket",
+                socket.display()
+            ));
+        }
+        Err(e) => line("quadpilot.toml", &program_path, Some(format!("{e:#}"))),
+    }
+    out
 }
 
 /// The task controller and the control rate it runs at (the policy file's, checked against the
@@ -619,6 +679,9 @@ pub fn median_p99(v: &mut [f32]) -> Option<(f32, f32)> {
 }
 
 pub fn run(args: Args) -> crate::Result<()> {
+    if args.plot && !cfg!(feature = "plot") {
+        return Err(crate::not_in_this_build("fly --plot", "plot"));
+    }
     let l = load(&args)?;
     let log_path = args
         .flight_log
@@ -637,6 +700,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     drop(sitl);
     let report = report?;
     print_report(&report, controller);
+    #[cfg(feature = "plot")]
     if args.plot || args.sitl {
         let png = report.log_path.with_extension("png");
         crate::plot::flightlog::plot_file(&report.log_path, &png)?;

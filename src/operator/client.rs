@@ -108,7 +108,8 @@ fn socket_path(args: &Args) -> crate::Result<PathBuf> {
         .clone()
         .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
     let program = crate::config::ProgramFile::load(&path)?;
-    Ok(PathBuf::from(program.operator.socket))
+    let folder = crate::config::folder_of(&path);
+    Ok(crate::config::resolve_path(&folder, &program.operator.socket).into())
 }
 
 /// A connection to the daemon, line in, line out.

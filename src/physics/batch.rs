@@ -117,12 +117,7 @@ impl BatchSim {
         let threads = self.threads.min(n_groups).max(1);
         let per = n_groups.div_ceil(threads);
         let run = |bodies: &mut [RigidBody<Lanes>], cmds: &[Command<Lanes>]| {
-            for (b, c) in bodies.iter_mut().zip(cmds) {
-                let act = Actuation::Rates(*c);
-                for _ in 0..substeps {
-                    model::substep(params, b, &act);
-                }
-            }
+            advance_groups(params, bodies, cmds, substeps)
         };
         if threads == 1 {
             run(&mut self.groups, &self.commands);
@@ -133,5 +128,24 @@ impl BatchSim {
                 s.spawn(move || run(bodies, cmds));
             }
         });
+    }
+}
+
+crate::cpu::multiversion! {
+    /// Advance each lane group by `substeps` sub-steps under its command: the hot loop of the
+    /// training rollout, compiled for AVX-512 / AVX2 + FMA / baseline and picked at run time
+    /// (every function it calls is `#[inline(always)]`, so all of it gets the wide vectors).
+    fn advance_groups(
+        params: &VehicleParams,
+        bodies: &mut [RigidBody<Lanes>],
+        cmds: &[Command<Lanes>],
+        substeps: usize,
+    ) {
+        for (b, c) in bodies.iter_mut().zip(cmds) {
+            let act = Actuation::Rates(*c);
+            for _ in 0..substeps {
+                model::substep(params, b, &act);
+            }
+        }
     }
 }

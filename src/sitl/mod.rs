@@ -77,12 +77,13 @@ use std::path::{Path, PathBuf};
 pub struct Args {
     #[command(subcommand)]
     pub command: Option<SitlCommand>,
-    /// Program file ([sitl] section).
-    #[arg(long, default_value = "config/quadpilot.toml")]
-    pub config: PathBuf,
-    /// Vehicle file (the emulated vehicle before faults).
-    #[arg(long, default_value = "config/quadrotor.toml")]
-    pub vehicle: PathBuf,
+    /// Program file ([sitl] section; default: quadpilot.toml of the config directory).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Vehicle file, the emulated vehicle before faults (default: quadrotor.toml of the
+    /// config directory).
+    #[arg(long, value_name = "FILE")]
+    pub vehicle: Option<PathBuf>,
     /// Flight stack to emulate: px4 or ardupilot.
     #[arg(long, value_parser = parse_profile)]
     pub profile: Option<AutopilotKind>,
@@ -151,9 +152,25 @@ fn parse_loss_action(s: &str) -> Result<LossAction, String> {
 
 /// The [sitl] configuration after the command line's overrides, validated.
 pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)> {
-    let program = ProgramFile::load(&args.config)?;
-    let vehicle = QuadrotorFile::load(&args.vehicle)?;
+    let dir = crate::config::default_config_dir();
+    let program_path = args
+        .config
+        .clone()
+        .unwrap_or_else(|| dir.join("quadpilot.toml"));
+    let program = ProgramFile::load(&program_path)?;
+    let vehicle_path = args
+        .vehicle
+        .clone()
+        .unwrap_or_else(|| dir.join("quadrotor.toml"));
+    let vehicle = QuadrotorFile::load(&vehicle_path)?;
     let mut cfg = program.sitl;
+    // Paths in the file are relative to its folder; those on the command line to the
+    // working directory.
+    let folder = crate::config::folder_of(&program_path);
+    cfg.signing_key = crate::config::resolve_path(&folder, &cfg.signing_key);
+    if let Some(p) = &cfg.log_path {
+        cfg.log_path = Some(crate::config::resolve_path(&folder, &p.to_string_lossy()).into());
+    }
     if let Some(p) = args.profile {
         cfg.profile = p;
     }

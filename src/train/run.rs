@@ -42,11 +42,12 @@ pub struct Args {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// PPO hyperparameters.
-    #[arg(long, default_value = "config/train.toml")]
-    pub config: PathBuf,
-    /// Folder with quadrotor.toml and tasks.toml.
-    #[arg(long, value_name = "DIR")]
+    /// PPO hyperparameters (default: train.toml of the config directory).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Folder with quadrotor.toml and tasks.toml (on the command line: the global
+    /// `--config-dir`).
+    #[arg(skip)]
     pub config_dir: Option<PathBuf>,
     /// Continue from `OUT/checkpoint.bin` (parameters, optimiser, normalisers and generator
     /// are restored bit for bit; the environments restart from fresh episodes).
@@ -89,14 +90,18 @@ pub struct Setup {
 
 impl Setup {
     pub fn load(args: &Args) -> crate::Result<Self> {
-        let mut ppo: PpoConfig = crate::config::load(&args.config)?;
-        if let Some(s) = args.seed {
-            ppo.seed = s;
-        }
         let dir = args
             .config_dir
             .clone()
             .unwrap_or_else(crate::config::default_config_dir);
+        let ppo_path = args
+            .config
+            .clone()
+            .unwrap_or_else(|| dir.join("train.toml"));
+        let mut ppo: PpoConfig = crate::config::load(&ppo_path)?;
+        if let Some(s) = args.seed {
+            ppo.seed = s;
+        }
         let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
         let tasks_cfg = TasksConfig::load(&dir.join("tasks.toml"))?;
         Ok(Self {
@@ -142,8 +147,9 @@ pub struct ExportArgs {
     /// The policy file to write.
     #[arg(long)]
     pub out: PathBuf,
-    /// Folder with quadrotor.toml (the vehicle recorded in the policy's metadata).
-    #[arg(long, value_name = "DIR")]
+    /// Folder with quadrotor.toml, the vehicle recorded in the policy's metadata (on the
+    /// command line: the global `--config-dir`).
+    #[arg(skip)]
     pub config_dir: Option<PathBuf>,
 }
 

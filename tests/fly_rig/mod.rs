@@ -146,7 +146,17 @@ impl ConfigDir {
             let e = e.expect("entry");
             std::fs::copy(e.path(), dir.join("tracks").join(e.file_name())).expect("track");
         }
-        ConfigDir { dir }
+        let c = ConfigDir { dir };
+        // The copy's relative paths would resolve against its own folder: the policy stays
+        // the checkout's, flight logs stay in the test's folder.
+        let policy = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("policies/mtrl.onnx");
+        c.set(
+            "quadpilot.toml",
+            "fly.policy",
+            &format!("{:?}", policy.display().to_string()),
+        )
+        .set("quadpilot.toml", "fly.log_dir", "\"flights\"");
+        c
     }
 
     pub fn program(&self) -> PathBuf {

@@ -315,7 +315,9 @@ fn program_for_run(
         ResolvedController::Policy(path) => {
             p.fly.controller = ControllerKind::Policy;
             // `[fly] policy_sha256` pins the configured file; a scenario's own file is not it.
-            if !crate::fly::same_file(path, std::path::Path::new(&p.fly.policy)) {
+            let pinned =
+                crate::config::resolve_path(&crate::config::default_config_dir(), &p.fly.policy);
+            if !crate::fly::same_file(path, std::path::Path::new(&pinned)) {
                 p.fly.policy_sha256.clear();
             }
             p.fly.policy = path.display().to_string();
@@ -681,6 +683,13 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
     }
     report.measured = measured;
 
+    #[cfg(not(feature = "plot"))]
+    if opts.plot {
+        report
+            .notes
+            .push("no plot: this build has no plots (the `plot` feature)".into());
+    }
+    #[cfg(feature = "plot")]
     if opts.plot {
         match &log {
             Some(l) if !l.ticks.is_empty() => {
