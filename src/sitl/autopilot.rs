@@ -1,8 +1,8 @@
 //! The emulated flight controller's state machine, as PX4 (or ArduCopter) behaves for the
 //! offboard subset: arming and its preconditions, mode changes, the offboard "proof of life",
 //! offboard loss after COM_OF_LOSS_T leading to the configured failsafe, the land detector and
-//! auto-disarm, COMMAND_ACK for every command, STATUSTEXT for refusals and failsafes, and (PX4)
-//! the parameter protocol over [`super::params`].
+//! auto-disarm, COMMAND_ACK for every command, STATUSTEXT for refusals and failsafes, and the
+//! parameter protocol over [`super::params`] (each stack's names and encoding).
 //!
 //! Proof of life, as real PX4 behaves (the recording shows OFFBOARD accepted 0.3 s after the
 //! first setpoint): OFFBOARD, and arming in it, are accepted as soon as one setpoint arrived
@@ -14,7 +14,7 @@
 //! The server does all I/O and decides when time moves.
 
 use super::fc_control::{FcControl, Horizontal, Vertical};
-use super::params::{self, Px4ParamTable, SetOutcome};
+use super::params::{self, ParamTable, SetOutcome, Settings};
 use super::settings::{ArduPilotParams, LossAction, Px4Params};
 use super::vehicle::VehicleEvent;
 use crate::link::mavlink_map::{
@@ -43,6 +43,26 @@ pub struct AutopilotConfig {
     pub thrust_max: f64,
     /// The emulated vehicle's hover throttle (PX4's MPC_THR_HOVER reads it).
     pub hover_throttle: f64,
+    /// Parameters set at start (`quadpilot sitl --param NAME=VALUE`), checked by
+    /// [`check_param_overrides`].
+    pub param_overrides: Vec<(String, f64)>,
+}
+
+/// The parameter table of `cfg` with its overrides applied; the first override it cannot take
+/// is the error (naming the parameter and what is allowed).
+pub fn check_param_overrides(
+    kind: AutopilotKind,
+    hover_throttle: f64,
+    px4: &mut Px4Params,
+    ardupilot: &mut ArduPilotParams,
+    overrides: &[(String, f64)],
+) -> Result<ParamTable, String> {
+    let mut t = ParamTable::new(kind, hover_throttle);
+    for (name, x) in overrides {
+        t.set_number(name, *x, Settings { px4, ardupilot })
+            .map_err(|e| format!("--param {name}={x}: {e}"))?;
+    }
+    Ok(t)
 }
 
 /// Parameters of one command, whichever message carried it.
@@ -79,19 +99,41 @@ pub struct Autopilot {
     pub events: Vec<String>,
     /// Setpoints that could not be used (non-finite, broken quaternion).
     pub bad_setpoints: u64,
-    params: Px4ParamTable,
+    params: ParamTable,
     /// ArduPilot's boot announcements made so far ([`Self::boot`]).
     boot_stage: u8,
 }
 
 impl Autopilot {
-    pub fn new(cfg: AutopilotConfig) -> Self {
+    pub fn new(mut cfg: AutopilotConfig) -> Self {
         let mode = match cfg.kind {
             AutopilotKind::Px4 => FlightMode::Px4(Px4Mode::AutoLoiter),
             AutopilotKind::Ardupilot => FlightMode::Copter(CopterMode::Stabilize),
         };
         let fc = FcControl::new(cfg.mass, cfg.gravity, cfg.thrust_max);
-        let params = Px4ParamTable::new(cfg.hover_throttle);
+        let mut events = Vec::new();
+        let overrides = std::mem::take(&mut cfg.param_overrides);
+        let params = match check_param_overrides(
+            cfg.kind,
+            cfg.hover_throttle,
+            &mut cfg.px4,
+            &mut cfg.ardupilot,
+            &overrides,
+        ) {
+            Ok(t) => {
+                events.extend(
+                    overrides
+                        .iter()
+                        .map(|(n, x)| format!("PARAM {n} = {x} (--param)")),
+                );
+                t
+            }
+            // Checked when the command line was read; here only a caller that skipped it.
+            Err(e) => {
+                events.push(format!("parameters at their defaults: {e}"));
+                ParamTable::new(cfg.kind, cfg.hover_throttle)
+            }
+        };
         Self {
             cfg,
             mode,
@@ -112,7 +154,7 @@ impl Autopilot {
             fc,
             text_id: 0,
             out: Vec::with_capacity(16),
-            events: Vec::new(),
+            events,
             bad_setpoints: 0,
             params,
             boot_stage: 0,
@@ -285,24 +327,25 @@ impl Autopilot {
                 };
                 self.ack(MavCmd::MAV_CMD_DO_SET_MODE, result, src_sys, src_comp);
             }
-            // The parameter protocol, PX4 only (ArduPilot's parameters are not emulated).
+            // The parameter protocol, each stack its own names and encoding.
             MavMessage::PARAM_REQUEST_READ(r)
-                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+                if self.for_us(r.target_system, r.target_component) =>
             {
                 self.param_read(r);
             }
             MavMessage::PARAM_REQUEST_LIST(r)
-                if self.px4() && self.for_us(r.target_system, r.target_component) =>
+                if self.for_us(r.target_system, r.target_component) =>
             {
-                for i in 0..params::NAMES.len() {
-                    if let Some(m) = self.params.param_value(i, &self.cfg.px4) {
+                for i in 0..params::count(self.cfg.kind) {
+                    if let Some(m) =
+                        self.params
+                            .param_value(i, &self.cfg.px4, &self.cfg.ardupilot, false)
+                    {
                         self.out.push(m);
                     }
                 }
             }
-            MavMessage::PARAM_SET(m)
-                if self.px4() && self.for_us(m.target_system, m.target_component) =>
-            {
+            MavMessage::PARAM_SET(m) if self.for_us(m.target_system, m.target_component) => {
                 self.param_set(m);
             }
             _ => {}
@@ -314,40 +357,63 @@ impl Autopilot {
         (sys == self.cfg.system_id || sys == 0) && (comp == self.cfg.component_id || comp == 0)
     }
 
-    /// PARAM_REQUEST_READ: by index when `param_index` >= 0, else by name; what PX4 says for
-    /// one it does not have (a STATUSTEXT, no PARAM_VALUE).
+    /// PARAM_REQUEST_READ: by index when `param_index` >= 0, else by name; for one it does not
+    /// have PX4 says so in a STATUSTEXT, ArduPilot says nothing (neither sends a PARAM_VALUE).
     fn param_read(&mut self, r: &PARAM_REQUEST_READ_DATA) {
-        let index = if r.param_index >= 0 {
+        let kind = self.cfg.kind;
+        let by_name = r.param_index < 0;
+        let index = if !by_name {
             let i = r.param_index as usize;
-            if i >= params::NAMES.len() {
+            if i >= params::count(kind) {
                 let msg = format!("[pm] unknown param ID: {}", r.param_index);
-                self.statustext(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                self.unknown_param(&msg);
                 return;
             }
             i
         } else {
             let name = params::name_of(&r.param_id);
-            match params::index_of(&name) {
+            match params::index_of(kind, &name) {
                 Some(i) => i,
                 None => {
                     let msg = format!("[pm] unknown param: {name}");
-                    self.statustext(MavSeverity::MAV_SEVERITY_INFO, &msg);
+                    self.unknown_param(&msg);
                     return;
                 }
             }
         };
-        if let Some(m) = self.params.param_value(index, &self.cfg.px4) {
+        if let Some(m) = self
+            .params
+            .param_value(index, &self.cfg.px4, &self.cfg.ardupilot, by_name)
+        {
             self.out.push(m);
         }
     }
 
+    /// A read or write of a parameter this autopilot does not have: PX4's STATUSTEXT; ArduPilot
+    /// answers nothing (logged only).
+    fn unknown_param(&mut self, msg: &str) {
+        if self.px4() {
+            self.statustext(MavSeverity::MAV_SEVERITY_INFO, msg);
+        } else {
+            self.events.push(format!("(no answer) {msg}"));
+        }
+    }
+
     /// PARAM_SET: taken when the emulator can fly the value, answered with the value in force;
-    /// an unknown name or a wrong type gets PX4's STATUSTEXT and no PARAM_VALUE.
+    /// an unknown name or a wrong type gets PX4's STATUSTEXT (ArduPilot: nothing) and no
+    /// PARAM_VALUE.
     fn param_set(&mut self, m: &PARAM_SET_DATA) {
+        let kind = self.cfg.kind;
         let name = params::name_of(&m.param_id);
-        let outcome = self
-            .params
-            .set(&name, m.param_value, m.param_type, &mut self.cfg.px4);
+        let outcome = self.params.set(
+            &name,
+            m.param_value,
+            m.param_type,
+            Settings {
+                px4: &mut self.cfg.px4,
+                ardupilot: &mut self.cfg.ardupilot,
+            },
+        );
         let text = match outcome {
             SetOutcome::Set => None,
             SetOutcome::Refused(why) => {
@@ -358,13 +424,16 @@ impl Autopilot {
             SetOutcome::Unknown => Some(format!("[pm] unknown param: {name}")),
         };
         if let Some(t) = text {
-            self.statustext(MavSeverity::MAV_SEVERITY_INFO, &t);
+            self.unknown_param(&t);
             return;
         }
-        if let Some(i) = params::index_of(&name) {
-            let v = self.params.get(i, &self.cfg.px4);
+        if let Some(i) = params::index_of(kind, &name) {
+            let v = self.params.get(i, &self.cfg.px4, &self.cfg.ardupilot);
             self.events.push(format!("PARAM {name} = {v:?}"));
-            if let Some(msg) = self.params.param_value(i, &self.cfg.px4) {
+            if let Some(msg) = self
+                .params
+                .param_value(i, &self.cfg.px4, &self.cfg.ardupilot, false)
+            {
                 self.out.push(msg);
             }
         }
@@ -798,6 +867,7 @@ mod tests {
             gravity: p.gravity,
             thrust_max: p.thrust_max(),
             hover_throttle: 0.173,
+            param_overrides: Vec::new(),
         })
     }
 
@@ -917,9 +987,10 @@ mod tests {
             });
         a.handle(0.0, &list, 1, 191, &est);
         let v = values(&mut a);
-        assert_eq!(v.len(), params::NAMES.len());
+        let n = params::count(AutopilotKind::Px4);
+        assert_eq!(v.len(), n);
         for (i, p) in v.iter().enumerate() {
-            assert_eq!((p.3 as usize, p.4 as usize), (i, params::NAMES.len()));
+            assert_eq!((p.3 as usize, p.4 as usize), (i, n));
         }
         // What PX4 says for what it does not have: a STATUSTEXT, no PARAM_VALUE.
         a.handle(0.0, &read("NO_SUCH", -1), 1, 191, &est);
@@ -939,10 +1010,23 @@ mod tests {
             a.handle(0.0, &MavMessage::PARAM_REQUEST_READ(r), 1, 191, &est);
         }
         assert!(values(&mut a).is_empty());
-        // ArduPilot's parameters are not emulated.
+        // ArduPilot has its own names: PX4's get no answer at all (no STATUSTEXT either), its
+        // own come as real ArduCopter sends them (the number as a float, its type, index -1).
         let mut ap = autopilot(AutopilotKind::Ardupilot);
         ap.handle(0.0, &read("COM_OF_LOSS_T", -1), 1, 191, &est);
         assert!(ap.out.is_empty());
+        ap.handle(0.0, &read("SERIAL1_BAUD", -1), 1, 191, &est);
+        ap.handle(0.0, &read("FS_GCS_ENABLE", -1), 1, 191, &est);
+        ap.handle(0.0, &read("GUID_OPTIONS", -1), 1, 191, &est);
+        let v = values(&mut ap);
+        assert_eq!(v.len(), 3);
+        assert_eq!(
+            (v[0].1, v[0].2, v[0].3),
+            (57.0, MavParamType::MAV_PARAM_TYPE_INT32, u16::MAX)
+        );
+        assert_eq!((v[1].1, v[1].2), (0.0, MavParamType::MAV_PARAM_TYPE_INT8));
+        assert_eq!((v[2].1, v[2].2), (8.0, MavParamType::MAV_PARAM_TYPE_INT32));
+        assert_eq!(v[2].4 as usize, params::count(AutopilotKind::Ardupilot));
     }
 
     #[test]
@@ -964,7 +1048,7 @@ mod tests {
         a.handle(0.0, &set("COM_OF_LOSS_T", 0.3, real), 1, 191, &est);
         let v = values(&mut a);
         assert_eq!((v[0].0.as_str(), v[0].1), ("COM_OF_LOSS_T", 0.3));
-        let hold = params::ParamValue::Int(params::COM_OBL_RC_ACT_HOLD).encode();
+        let hold = params::ParamValue::Int(params::COM_OBL_RC_ACT_HOLD).encode(AutopilotKind::Px4);
         let int = MavParamType::MAV_PARAM_TYPE_INT32;
         a.handle(0.0, &set("COM_OBL_RC_ACT", hold, int), 1, 191, &est);
         assert_eq!(values(&mut a)[0].1.to_bits(), 5);

@@ -131,6 +131,7 @@ impl SitlCore {
             gravity: vehicle.params().gravity,
             thrust_max: vehicle.thrust_max(),
             hover_throttle,
+            param_overrides: cfg.param_overrides.clone(),
         });
         let mut sensor_cfg = vehicle_file.sensors.clone();
         sensor_cfg.noise = cfg.faults.sensor_noise;

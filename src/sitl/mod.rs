@@ -16,7 +16,7 @@
 //!
 //! - [`autopilot`]: the flight controller's state machine (arming, modes, offboard proof of
 //!   life and loss, land detector, auto-disarm, ACKs and STATUSTEXTs, parameters).
-//! - [`params`]: the PX4 parameters it answers for and how PX4 encodes them.
+//! - [`params`]: the parameters it answers for, as PX4 and as ArduPilot name and encode them.
 //! - [`streams`]: which messages it streams, at what interval, and what clients change.
 //! - [`messages`]: the messages only the emulator builds (TIMESYNC, AUTOPILOT_VERSION, ...).
 //! - [`fc_control`]: the autopilot's own hold / land / attitude loops.
@@ -117,6 +117,11 @@ pub struct Args {
     /// motor_failure=2, mass_scale=1.2, wind_n=[1.0,0.0,0.0].
     #[arg(long = "fault", value_name = "KEY=VALUE")]
     pub faults: Vec<String>,
+    /// Set an autopilot parameter at start, NAME=VALUE in the emulated stack's own name
+    /// (repeatable), e.g. COM_RC_IN_MODE=4 or, with --profile ardupilot, GUID_OPTIONS=0; as a
+    /// PARAM_SET would, but a value the emulator cannot take is an error here.
+    #[arg(long = "param", value_name = "NAME=VALUE")]
+    pub params: Vec<String>,
     /// Stop after this many simulated seconds (the truth log is flushed).
     #[arg(long)]
     pub duration_s: Option<f64>,
@@ -192,6 +197,10 @@ pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)>
     for f in &args.faults {
         cfg.apply_fault_override(f).map_err(anyhow::Error::msg)?;
     }
+    for spec in &args.params {
+        let o = params::parse_override(spec).map_err(anyhow::Error::msg)?;
+        cfg.param_overrides.push(o);
+    }
     if let Some(d) = args.duration_s {
         if !(d > 0.0 && d.is_finite()) {
             anyhow::bail!("--duration-s {d}: allowed a positive number of seconds");
@@ -200,6 +209,12 @@ pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)>
     let mut c = Checker::new();
     cfg.validate(&mut c, "sitl");
     c.into_result(Path::new("quadpilot sitl (config and command line)"))?;
+    if !cfg.param_overrides.is_empty() {
+        // Checked on copies: the emulator applies them itself when it starts.
+        let (mut px4, mut ap) = (cfg.px4.clone(), cfg.ardupilot.clone());
+        autopilot::check_param_overrides(cfg.profile, 0.0, &mut px4, &mut ap, &cfg.param_overrides)
+            .map_err(anyhow::Error::msg)?;
+    }
     Ok((cfg, vehicle))
 }
 
@@ -333,6 +348,14 @@ pub fn run(args: Args) -> crate::Result<()> {
             )?;
         }
         writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
+        if !cfg.param_overrides.is_empty() {
+            let set: Vec<String> = cfg
+                .param_overrides
+                .iter()
+                .map(|(n, x)| format!("{n}={x}"))
+                .collect();
+            writeln!(o, "parameters set: {}", set.join(" "))?;
+        }
         match server.signing_key_id() {
             Some(id) => writeln!(o, "mavlink signing on (key {id}): unsigned frames refused")?,
             None => writeln!(o, "mavlink signing off (a SETUP_SIGNING can set a key)")?,

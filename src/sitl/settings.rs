@@ -60,6 +60,9 @@ pub struct SitlConfig {
     /// MAVLink 2 signing key file, as if set up on the vehicle ("" = no key; a SETUP_SIGNING
     /// message can still set one). Same forms as `[link] signing_key`.
     pub signing_key: String,
+    /// Parameters set at start, NAME and number (`quadpilot sitl --param`; not a config key).
+    #[serde(skip)]
+    pub param_overrides: Vec<(String, f64)>,
 }
 
 /// Telemetry rates, Hz of simulated time; 0 turns a stream off (until a client's
