@@ -345,7 +345,10 @@ impl SitlCore {
     /// built now.
     fn requested(&self, id: u32) -> Option<MavMessage> {
         if id == AUTOPILOT_VERSION_DATA::ID {
-            return Some(messages::autopilot_version(self.cfg.system_id));
+            return Some(messages::autopilot_version(
+                self.cfg.system_id,
+                self.cfg.profile,
+            ));
         }
         let kind = StreamKind::from_message_id(id).filter(|k| self.streams.has(*k))?;
         if !self.available(kind) {

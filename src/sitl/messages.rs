@@ -18,14 +18,21 @@ pub const BATTERY_MV: u16 = 16_200;
 /// FTP, SET_POSITION_TARGET_LOCAL_NED and flight termination; the emulator does none of those,
 /// so it claims only what it does: the parameter protocol with PX4's bytewise encoding,
 /// COMMAND_INT, SET_ATTITUDE_TARGET and MAVLink 2. Each bit is one the recording's PX4 sets
-/// (PARAM_FLOAT among them, deprecated in the standard but still set by PX4).
+/// (PARAM_FLOAT among them, deprecated in the standard but still set by PX4). ArduPilot claims
+/// no parameter encoding (GCS_MAVLINK::capabilities: PARAM_FLOAT, not BYTEWISE or C_CAST; it
+/// sends the number as a float), so the ArduPilot profile does not claim BYTEWISE.
 #[allow(deprecated)]
-pub fn capabilities() -> MavProtocolCapability {
-    MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+pub fn capabilities(kind: crate::link::mavlink_map::AutopilotKind) -> MavProtocolCapability {
+    let common = MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
         | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-        | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-        | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2;
+    match kind {
+        crate::link::mavlink_map::AutopilotKind::Px4 => {
+            common | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+        }
+        crate::link::mavlink_map::AutopilotKind::Ardupilot => common,
+    }
 }
 
 /// This build's version as PX4 encodes `flight_sw_version`: major << 24 | minor << 16 |
@@ -43,10 +50,13 @@ pub fn sw_version() -> u32 {
 
 /// AUTOPILOT_VERSION (answer to MAV_CMD_REQUEST_MESSAGE 148). `uid` identifies the emulated
 /// board (stable per system id).
-pub fn autopilot_version(system_id: u8) -> MavMessage {
+pub fn autopilot_version(
+    system_id: u8,
+    kind: crate::link::mavlink_map::AutopilotKind,
+) -> MavMessage {
     let v = sw_version();
     MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
-        capabilities: capabilities(),
+        capabilities: capabilities(kind),
         uid: 0x5150_494c_4f54_0000 | system_id as u64, // "QPILOT" + system id
         flight_sw_version: v,
         middleware_sw_version: v,
@@ -159,7 +169,7 @@ mod tests {
     fn every_builder_survives_the_wire() {
         let s = QuadState::at_rest(nalgebra::Vector3::new(1.0, 2.0, 3.0));
         for m in [
-            autopilot_version(1),
+            autopilot_version(1, crate::link::mavlink_map::AutopilotKind::Px4),
             timesync_request(1.5),
             message_interval(331, 10_000),
             battery_status(),
@@ -174,10 +184,16 @@ mod tests {
     fn capabilities_are_a_subset_of_what_the_recorded_px4_claims() {
         // The recording's AUTOPILOT_VERSION.capabilities.
         let px4 = 59647u64;
-        let ours = capabilities().bits();
+        let ours = capabilities(crate::link::mavlink_map::AutopilotKind::Px4).bits();
         assert_eq!(ours & !px4, 0, "{ours:#x} claims a bit PX4 does not");
         assert!(ours & 16 != 0, "PARAM_ENCODE_BYTEWISE");
         assert!(ours & 8192 != 0, "MAVLINK2");
+        let ap = capabilities(crate::link::mavlink_map::AutopilotKind::Ardupilot).bits();
+        assert_eq!(
+            ap & 16,
+            0,
+            "ArduPilot sends parameters as floats, not bytewise"
+        );
     }
 
     #[test]
