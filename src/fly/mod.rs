@@ -11,6 +11,8 @@
 //! - [`control_loop`] + [`clock`]: the control thread and its absolute deadlines.
 //! - [`io`]: the tokio task that owns the sockets; [`commander`] its acknowledged commands;
 //!   [`profile`] what PX4 and ArduPilot differ in.
+//! - [`preflight`]: `--preflight`, the autopilot's parameters and streams checked, nothing
+//!   flown.
 //! - [`latest`]: the lock-free hand-off of newest values between the two sides.
 //! - [`command`]: the operator seam, fed by the operator socket ([`crate::operator`], started
 //!   here when `[operator] enabled`), [`metrics`] the task's figures, [`config`] `[fly]`.
@@ -26,6 +28,7 @@ pub mod latest;
 pub mod metrics;
 pub mod pilot;
 pub mod plausible;
+pub mod preflight;
 pub mod profile;
 pub mod realtime;
 pub mod safety;
@@ -84,6 +87,15 @@ pub struct Args {
     /// --plot and the lockstep trigger.
     #[arg(long)]
     pub sitl: bool,
+    /// Check the autopilot instead of flying: connect, read the parameters the flight depends
+    /// on and measure the state streams, and report each setting that would stop the flight
+    /// or make it unsafe, with the value to set. Never arms, never changes the mode. Exits 0
+    /// when nothing blocks the flight or makes it unsafe, 1 otherwise.
+    #[arg(long, conflicts_with_all = ["sitl", "plot", "flight_log"])]
+    pub preflight: bool,
+    /// With --preflight: print the report as one JSON object instead of text.
+    #[arg(long, requires = "preflight")]
+    pub json: bool,
 }
 
 fn parse_trigger(s: &str) -> Result<Trigger, String> {
@@ -620,6 +632,26 @@ pub fn median_p99(v: &mut [f32]) -> Option<(f32, f32)> {
 
 pub fn run(args: Args) -> crate::Result<()> {
     let l = load(&args)?;
+    if args.preflight {
+        let r = preflight::check(&l)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            println!("{}", preflight::describe(&r));
+        }
+        if r.passed {
+            return Ok(());
+        }
+        let n = r
+            .findings
+            .iter()
+            .filter(|f| f.severity >= preflight::judge::Severity::Unsafe)
+            .count();
+        anyhow::bail!(
+            "preflight: {n} setting(s) would stop the flight or make it unsafe (the lines marked \
+             BLOCKS or UNSAFE above)"
+        );
+    }
     let log_path = args
         .flight_log
         .clone()
