@@ -200,7 +200,10 @@ async fn check_async(l: &Loaded) -> crate::Result<Report> {
                     }
                     MavMessage::PARAM_VALUE(v) => {
                         let name = name_of(&v.param_id);
-                        if pending.remove(&name).is_some() || !values.contains_key(&name) {
+                        // Only what was asked for (a ground station's PARAM_REQUEST_LIST
+                        // makes the autopilot send every parameter on every link); a late
+                        // answer after the last resend still counts.
+                        if pending.remove(&name).is_some() || values.get(&name) == Some(&None) {
                             values.insert(name, Some(param_number(v, kind)));
                         }
                     }
