@@ -79,3 +79,36 @@ fn pymavlink_sets_up_signing_and_the_emulator_refuses_what_is_not_signed() {
     }
     println!("{stdout}");
 }
+
+/// Each profile's parameters as pymavlink reads them, held to what real PX4 SIH and ArduCopter
+/// SITL answered the same reads (tests/py/sitl_params.py): PX4's INT32 bytewise, ArduPilot's
+/// numbers as floats with their own types and index -1.
+#[test]
+fn pymavlink_reads_each_profiles_parameters_as_the_real_stack_answers() {
+    if !checker::python_has("pymavlink") {
+        checker::unavailable("python3 with pymavlink not found (pip install pymavlink)");
+        return;
+    }
+    for profile in ["px4", "ardupilot"] {
+        let sitl = harness::Sitl::start(
+            &format!("pymavlink-params-{profile}"),
+            &["--realtime", "--profile", profile],
+        );
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/sitl_params.py");
+        let (status, stdout, stderr) = checker::run_python(
+            &[script, "--sitl", &sitl.addr, "--profile", profile],
+            &[("MAVLINK20", "1")],
+            Duration::from_secs(60),
+        );
+        if status.code() == Some(77) {
+            checker::unavailable(&stdout);
+            return;
+        }
+        assert!(
+            status.success(),
+            "{profile}: pymavlink parameter checks failed:\n{stdout}\n{stderr}\n--- sitl ---\n{}",
+            sitl.stderr()
+        );
+        assert!(stdout.contains("PASS: all parameter checks"), "{stdout}");
+    }
+}
