@@ -131,6 +131,7 @@ impl SitlCore {
             gravity: vehicle.params().gravity,
             thrust_max: vehicle.thrust_max(),
             hover_throttle,
+            param_overrides: cfg.param_overrides.clone(),
         });
         let mut sensor_cfg = vehicle_file.sensors.clone();
         sensor_cfg.noise = cfg.faults.sensor_noise;
@@ -344,7 +345,10 @@ impl SitlCore {
     /// built now.
     fn requested(&self, id: u32) -> Option<MavMessage> {
         if id == AUTOPILOT_VERSION_DATA::ID {
-            return Some(messages::autopilot_version(self.cfg.system_id));
+            return Some(messages::autopilot_version(
+                self.cfg.system_id,
+                self.cfg.profile,
+            ));
         }
         let kind = StreamKind::from_message_id(id).filter(|k| self.streams.has(*k))?;
         if !self.available(kind) {
