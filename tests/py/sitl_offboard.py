@@ -17,16 +17,11 @@ import struct
 import sys
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
-try:
-    from pymavlink import mavutil
-except ImportError:
-    print("SKIP: pymavlink is not installed (pip install pymavlink)")
-    sys.exit(77)
-
-M = mavutil.mavlink
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from checks import check, fail  # noqa: E402
+from checks import check, fail, pymavlink_or_skip  # noqa: E402
+
+mavutil = pymavlink_or_skip()
+M = mavutil.mavlink
 HOVER = None
 WAIT = 5.0
 

@@ -21,16 +21,11 @@ import struct
 import sys
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
-try:
-    from pymavlink import mavutil
-except ImportError:
-    print("SKIP: pymavlink is not installed (pip install pymavlink)")
-    sys.exit(77)
-
-M = mavutil.mavlink
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from checks import check  # noqa: E402
+from checks import check, pymavlink_or_skip  # noqa: E402
+
+mavutil = pymavlink_or_skip()
+M = mavutil.mavlink
 
 
 def read(m, name, timeout=1.0):

@@ -19,16 +19,11 @@ import os
 import sys
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
-try:
-    from pymavlink import mavutil
-except ImportError:
-    print("SKIP: pymavlink is not installed (pip install pymavlink)")
-    sys.exit(77)
-
-M = mavutil.mavlink
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from checks import check, fail  # noqa: E402
+from checks import check, fail, pymavlink_or_skip  # noqa: E402
+
+mavutil = pymavlink_or_skip()
+M = mavutil.mavlink
 KEY = bytes(range(1, 33))
 WRONG = bytes([0x5A] * 32)
 
