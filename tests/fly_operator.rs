@@ -13,16 +13,8 @@ use std::time::{Duration, Instant};
 
 fn start(f: &Flight) -> Daemon {
     let args = fly::Args {
-        task: None,
         config: Some(f.cfg.program()),
-        policy: None,
-        controller: None,
-        connection: None,
-        trigger: None,
-        state_source: None,
-        flight_log: None,
-        plot: false,
-        sitl: false,
+        ..fly::Args::default()
     };
     let loaded = fly::load(&args).expect("config");
     fly::start(loaded, f.log_path()).expect("daemon starts")
