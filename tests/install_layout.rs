@@ -19,7 +19,8 @@ struct Scratch(PathBuf);
 
 impl Scratch {
     fn new(name: &str) -> Scratch {
-        let d = std::env::temp_dir().join(format!("quadpilot-install-{name}-{}", std::process::id()));
+        let d =
+            std::env::temp_dir().join(format!("quadpilot-install-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
         Scratch(d)
@@ -50,7 +51,9 @@ fn copy_dir(from: &Path, to: &Path) {
 /// Run the binary in `cwd` with a clean environment for the lookup; stdout + stderr, status.
 fn run(cwd: &Path, env: Option<&Path>, args: &[&str]) -> (String, bool) {
     let mut c = Command::new(bin());
-    c.current_dir(cwd).args(args).env_remove("QUADPILOT_CONFIG_DIR");
+    c.current_dir(cwd)
+        .args(args)
+        .env_remove("QUADPILOT_CONFIG_DIR");
     if let Some(e) = env {
         c.env("QUADPILOT_CONFIG_DIR", e);
     }
@@ -76,7 +79,10 @@ fn a_binary_run_outside_the_checkout_never_reads_the_build_trees_config() {
             &["eval", "--controller", "classical", "--episodes", "1"],
         );
         assert!(!ok, "eval found a config it should not have: {out}");
-        assert!(out.contains("config directory") && out.contains("not found"), "{out}");
+        assert!(
+            out.contains("config directory") && out.contains("not found"),
+            "{out}"
+        );
     }
     assert!(
         !out.contains(checkout().to_str().unwrap()),
@@ -110,7 +116,15 @@ fn an_installed_config_directory_resolves_its_own_relative_paths() {
     std::fs::create_dir_all(&elsewhere).unwrap();
 
     for (how, env, args) in [
-        ("flag", None, vec!["--config-dir", etc.to_str().unwrap(), "--print-config-paths"]),
+        (
+            "flag",
+            None,
+            vec![
+                "--config-dir",
+                etc.to_str().unwrap(),
+                "--print-config-paths",
+            ],
+        ),
         ("env", Some(etc.as_path()), vec!["--print-config-paths"]),
     ] {
         let (out, ok) = run(&elsewhere, env, &args);
@@ -120,22 +134,45 @@ fn an_installed_config_directory_resolves_its_own_relative_paths() {
             out.contains(&format!("{}  (found)", policy.display())),
             "{how}: the policy must resolve inside the config folder:\n{out}"
         );
-        assert!(out.contains(&format!("{}", etc.join("flights").display())), "{how}: {out}");
-        assert!(out.contains(&format!("{}  (found)", etc.join("tracks/figure8.toml").display())), "{how}: {out}");
-        let from = if how == "flag" { "from --config-dir" } else { "from QUADPILOT_CONFIG_DIR" };
+        assert!(
+            out.contains(&format!("{}", etc.join("flights").display())),
+            "{how}: {out}"
+        );
+        assert!(
+            out.contains(&format!(
+                "{}  (found)",
+                etc.join("tracks/figure8.toml").display()
+            )),
+            "{how}: {out}"
+        );
+        let from = if how == "flag" {
+            "from --config-dir"
+        } else {
+            "from QUADPILOT_CONFIG_DIR"
+        };
         assert!(out.contains(from), "{how}: {out}");
     }
     // The flag wins over the variable.
     let (out, _) = run(
         &elsewhere,
         Some(Path::new("/nonexistent/by-env")),
-        &["--config-dir", etc.to_str().unwrap(), "--print-config-paths"],
+        &[
+            "--config-dir",
+            etc.to_str().unwrap(),
+            "--print-config-paths",
+        ],
     );
-    assert!(out.contains("from --config-dir") && !out.contains("by-env"), "{out}");
+    assert!(
+        out.contains("from --config-dir") && !out.contains("by-env"),
+        "{out}"
+    );
     // ./config of the working directory is found without either.
     copy_dir(&etc, &elsewhere.join("config"));
     let (out, ok) = run(&elsewhere, None, &["--print-config-paths"]);
-    assert!(ok && out.contains("./config of the working directory"), "{out}");
+    assert!(
+        ok && out.contains("./config of the working directory"),
+        "{out}"
+    );
     assert!(out.contains("config/policies/mtrl.onnx  (found)"), "{out}");
     // The daemon itself flies from there: a classical eval reads the same directory.
     let (out, ok) = run(
