@@ -6,6 +6,7 @@
 //! - [`mavlink_map`]: messages <-> domain types (modes, setpoints, state), pure functions.
 //! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
 //! - [`signing`]: MAVLink 2 message signing: the key file, signing and judging frames.
+//! - [`params`]: the parameter protocol's value encodings (PX4, ArduPilot) and name field.
 //! - [`streams`]: the state streams the daemon asks the autopilot for, and their measured rates.
 //! - [`connection`]: connection strings and the tokio transports (UDP, TCP, serial).
 //! - [`vicon`]: the Vicon Tracker UDP Object Stream codec.
@@ -14,6 +15,7 @@
 pub mod codec;
 pub mod connection;
 pub mod mavlink_map;
+pub mod params;
 pub mod signing;
 pub mod streams;
 pub mod thrust_curve;

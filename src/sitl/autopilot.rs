@@ -935,13 +935,11 @@ mod tests {
     }
 
     fn read(name: &str, index: i16) -> MavMessage {
-        let mut id = [0u8; 16];
-        id[..name.len()].copy_from_slice(name.as_bytes());
         MavMessage::PARAM_REQUEST_READ(mavlink::dialects::common::PARAM_REQUEST_READ_DATA {
             param_index: index,
             target_system: 1,
             target_component: 1,
-            param_id: id.into(),
+            param_id: params::param_id(name),
         })
     }
 
@@ -1034,13 +1032,11 @@ mod tests {
         let mut a = autopilot(AutopilotKind::Px4);
         let est = rest();
         let set = |name: &str, v: f32, ty: MavParamType| {
-            let mut id = [0u8; 16];
-            id[..name.len()].copy_from_slice(name.as_bytes());
             MavMessage::PARAM_SET(mavlink::dialects::common::PARAM_SET_DATA {
                 param_value: v,
                 target_system: 1,
                 target_component: 1,
-                param_id: id.into(),
+                param_id: params::param_id(name),
                 param_type: ty,
             })
         };

@@ -18,8 +18,8 @@ use super::profile::{NotOurs, Profile};
 use super::Loaded;
 use crate::link::connection::{Endpoint, MavConnection};
 use crate::link::mavlink_map::{self, statustext_str, AutopilotKind};
+use crate::link::params::{name_of, request_read, ParamValue};
 use crate::link::streams::{self, Readiness, StreamMonitor};
-use crate::sitl::params::{name_of, ParamValue};
 use judge::{Context, Finding, Severity, Values};
 use mavlink::dialects::common::*;
 use serde::Serialize;
@@ -64,19 +64,6 @@ pub fn param_number(v: &PARAM_VALUE_DATA, kind: AutopilotKind) -> f64 {
         None if kind == AutopilotKind::Px4 => v.param_value.to_bits() as i32 as f64,
         None => v.param_value as f64,
     }
-}
-
-fn param_request(name: &str, target: (u8, u8)) -> MavMessage {
-    let mut id = [0u8; 16];
-    let b = name.as_bytes();
-    let n = b.len().min(16);
-    id[..n].copy_from_slice(&b[..n]);
-    MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-        param_index: -1,
-        target_system: target.0,
-        target_component: target.1,
-        param_id: id.into(),
-    })
 }
 
 /// Run the check on `l`'s link; `Ok(report)` whatever it found, `Err` when the autopilot could
@@ -277,7 +264,7 @@ async fn check_async(l: &Loaded) -> crate::Result<Report> {
             }
             p.attempts += 1;
             p.sent_at = t;
-            let _ = conn.send(&param_request(&name, target)).await;
+            let _ = conn.send(&request_read(&name, target)).await;
         }
         let (cmd, outcome) = commander.poll(t);
         if let Some(c) = cmd {
