@@ -6,10 +6,10 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use mavlink::dialects::common::{MavMessage, MavResult};
-use quadpilot::config::ProgramFile;
 use quadpilot::link::codec::{decode_datagram, Encoder};
 use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
 use quadpilot::physics::{Command, QuadrotorFile};
+use quadpilot::program::ProgramFile;
 use quadpilot::sitl::core::SitlCore;
 use quadpilot::sitl::server::Server;
 use std::net::UdpSocket;
@@ -77,10 +77,12 @@ fn lockstep(c: &mut Criterion) {
     let program = ProgramFile::load(&root.join("config/quadpilot.toml")).expect("config");
     let vehicle = QuadrotorFile::load(&root.join("config/quadrotor.toml")).expect("vehicle");
     let mut cfg = program.sitl;
+    let cfg_profile = cfg.profile;
     cfg.vicon.rate_hz = 0.0;
     cfg.lockstep_idle_timeout_s = 60.0;
     let core = SitlCore::new(cfg, &vehicle);
     let hover = core.hover_throttle;
+    let signing = quadpilot::sitl::signing::EmulatorSigning::new(cfg_profile, None);
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_current_thread()
@@ -88,9 +90,16 @@ fn lockstep(c: &mut Criterion) {
             .build()
             .expect("runtime");
         rt.block_on(async move {
-            let server = Server::bind(core, "127.0.0.1:0".parse().unwrap(), vec![], None, None)
-                .await
-                .expect("bind");
+            let server = Server::bind(
+                core,
+                "127.0.0.1:0".parse().unwrap(),
+                vec![],
+                None,
+                None,
+                signing,
+            )
+            .await
+            .expect("bind");
             tx.send(server.local_addr().unwrap()).unwrap();
             let _ = server.run().await;
         });

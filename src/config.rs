@@ -5,7 +5,8 @@
 //! ranges with a [`Checker`]. Every error names the file, the dotted key and what is allowed, so a
 //! user never has to guess which line broke a flight. The structs themselves live next to the
 //! code that uses them (vehicle in `physics`, tasks in `tasks`, PPO in `train`, ...); this module
-//! holds only the mechanism and the program file `config/quadpilot.toml`'s top level.
+//! holds only the mechanism (and where the config directory is, and how a path in a file
+//! resolves). The program file's aggregate of sections is [`crate::program`], above its users.
 
 use serde::de::DeserializeOwned;
 use std::fmt;
@@ -218,39 +219,6 @@ fn key_from_message(message: &str) -> String {
     let mut parts = message.split('`');
     parts.next();
     parts.next().unwrap_or_default().to_string()
-}
-
-/// The program file `config/quadpilot.toml`. Each section's struct lives with the code that
-/// uses it; later sections (`[fly]`, `[safety]`, `[operator]`) are added here by their modules.
-#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct ProgramFile {
-    pub link: crate::link::LinkConfig,
-    pub sitl: crate::sitl::SitlConfig,
-    pub fly: crate::fly::config::FlyConfig,
-    pub safety: crate::fly::safety::SafetyConfig,
-    pub operator: crate::operator::config::OperatorConfig,
-}
-
-impl Validate for ProgramFile {
-    fn validate(&self, c: &mut Checker, prefix: &str) {
-        self.link.validate(c, &join_key(prefix, "link"));
-        self.sitl.validate(c, &join_key(prefix, "sitl"));
-        self.fly.validate(c, &join_key(prefix, "fly"));
-        self.safety.validate(c, &join_key(prefix, "safety"));
-        self.operator.validate(c, &join_key(prefix, "operator"));
-    }
-}
-
-impl ProgramFile {
-    pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        load(path)
-    }
-
-    /// `config/quadpilot.toml` from the default config directory.
-    pub fn load_default() -> Result<Self, ConfigError> {
-        Self::load(&default_config_dir().join("quadpilot.toml"))
-    }
 }
 
 /// Where the config directory was found (the lookup order of [`config_dir`]).

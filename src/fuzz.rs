@@ -163,7 +163,7 @@ pub fn config_files(data: &[u8]) {
     };
     let p = Path::new("fuzz.toml");
     let e = match which as usize % CONFIG_FILES.len() {
-        0 => crate::config::parse::<crate::config::ProgramFile>(p, text).err(),
+        0 => crate::config::parse::<crate::program::ProgramFile>(p, text).err(),
         1 => crate::config::parse::<crate::physics::QuadrotorFile>(p, text).err(),
         2 => crate::config::parse::<crate::tasks::TasksFile>(p, text).err(),
         3 => crate::config::parse::<crate::control::ClassicalConfig>(p, text).err(),

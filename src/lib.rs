@@ -17,6 +17,7 @@ pub mod physics;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod policy;
+pub mod program;
 pub mod sim;
 pub mod sitl;
 pub mod tasks;

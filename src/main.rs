@@ -107,7 +107,7 @@ fn main() {
         quadpilot::config::set_config_dir(d);
     }
     if cli.print_config_paths {
-        print!("{}", fly::config_paths_report());
+        print!("{}", quadpilot::program::config_paths_report());
         return;
     }
     let Some(command) = cli.command else {
@@ -116,7 +116,7 @@ fn main() {
         std::process::exit(2);
     };
     let result = match command {
-        Command::Fly(a) => fly::run(a),
+        Command::Fly(a) => quadpilot::program::fly(a),
         Command::Sitl(a) => sitl::run(a),
         #[cfg(feature = "train")]
         Command::Train(a) => train::run(a),

@@ -189,7 +189,7 @@ fn inconsistent_vehicle_values_are_named() {
 
 #[test]
 fn quadpilot_toml_error_paths() {
-    check_file::<quadpilot::config::ProgramFile>("config/quadpilot.toml", &[]);
+    check_file::<quadpilot::program::ProgramFile>("config/quadpilot.toml", &[]);
 }
 
 #[test]

@@ -16,7 +16,7 @@ fn start(f: &Flight) -> Daemon {
         config: Some(f.cfg.program()),
         ..fly::Args::default()
     };
-    let loaded = fly::load(&args).expect("config");
+    let loaded = quadpilot::program::load_fly(&args).expect("config");
     fly::start(loaded, f.log_path()).expect("daemon starts")
 }
 

@@ -175,7 +175,7 @@ fn the_shipped_config_pins_the_shipped_file() {
     if !shipped() {
         return;
     }
-    let program = quadpilot::config::ProgramFile::load_default().unwrap();
+    let program = quadpilot::program::ProgramFile::load_default().unwrap();
     assert_eq!(program.fly.policy, "../policies/mtrl.onnx");
     let bytes = std::fs::read(policy_path()).unwrap();
     assert_eq!(

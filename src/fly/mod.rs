@@ -34,7 +34,6 @@ pub mod realtime;
 pub mod safety;
 pub mod source;
 
-use crate::config::ProgramFile;
 use crate::control::{ClassicalConfig, ClassicalController, ClassicalMode, Controller};
 use crate::flightlog::FlightLog;
 use crate::link::thrust_curve::ThrustCurve;
@@ -119,34 +118,50 @@ fn parse_source(s: &str) -> Result<SourceKind, String> {
     }
 }
 
-/// Everything `fly` reads from disk, checked before anything opens a socket.
+/// The daemon's sections of the program file (`[link]`, `[fly]`, `[safety]`, `[operator]`),
+/// paths resolved ([`crate::program::ProgramFile::daemon`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonConfig {
+    pub link: crate::link::LinkConfig,
+    pub fly: config::FlyConfig,
+    pub safety: safety::SafetyConfig,
+    pub operator: crate::operator::config::OperatorConfig,
+}
+
+/// Everything `fly` reads from disk, checked before anything opens a socket
+/// ([`crate::program::load_fly`] reads it).
 pub struct Loaded {
-    pub program: ProgramFile,
+    pub program: DaemonConfig,
     pub program_path: PathBuf,
     pub vehicle: QuadrotorFile,
     pub tasks: TasksConfig,
     pub classical: ClassicalConfig,
 }
 
-/// Read the program file and the files next to it, applying the command line's overrides.
-pub fn load(args: &Args) -> crate::Result<Loaded> {
-    let program_path = args
-        .config
-        .clone()
-        .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
-    let mut program = ProgramFile::load(&program_path)?;
-    let dir = crate::config::folder_of(&program_path);
-    // Paths in the program file are relative to its folder (so /etc/quadpilot works as well as
-    // a checkout's config/); paths on the command line to the working directory.
-    let resolve = |p: &mut String| *p = crate::config::resolve_path(&dir, p);
-    resolve(&mut program.fly.policy);
-    resolve(&mut program.fly.log_dir);
-    resolve(&mut program.link.signing_key);
-    resolve(&mut program.operator.socket);
-    resolve(&mut program.sitl.signing_key);
-    let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
-    let tasks = TasksConfig::load(&dir.join("tasks.toml"))?;
-    let classical = ClassicalConfig::load(&dir.join("classical.toml"))?;
+impl Loaded {
+    /// The files as read, with the command line's overrides applied.
+    pub fn new(
+        mut program: DaemonConfig,
+        program_path: PathBuf,
+        vehicle: QuadrotorFile,
+        tasks: TasksConfig,
+        classical: ClassicalConfig,
+        args: &Args,
+    ) -> crate::Result<Self> {
+        apply_overrides(&mut program, args)?;
+        Ok(Self {
+            program,
+            program_path,
+            vehicle,
+            tasks,
+            classical,
+        })
+    }
+}
+
+/// The command line's overrides of the program file (paths on the command line are relative
+/// to the working directory).
+fn apply_overrides(program: &mut DaemonConfig, args: &Args) -> crate::Result<()> {
     let f = &mut program.fly;
     if let Some(t) = args.task {
         f.task = t;
@@ -182,69 +197,7 @@ pub fn load(args: &Args) -> crate::Result<Loaded> {
             .endpoint()
             .map_err(|e| anyhow::anyhow!("--connection: {e}"))?;
     }
-    Ok(Loaded {
-        program,
-        program_path,
-        vehicle,
-        tasks,
-        classical,
-    })
-}
-
-/// What `quadpilot --print-config-paths` says: where the config directory was found, each
-/// file the daemon, the emulator, eval and train read there, and the files the program file
-/// names, each resolved as `fly` resolves it and marked found or missing (and why a file
-/// does not load).
-pub fn config_paths_report() -> String {
-    let dir = crate::config::config_dir();
-    let mut out = format!("config directory: {dir}\n");
-    let mark = |p: &Path| if p.exists() { "found" } else { "MISSING" };
-    let mut line = |what: &str, p: &Path, problem: Option<String>| {
-        let status = match problem {
-            Some(e) => format!("does not load: {e}"),
-            None => mark(p).to_string(),
-        };
-        out.push_str(&format!("  {what:<22} {}  ({status})\n", p.display()));
-    };
-    let program_path = dir.path.join("quadpilot.toml");
-    for f in [
-        "quadrotor.toml",
-        "tasks.toml",
-        "classical.toml",
-        "train.toml",
-    ] {
-        line(f, &dir.path.join(f), None);
-    }
-    let args = Args {
-        config: Some(program_path.clone()),
-        ..Args::default()
-    };
-    match load(&args) {
-        Ok(l) => {
-            line("quadpilot.toml", &program_path, None);
-            let f = &l.program.fly;
-            line("[fly] policy", Path::new(&f.policy), None);
-            line("[fly] log_dir", Path::new(&f.log_dir), None);
-            let key = &l.program.link.signing_key;
-            if !key.is_empty() {
-                line("[link] signing_key", Path::new(key), None);
-            }
-            line("racing track", &l.tasks.track_path, None);
-            let socket = Path::new(&l.program.operator.socket);
-            let note = if socket.exists() {
-                "a daemon's socket is there now"
-            } else {
-                "made by the daemon when it starts"
-            };
-            out.push_str(&format!(
-                "  {:<22} {}  ({note})\n",
-                "[operator] socket",
-                socket.display()
-            ));
-        }
-        Err(e) => line("quadpilot.toml", &program_path, Some(format!("{e:#}"))),
-    }
-    out
+    Ok(())
 }
 
 /// The task controller and the control rate it runs at (the policy file's, checked against the
@@ -364,184 +317,101 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         .link
         .signer()
         .map_err(|e| anyhow::anyhow!("{e}"))?
-        .map(std::sync::Arc::new);
-    let f = l.program.fly.clone();
-    let params = l.vehicle.params();
-    let map = l.vehicle.action_map();
-    let curve = ThrustCurve::from_config(&l.program.link.thrust_curve, params.hover_thrust());
+        .map(Arc::new);
+    let f = &l.program.fly;
     let profile = Profile::new(l.program.link.autopilot, f.ardupilot_mode, f.handover_mode);
-    let period = 1.0 / rate_hz;
-    tracing::info!(
-        "flying {} with {what} at {rate_hz} Hz over {} ({}), state from {:?}, trigger {:?}",
+    let what = format!(
+        "task {} with {what} at {rate_hz} Hz; link {} ({}); state {:?}; trigger {:?}",
         f.task,
         l.program.link.connection,
         profile.kind.name(),
         f.state_source,
         f.trigger
     );
-
+    tracing::info!("flying {what}");
     let (log, ticks) = FlightLog::create(&log_path, f.log_capacity, epoch)?;
     log.events.event(&format!(
-        "quadpilot fly {}: task {} with {what} at {rate_hz} Hz; link {} ({}); state {:?}; trigger {:?}",
-        env!("CARGO_PKG_VERSION"),
-        f.task,
-        l.program.link.connection,
-        profile.kind.name(),
-        f.state_source,
-        f.trigger
+        "quadpilot fly {}: {what}",
+        env!("CARGO_PKG_VERSION")
     ));
+    let (io_ends, loop_io, ends) = wire(f.task, log.events.clone(), ticks);
+    let io = spawn_io(io_setup(&l, profile, signer, epoch)?, io_ends)?;
+    let io = await_link_open(io, &ends, &l.program.link.connection)?;
+    let period = 1.0 / rate_hz;
+    let pilot = Pilot::new(pilot_setup(&l, profile, task_ctl, period));
+    let metrics_slot = Arc::new(std::sync::Mutex::new(None));
+    let control = spawn_control(
+        pilot,
+        loop_io,
+        ControlThread::of(f, period, epoch),
+        log.events.clone(),
+        metrics_slot.clone(),
+    )?;
+    let operator = match operator_socket {
+        Some(bound) => Some(spawn_operator(
+            bound,
+            &l,
+            ends.commands.clone(),
+            ends.operator_status,
+            &log,
+        )?),
+        None => None,
+    };
+    Ok(Daemon {
+        operator,
+        commands: ends.commands,
+        status: ends.status,
+        log_path,
+        control,
+        io,
+        stop: ends.stop,
+        log,
+        pilot_metrics: metrics_slot,
+    })
+}
 
+/// The daemon's own ends of the channels between its threads.
+struct DaemonEnds {
+    commands: CommandSender,
+    status: latest::Reader<Status>,
+    /// The operator socket's own copy of the status (a triple buffer has one reader).
+    operator_status: latest::Reader<Status>,
+    stop: tokio::sync::watch::Sender<bool>,
+    opened: std::sync::mpsc::Receiver<Result<(), String>>,
+}
+
+/// Every channel between the I/O side, the control loop and the daemon, made in one place:
+/// state, autopilot status and command reports flow I/O -> loop (newest value wins);
+/// setpoints and requests loop -> I/O (bounded queues the loop never waits on); commands
+/// operator -> loop; status loop -> daemon and operator socket; stop daemon -> I/O; whether
+/// the link opened I/O -> daemon.
+fn wire(
+    task: TaskKind,
+    events: crate::flightlog::LogSender,
+    ticks: crate::flightlog::TickSender,
+) -> (io::IoEnds, control_loop::LoopIo, DaemonEnds) {
     let (state_w, state_r) = latest::channel::<Option<crate::physics::QuadState>>(None);
     let (ap_w, ap_r) = latest::channel(AutopilotStatus::UNKNOWN);
     let (rep_w, rep_r) = latest::channel(pilot::CommandReport::NONE);
-    let status0 = Status::connecting(f.task);
+    let status0 = Status::connecting(task);
     let (status_w, status_r) = latest::channel(status0);
-    // The operator socket's own copy of the status (a triple buffer has one reader).
     let (op_status_w, op_status_r) = latest::channel(status0);
     let (sp_tx, sp_rx) = tokio::sync::mpsc::channel(8);
     let (req_tx, req_rx) = tokio::sync::mpsc::channel(16);
     let (cmd_tx, cmd_rx) = command::channel(32);
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let (opened_tx, opened_rx) = std::sync::mpsc::channel::<Result<(), String>>();
-
-    let source: Box<dyn StateSource> = match f.state_source {
-        SourceKind::Autopilot => Box::new(AutopilotEstimator::new(params.gravity)),
-        SourceKind::Vicon => Box::new(MocapSource::new(
-            f.mocap.rate_hz,
-            f.mocap.cutoff_hz,
-            f.mocap.derivatives,
-            params.gravity,
-        )),
+    let io = io::IoEnds {
+        state: state_w,
+        autopilot: ap_w,
+        report: rep_w,
+        setpoints: sp_rx,
+        requests: req_rx,
+        log: events,
+        stop: stop_rx,
+        opened: opened_tx,
     };
-    let vicon = match f.state_source {
-        SourceKind::Vicon => {
-            let addr = l
-                .program
-                .link
-                .vicon
-                .listen_addr()
-                .map_err(|e| anyhow::anyhow!("[link.vicon] listen: {e}"))?;
-            let sock = std::net::UdpSocket::bind(addr)
-                .with_context(|| format!("binding the Vicon socket {addr}"))?;
-            sock.set_nonblocking(true)?;
-            Some((
-                sock,
-                l.program.link.vicon.object.clone(),
-                l.program.link.vicon.world,
-            ))
-        }
-        SourceKind::Autopilot => None,
-    };
-    let mut streams = crate::link::streams::StreamMonitor::new(
-        l.program.link.streams.clone(),
-        l.program.link.autopilot,
-        f.state_source == SourceKind::Autopilot,
-        f.state_source == SourceKind::Autopilot || f.mocap.derivatives == source::Derivatives::Imu,
-    );
-    if f.state_source == SourceKind::Vicon {
-        streams = streams.with_state_period(1.0 / f.mocap.rate_hz);
-    }
-    let io_setup_link = l.program.link.clone();
-    let plausible = l.program.safety.plausible.clone();
-    let forward = f.forward_mocap;
-    let publish_on_system_time =
-        f.trigger == Trigger::Lockstep && f.state_source == SourceKind::Autopilot;
-    let events = log.events.clone();
-    let io = std::thread::Builder::new().name("fly-io".into()).spawn(
-        move || -> crate::Result<io::IoStats> {
-            let rt = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()?;
-            rt.block_on(async move {
-                let vicon = match vicon {
-                    Some((s, o, w)) => Some((tokio::net::UdpSocket::from_std(s)?, o, w)),
-                    None => None,
-                };
-                io::run(
-                    io::IoSetup {
-                        link: io_setup_link,
-                        profile,
-                        source,
-                        vicon,
-                        forward,
-                        publish_on_system_time,
-                        streams,
-                        plausible,
-                        mocap_rate_hz: f.mocap.rate_hz,
-                        signer,
-                        epoch,
-                    },
-                    io::IoEnds {
-                        state: state_w,
-                        autopilot: ap_w,
-                        report: rep_w,
-                        setpoints: sp_rx,
-                        requests: req_rx,
-                        log: events,
-                        stop: stop_rx,
-                        opened: opened_tx,
-                    },
-                )
-                .await
-            })
-        },
-    )?;
-    // A port in use, a missing serial device or a bad address ends the start here, named,
-    // instead of a daemon waiting in `connecting` for a link it will never have.
-    match opened_rx.recv_timeout(Duration::from_secs(10)) {
-        Ok(Ok(())) => {}
-        Ok(Err(why)) => {
-            let _ = io.join();
-            anyhow::bail!("{why}");
-        }
-        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-            return Err(match io.join() {
-                Ok(Err(e)) => e,
-                _ => {
-                    anyhow::anyhow!("the autopilot link's I/O thread ended before the link opened")
-                }
-            });
-        }
-        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
-            let _ = stop_tx.send(true);
-            anyhow::bail!(
-                "the autopilot link {} did not open within 10 s",
-                l.program.link.connection
-            );
-        }
-    }
-
-    let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
-    fallback.set_mode(ClassicalMode::Hover(None));
-    let setup = PilotSetup {
-        cfg: f.clone(),
-        profile,
-        map,
-        curve,
-        hover: hover_throttle::HoverThrottle::new(
-            f.hover_estimate,
-            l.program.link.thrust_curve.hover_throttle,
-            l.program.link.thrust_curve.model_factor,
-            params.hover_thrust(),
-            params.gravity,
-            if params.drag {
-                params.drag_coefficients[2] / params.mass
-            } else {
-                0.0
-            },
-        ),
-        gate: SafetyGate::new(l.program.safety.clone()),
-        task_controller: task_ctl,
-        task_controller_kind: f.controller,
-        fallback,
-        track: l.tasks.track.clone(),
-        period,
-    };
-    let pilot = Pilot::new(setup);
-    let metrics_slot = Arc::new(std::sync::Mutex::new(None));
-    let slot = metrics_slot.clone();
-    let (spin_us, trigger) = (f.spin_us, f.trigger);
-    let loop_io = control_loop::LoopIo {
+    let control = control_loop::LoopIo {
         state: state_r,
         autopilot: ap_r,
         report: rep_r,
@@ -552,84 +422,276 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         commands: cmd_rx,
         log: ticks,
     };
-    let priority = f.realtime_priority;
-    let lock = f.lock_memory;
-    let rt_events = log.events.clone();
-    let control = std::thread::Builder::new()
+    let daemon = DaemonEnds {
+        commands: cmd_tx,
+        status: status_r,
+        operator_status: op_status_r,
+        stop: stop_tx,
+        opened: opened_rx,
+    };
+    (io, control, daemon)
+}
+
+/// What the I/O side needs: the link, the state source (and the Vicon socket, bound here so
+/// a port in use stops the start), the stream checks and the plausibility limits.
+fn io_setup(
+    l: &Loaded,
+    profile: Profile,
+    signer: Option<Arc<crate::link::signing::Signer>>,
+    epoch: Instant,
+) -> crate::Result<(io::IoSetup, Option<std::net::UdpSocket>)> {
+    let f = &l.program.fly;
+    let gravity = l.vehicle.params().gravity;
+    let source: Box<dyn StateSource> = match f.state_source {
+        SourceKind::Autopilot => Box::new(AutopilotEstimator::new(gravity)),
+        SourceKind::Vicon => Box::new(MocapSource::new(
+            f.mocap.rate_hz,
+            f.mocap.cutoff_hz,
+            f.mocap.derivatives,
+            gravity,
+        )),
+    };
+    let from_autopilot = f.state_source == SourceKind::Autopilot;
+    let vicon_socket = if from_autopilot {
+        None
+    } else {
+        Some(bind_vicon(&l.program.link.vicon)?)
+    };
+    let mut streams = crate::link::streams::StreamMonitor::new(
+        l.program.link.streams.clone(),
+        l.program.link.autopilot,
+        from_autopilot,
+        from_autopilot || f.mocap.derivatives == source::Derivatives::Imu,
+    );
+    if !from_autopilot {
+        streams = streams.with_state_period(1.0 / f.mocap.rate_hz);
+    }
+    let setup = io::IoSetup {
+        link: l.program.link.clone(),
+        profile,
+        source,
+        vicon: None,
+        forward: f.forward_mocap,
+        publish_on_system_time: f.trigger == Trigger::Lockstep && from_autopilot,
+        streams,
+        plausible: l.program.safety.plausible.clone(),
+        mocap_rate_hz: f.mocap.rate_hz,
+        signer,
+        epoch,
+    };
+    Ok((setup, vicon_socket))
+}
+
+/// The Vicon socket (`[link.vicon] listen`), non-blocking, for the I/O side's runtime.
+fn bind_vicon(vicon: &crate::link::ViconInputConfig) -> crate::Result<std::net::UdpSocket> {
+    let addr = vicon
+        .listen_addr()
+        .map_err(|e| anyhow::anyhow!("[link.vicon] listen: {e}"))?;
+    let sock = std::net::UdpSocket::bind(addr)
+        .with_context(|| format!("binding the Vicon socket {addr}"))?;
+    sock.set_nonblocking(true)?;
+    Ok(sock)
+}
+
+/// The I/O side: a thread with a single-threaded tokio runtime that owns the sockets.
+fn spawn_io(
+    (mut setup, vicon_socket): (io::IoSetup, Option<std::net::UdpSocket>),
+    ends: io::IoEnds,
+) -> crate::Result<std::thread::JoinHandle<crate::Result<io::IoStats>>> {
+    let vicon_object = (setup.link.vicon.object.clone(), setup.link.vicon.world);
+    let thread = std::thread::Builder::new().name("fly-io".into()).spawn(
+        move || -> crate::Result<io::IoStats> {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            rt.block_on(async move {
+                if let Some(s) = vicon_socket {
+                    let (object, world) = vicon_object;
+                    setup.vicon = Some((tokio::net::UdpSocket::from_std(s)?, object, world));
+                }
+                io::run(setup, ends).await
+            })
+        },
+    )?;
+    Ok(thread)
+}
+
+/// Wait until the I/O side says whether the link opened. A port in use, a missing serial
+/// device or a bad address ends the start here, named, instead of a daemon waiting in
+/// `connecting` for a link it will never have.
+fn await_link_open(
+    io: std::thread::JoinHandle<crate::Result<io::IoStats>>,
+    ends: &DaemonEnds,
+    connection: &str,
+) -> crate::Result<std::thread::JoinHandle<crate::Result<io::IoStats>>> {
+    match ends.opened.recv_timeout(Duration::from_secs(10)) {
+        Ok(Ok(())) => Ok(io),
+        Ok(Err(why)) => {
+            let _ = io.join();
+            anyhow::bail!("{why}");
+        }
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Err(match io.join() {
+            Ok(Err(e)) => e,
+            _ => anyhow::anyhow!("the autopilot link's I/O thread ended before the link opened"),
+        }),
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+            let _ = ends.stop.send(true);
+            anyhow::bail!("the autopilot link {connection} did not open within 10 s");
+        }
+    }
+}
+
+/// The pilot's parts: the task controller, the classical fallback (hovering), the safety
+/// gate, the thrust curve and its in-flight hover-throttle estimate.
+fn pilot_setup(
+    l: &Loaded,
+    profile: Profile,
+    task_controller: Box<dyn Controller>,
+    period: f64,
+) -> PilotSetup {
+    let f = &l.program.fly;
+    let params = l.vehicle.params();
+    let thrust = &l.program.link.thrust_curve;
+    let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
+    fallback.set_mode(ClassicalMode::Hover(None));
+    let vertical_drag_per_kg = if params.drag {
+        params.drag_coefficients[2] / params.mass
+    } else {
+        0.0
+    };
+    PilotSetup {
+        cfg: f.clone(),
+        profile,
+        map: l.vehicle.action_map(),
+        curve: ThrustCurve::from_config(thrust, params.hover_thrust()),
+        hover: hover_throttle::HoverThrottle::new(
+            f.hover_estimate,
+            thrust.hover_throttle,
+            thrust.model_factor,
+            params.hover_thrust(),
+            params.gravity,
+            vertical_drag_per_kg,
+        ),
+        gate: SafetyGate::new(l.program.safety.clone()),
+        task_controller,
+        task_controller_kind: f.controller,
+        fallback,
+        track: l.tasks.track.clone(),
+        period,
+    }
+}
+
+/// How the control thread runs: its period, scheduling and memory locking (`[fly]`).
+struct ControlThread {
+    period: f64,
+    epoch: Instant,
+    spin_us: u32,
+    trigger: Trigger,
+    realtime_priority: u8,
+    lock_memory: bool,
+}
+
+impl ControlThread {
+    fn of(f: &config::FlyConfig, period: f64, epoch: Instant) -> Self {
+        Self {
+            period,
+            epoch,
+            spin_us: f.spin_us,
+            trigger: f.trigger,
+            realtime_priority: f.realtime_priority,
+            lock_memory: f.lock_memory,
+        }
+    }
+
+    /// Lock memory and take SCHED_FIFO as configured (each failure logged, not fatal); the
+    /// spin before each deadline, zero under SCHED_FIFO (the kernel wakes the thread on
+    /// time: spinning would only burn CPU).
+    fn prepare(&self, events: &crate::flightlog::LogSender) -> Duration {
+        if self.lock_memory {
+            if let Err(e) = realtime::lock_memory() {
+                tracing::warn!("{e}");
+                events.event(&e);
+            }
+        }
+        let priority = self.realtime_priority;
+        if priority == 0 {
+            return Duration::from_micros(self.spin_us as u64);
+        }
+        match realtime::set_fifo_priority(priority) {
+            Ok(()) => {
+                events.event(&format!("control thread: SCHED_FIFO {priority}"));
+                Duration::ZERO
+            }
+            Err(e) => {
+                tracing::warn!("{e}; flying with normal scheduling");
+                events.event(&e);
+                Duration::from_micros(self.spin_us as u64)
+            }
+        }
+    }
+}
+
+/// The control thread: the pilot at the control rate until the flight ends; its metrics
+/// leave the thread through `metrics` (the one place they do).
+fn spawn_control(
+    pilot: Pilot,
+    loop_io: control_loop::LoopIo,
+    how: ControlThread,
+    events: crate::flightlog::LogSender,
+    metrics: Arc<std::sync::Mutex<Option<metrics::FlightMetrics>>>,
+) -> crate::Result<std::thread::JoinHandle<(Ending, control_loop::LoopStats)>> {
+    let thread = std::thread::Builder::new()
         .name("fly-control".into())
         .spawn(move || {
-            if lock {
-                if let Err(e) = realtime::lock_memory() {
-                    tracing::warn!("{e}");
-                    rt_events.event(&e);
-                }
-            }
-            // Under SCHED_FIFO the kernel wakes the thread on time: spinning would only burn CPU.
-            let mut spin = Duration::from_micros(spin_us as u64);
-            if priority > 0 {
-                match realtime::set_fifo_priority(priority) {
-                    Ok(()) => {
-                        spin = Duration::ZERO;
-                        rt_events.event(&format!("control thread: SCHED_FIFO {priority}"));
-                    }
-                    Err(e) => {
-                        tracing::warn!("{e}; flying with normal scheduling");
-                        rt_events.event(&e);
-                    }
-                }
-            }
-            drop(rt_events);
-            let ticker = Ticker::new(epoch, Duration::from_secs_f64(period), spin, trigger);
-            let (ending, stats, pilot) = control_loop::run(pilot, loop_io, ticker, epoch);
-            // After the loop: the one place the pilot's metrics leave the thread.
-            if let Ok(mut m) = slot.lock() {
+            let spin = how.prepare(&events);
+            drop(events);
+            let period = Duration::from_secs_f64(how.period);
+            let ticker = Ticker::new(how.epoch, period, spin, how.trigger);
+            let (ending, stats, pilot) = control_loop::run(pilot, loop_io, ticker, how.epoch);
+            if let Ok(mut m) = metrics.lock() {
                 *m = pilot.metrics.clone();
             }
             (ending, stats)
         })?;
-    let operator = match operator_socket {
-        Some(bound) => {
-            let t = &l.tasks.file.track.curriculum;
-            let setup = crate::operator::server::ServerSetup {
-                cfg: l.program.operator.clone(),
-                limits: crate::operator::protocol::Limits {
-                    velocity_max_mps: [t.max_xy_mps, t.max_xy_mps, t.max_z_mps],
-                    height_range_m: l.program.operator.height_range_m,
-                    gates: l.tasks.track.len(),
-                    max_watch_hz: l.program.operator.max_watch_hz,
-                },
-                commands: cmd_tx.clone(),
-                status: op_status_r,
-                log: log.events.clone(),
-            };
-            if bound.replaced_stale {
-                log.events.event(&format!(
-                    "operator socket: replacing the stale operator socket {} (no daemon behind it)",
-                    l.program.operator.socket
-                ));
-            }
-            let server = crate::operator::server::spawn(bound, setup)?;
-            log.events.event(&format!(
-                "operator socket {} (mode {:#o})",
-                server.path().display(),
-                l.program.operator.mode
-            ));
-            tracing::info!("operator socket {}", server.path().display());
-            Some(server)
-        }
-        None => None,
+    Ok(thread)
+}
+
+/// The operator socket's server (`[operator] enabled`), on the socket bound at the start.
+fn spawn_operator(
+    bound: crate::operator::server::Bound,
+    l: &Loaded,
+    commands: CommandSender,
+    status: latest::Reader<Status>,
+    log: &FlightLog,
+) -> crate::Result<crate::operator::server::Server> {
+    let op = &l.program.operator;
+    let t = &l.tasks.file.track.curriculum;
+    let setup = crate::operator::server::ServerSetup {
+        cfg: op.clone(),
+        limits: crate::operator::protocol::Limits {
+            velocity_max_mps: [t.max_xy_mps, t.max_xy_mps, t.max_z_mps],
+            height_range_m: op.height_range_m,
+            gates: l.tasks.track.len(),
+            max_watch_hz: op.max_watch_hz,
+        },
+        commands,
+        status,
+        log: log.events.clone(),
     };
-    Ok(Daemon {
-        operator,
-        commands: cmd_tx,
-        status: status_r,
-        log_path,
-        control,
-        io,
-        stop: stop_tx,
-        log,
-        pilot_metrics: metrics_slot,
-    })
+    if bound.replaced_stale {
+        log.events.event(&format!(
+            "operator socket: replacing the stale operator socket {} (no daemon behind it)",
+            op.socket
+        ));
+    }
+    let server = crate::operator::server::spawn(bound, setup)?;
+    log.events.event(&format!(
+        "operator socket {} (mode {:#o})",
+        server.path().display(),
+        op.mode
+    ));
+    tracing::info!("operator socket {}", server.path().display());
+    Ok(server)
 }
 
 impl Daemon {
@@ -690,11 +752,11 @@ pub fn median_p99(v: &mut [f32]) -> Option<(f32, f32)> {
     Some((at(0.5), at(0.99)))
 }
 
-pub fn run(args: Args) -> crate::Result<()> {
+/// `quadpilot fly` with its files read ([`crate::program::fly`]).
+pub fn run(args: Args, l: Loaded) -> crate::Result<()> {
     if args.plot && !cfg!(feature = "plot") {
         return Err(crate::not_in_this_build("fly --plot", "plot"));
     }
-    let l = load(&args)?;
     if args.preflight {
         let r = preflight::check(&l)?;
         if args.json {

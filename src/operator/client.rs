@@ -107,7 +107,7 @@ fn socket_path(args: &Args) -> crate::Result<PathBuf> {
         .config
         .clone()
         .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
-    let program = crate::config::ProgramFile::load(&path)?;
+    let program = crate::program::ProgramFile::load(&path)?;
     let folder = crate::config::folder_of(&path);
     Ok(crate::config::resolve_path(&folder, &program.operator.socket).into())
 }

@@ -840,7 +840,7 @@ impl Autopilot {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::ProgramFile;
+    use crate::program::ProgramFile;
     use mavlink::dialects::common::{
         AttitudeTargetTypemask, MavParamType, SET_ATTITUDE_TARGET_DATA,
     };

@@ -63,9 +63,10 @@ pub use settings::{
     SitlConfig, ViconOutputConfig,
 };
 
-use crate::config::{Checker, ProgramFile, Validate};
+use crate::config::{Checker, Validate};
 use crate::link::mavlink_map::AutopilotKind;
 use crate::physics::QuadrotorFile;
+use crate::program::ProgramFile;
 use anyhow::Context;
 use std::io::Write;
 use std::net::SocketAddr;

@@ -348,7 +348,7 @@ mod tests {
     }
 
     fn settings() -> (Px4Params, ArduPilotParams) {
-        let s = crate::config::ProgramFile::load_default()
+        let s = crate::program::ProgramFile::load_default()
             .expect("config/quadpilot.toml")
             .sitl;
         (s.px4, s.ardupilot)

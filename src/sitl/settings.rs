@@ -319,7 +319,7 @@ mod tests {
     use super::*;
 
     fn cfg() -> SitlConfig {
-        crate::config::ProgramFile::load_default()
+        crate::program::ProgramFile::load_default()
             .expect("config/quadpilot.toml")
             .sitl
     }
@@ -344,7 +344,8 @@ mod tests {
 
 #[cfg(test)]
 mod program_file_tests {
-    use crate::config::{parse, ProgramFile};
+    use crate::config::parse;
+    use crate::program::ProgramFile;
     use std::path::Path;
 
     fn text() -> String {

@@ -334,7 +334,7 @@ mod tests {
     use super::*;
 
     fn rates() -> RatesConfig {
-        crate::config::ProgramFile::load_default()
+        crate::program::ProgramFile::load_default()
             .expect("config/quadpilot.toml")
             .sitl
             .rates

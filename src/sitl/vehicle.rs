@@ -233,7 +233,7 @@ mod tests {
     use super::*;
 
     fn faults() -> FaultConfig {
-        crate::config::ProgramFile::load_default()
+        crate::program::ProgramFile::load_default()
             .unwrap()
             .sitl
             .faults

@@ -3,7 +3,7 @@
 //! setting that would stop the flight or make it unsafe, with the value to set. It never arms,
 //! never changes the mode and sends no setpoint (docs/HARDWARE.md, "The preflight check").
 //!
-//! The link is the daemon's: [`fly::load`](super::load)'s configuration, the same connection,
+//! The link is the daemon's: [`program::load_fly`](crate::program::load_fly)'s configuration, the same connection,
 //! signing and lock onto the autopilot's first HEARTBEAT (`link::connection`), the same stream
 //! requests and rate measurement ([`crate::link::streams::StreamMonitor`], with the
 //! [`super::commander::Commander`]'s acknowledged SET_MESSAGE_INTERVAL). Parameters are read

@@ -6,9 +6,10 @@
 //! into `config/quadpilot.toml` and checks them against [`ProgramFile`], so every error names
 //! the scenario file, the dotted key and what is allowed. sitl/README.md documents each key.
 
-use crate::config::{join_key, Checker, ConfigError, ProgramFile, Validate};
+use crate::config::{join_key, Checker, ConfigError, Validate};
 use crate::fly::command::Command;
 use crate::link::mavlink_map::AutopilotKind;
+use crate::program::ProgramFile;
 use crate::sitl::ClockMode;
 use crate::tasks::TaskKind;
 use serde::Deserialize;

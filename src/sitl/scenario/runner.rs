@@ -9,12 +9,12 @@
 use super::format::{FaultKind, Outcome, ResolvedController, Scenario};
 use super::measure::{self, Check, Report, Truth};
 use super::proxy::{Cue, Due, LinkMode, LinkProxy};
-use crate::config::ProgramFile;
 use crate::fly::clock::Trigger;
 use crate::fly::command::Command as OperatorCommand;
 use crate::fly::config::ControllerKind;
 use crate::fly::source::SourceKind;
 use crate::operator::client::{error_text, Action, Connection};
+use crate::program::ProgramFile;
 use crate::sitl::ClockMode;
 use anyhow::Context;
 use std::net::{SocketAddr, UdpSocket};
@@ -757,7 +757,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("qp-scenario-op-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let mut cfg = crate::config::ProgramFile::load_default().unwrap().operator;
+        let mut cfg = crate::program::ProgramFile::load_default()
+            .unwrap()
+            .operator;
         cfg.socket = operator_socket_path(&dir, "unit").display().to_string();
         let (tx, rx) = channel(16);
         let status = Status {
