@@ -127,7 +127,7 @@ fn main() {
         #[cfg(not(feature = "train"))]
         Command::Export(_) => Err(quadpilot::not_in_this_build("quadpilot export", "train")),
         Command::Eval(a) => eval::run(a),
-        Command::Ctl(a) => operator::run(a),
+        Command::Ctl(a) => quadpilot::program::ctl(a),
         #[cfg(feature = "plot")]
         Command::Plot(a) => plot::run(a),
         #[cfg(not(feature = "plot"))]

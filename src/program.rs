@@ -112,6 +112,18 @@ pub fn fly(args: crate::fly::Args) -> crate::Result<()> {
     crate::fly::run(args, loaded)
 }
 
+/// `quadpilot ctl`: to `--socket`, else to the program file's `[operator] socket`.
+pub fn ctl(args: crate::operator::Args) -> crate::Result<()> {
+    let socket = match &args.socket {
+        Some(s) => s.clone(),
+        None => {
+            let program = ProgramFile::load_resolved(&program_path(args.config.as_deref()))?;
+            PathBuf::from(program.operator.socket)
+        }
+    };
+    crate::operator::run(args, &socket)
+}
+
 /// What `quadpilot --print-config-paths` says: where the config directory was found, each
 /// file the daemon, the emulator, eval and train read there, and the files the program file
 /// names, each resolved as `fly` resolves it and marked found or missing (and why a file

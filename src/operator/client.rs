@@ -98,20 +98,6 @@ impl Action {
     }
 }
 
-/// Where the daemon listens: `--socket`, else the program file's `[operator] socket`.
-fn socket_path(args: &Args) -> crate::Result<PathBuf> {
-    if let Some(s) = &args.socket {
-        return Ok(s.clone());
-    }
-    let path = args
-        .config
-        .clone()
-        .unwrap_or_else(|| crate::config::default_config_dir().join("quadpilot.toml"));
-    let program = crate::program::ProgramFile::load(&path)?;
-    let folder = crate::config::folder_of(&path);
-    Ok(crate::config::resolve_path(&folder, &program.operator.socket).into())
-}
-
 /// A connection to the daemon, line in, line out.
 pub struct Connection {
     stream: BufReader<UnixStream>,
@@ -171,8 +157,10 @@ impl Connection {
     }
 }
 
-pub fn run(args: Args) -> crate::Result<()> {
-    let path = socket_path(&args)?;
+/// `quadpilot ctl`: one request to the daemon listening on `socket` (`--socket`, else the
+/// program file's `[operator] socket`: [`crate::program::ctl`]).
+pub fn run(args: Args, socket: &std::path::Path) -> crate::Result<()> {
+    let path = socket;
     let timeout = Duration::from_secs_f64(args.timeout_s.clamp(0.01, 3600.0));
     let mut c = Connection::open(&path, timeout)?;
     let mut req = args.action.request();
