@@ -8,7 +8,6 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;
 use quadpilot::control::{ClassicalConfig, ClassicalController, ClassicalMode, Controller};
 use quadpilot::flightlog::TickSender;
-use quadpilot::fly::command;
 use quadpilot::fly::config::{ControllerKind, FlyConfig};
 use quadpilot::fly::hover_throttle::HoverThrottle;
 use quadpilot::fly::pilot::{CommandReport, Inputs, Phase, Pilot, PilotSetup};
@@ -17,6 +16,7 @@ use quadpilot::fly::safety::{SafetyConfig, SafetyGate};
 use quadpilot::link::mavlink_map::{FlightMode, Px4Mode};
 use quadpilot::link::streams::Readiness;
 use quadpilot::link::thrust_curve::ThrustCurve;
+use quadpilot::operator::command;
 use quadpilot::physics::{QuadState, QuadrotorFile};
 use quadpilot::policy::network::ActorNetwork;
 use quadpilot::policy::{

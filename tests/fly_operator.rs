@@ -6,8 +6,8 @@
 mod fly_rig;
 
 use fly_rig::*;
-use quadpilot::fly::command::{Command, Status};
 use quadpilot::fly::{self, Daemon};
+use quadpilot::operator::command::{Command, Status};
 use quadpilot::tasks::TaskKind;
 use std::time::{Duration, Instant};
 

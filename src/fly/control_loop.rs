@@ -5,11 +5,11 @@
 //! allocation, no panics.
 
 use super::clock::{Ticker, Trigger};
-use super::command::{CommandReceiver, Status};
-use super::latest;
 use super::pilot::{CommandReport, Ending, Inputs, Pilot, Request, Setpoint};
 use super::profile::AutopilotStatus;
 use crate::flightlog::TickSender;
+use crate::operator::command::{CommandReceiver, Status};
+use crate::operator::latest;
 use crate::physics::QuadState;
 use std::time::Instant;
 use tokio::sync::mpsc;

@@ -11,7 +11,6 @@
 
 use super::commander::{Commander, Outcome};
 use super::config::MocapForward;
-use super::latest;
 use super::pilot::{CommandReport, Request, Setpoint};
 use super::profile::{AutopilotStatus, NotOurs, Profile};
 use super::source::{Input, MocapPose, StateSource};
@@ -22,6 +21,7 @@ use crate::link::mavlink_map::{self, statustext_str};
 use crate::link::streams::{self, Readiness, StreamMonitor};
 use crate::link::vicon;
 use crate::link::LinkConfig;
+use crate::operator::latest;
 use crate::physics::QuadState;
 use mavlink::dialects::common::*;
 use std::time::{Duration, Instant};

@@ -16,15 +16,14 @@
 //! - [`latest`]: the lock-free hand-off of newest values between the two sides.
 //! - [`command`]: the operator seam, fed by the operator socket ([`crate::operator`], started
 //!   here when `[operator] enabled`), [`metrics`] the task's figures, [`config`] `[fly]`.
+//!   `command` and `latest` live in `operator` (its contract with the loop) and are used here.
 
 pub mod clock;
-pub mod command;
 pub mod commander;
 pub mod config;
 pub mod control_loop;
 pub mod hover_throttle;
 pub mod io;
-pub mod latest;
 pub mod metrics;
 pub mod pilot;
 pub mod plausible;
@@ -38,12 +37,13 @@ use crate::config::ProgramFile;
 use crate::control::{ClassicalConfig, ClassicalController, ClassicalMode, Controller};
 use crate::flightlog::FlightLog;
 use crate::link::thrust_curve::ThrustCurve;
+use crate::operator::command::{self, Command, CommandSender, Status};
+use crate::operator::latest;
 use crate::physics::QuadrotorFile;
 use crate::policy::{Expectations, OnnxPolicy, PolicyController};
 use crate::tasks::{TaskKind, TasksConfig};
 use anyhow::Context;
 use clock::{Ticker, Trigger};
-use command::{Command, CommandSender, Status};
 use config::ControllerKind;
 use pilot::{Ending, Pilot, PilotSetup};
 use profile::{AutopilotStatus, Profile};

@@ -13,7 +13,6 @@
 //! Nothing here allocates, blocks or panics per tick (events are formatted into inline
 //! buffers); the control thread ([`super::control_loop`]) only adds timing around it.
 
-use super::command::{Command, CommandReceiver, Envelope, Status};
 use super::config::{ControllerKind, FlyConfig};
 use super::hover_throttle::HoverThrottle;
 use super::metrics::FlightMetrics;
@@ -26,6 +25,7 @@ use crate::link::mavlink_map::attitude_target_wire;
 use crate::link::mavlink_map::{AutopilotKind, FlightMode};
 use crate::link::streams::Readiness;
 use crate::link::thrust_curve::ThrustCurve;
+use crate::operator::command::{Command, CommandReceiver, Envelope, Status};
 use crate::physics::{ActionMap, Command as FcCommand, QuadState};
 use crate::tasks::reference::{ReferenceLimits, VelocityReference};
 use crate::tasks::{self, Crossing, TaskContext, TaskKind, Track};

@@ -9,7 +9,6 @@
 use crate::config::{Checker, Validate};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-use std::fmt;
 
 /// What the gate can decide to do when something is wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -39,66 +38,7 @@ pub enum Authority {
     Killed,
 }
 
-/// Why the gate took control away from the policy.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Reason {
-    OperatorKill,
-    AutopilotLinkLost {
-        age_s: f64,
-    },
-    StateStale {
-        age_s: f64,
-    },
-    StateNonFinite,
-    ActionNonFinite,
-    DeadlineOverrun {
-        consecutive: u32,
-    },
-    Geofence {
-        position: [f64; 3],
-    },
-    Tilt {
-        tilt_deg: f64,
-    },
-    /// The operator asked for hover or land (not a fault).
-    OperatorRequest,
-    /// The autopilot left the offboard mode by itself (a pilot's switch, its own failsafe).
-    AutopilotTookOver {
-        mode: &'static str,
-    },
-}
-
-impl fmt::Display for Reason {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Reason::OperatorKill => write!(f, "operator kill"),
-            Reason::AutopilotLinkLost { age_s } => {
-                write!(f, "autopilot link lost: nothing from it for {age_s:.2} s")
-            }
-            Reason::StateStale { age_s } => {
-                write!(f, "state stale: newest sample {age_s:.3} s old")
-            }
-            Reason::StateNonFinite => write!(f, "state not finite"),
-            Reason::ActionNonFinite => write!(f, "policy output not finite"),
-            Reason::DeadlineOverrun { consecutive } => {
-                write!(f, "control deadline overrun {consecutive} ticks in a row")
-            }
-            Reason::Geofence { position: p } => write!(
-                f,
-                "geofence breach at ({:.2}, {:.2}, {:.2}) m ENU",
-                p[0], p[1], p[2]
-            ),
-            Reason::Tilt { tilt_deg } => write!(f, "tilt {tilt_deg:.1} deg over the limit"),
-            Reason::OperatorRequest => write!(f, "operator request"),
-            Reason::AutopilotTookOver { mode } => {
-                write!(
-                    f,
-                    "the autopilot left offboard (now {mode}) and has control"
-                )
-            }
-        }
-    }
-}
+pub use crate::operator::command::Reason;
 
 /// The gate's decision for one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -7,7 +7,7 @@
 //! line, `{"ok":true,...}` or `{"ok":false,"error":{...}}`, in order. `watch` also starts a
 //! stream of `{"stream":"status",...}` lines between responses.
 
-use crate::fly::command::{Command, Status, NOTE_BYTES};
+use super::command::{Command, Status, NOTE_BYTES};
 use crate::tasks::TaskKind;
 use serde_json::{json, Map, Value};
 

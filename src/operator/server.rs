@@ -8,14 +8,14 @@
 //! [`LineFramer`] paced by a [`TokenBucket`] (a flood fills its own socket buffer and blocks
 //! the flooder, nobody else), and written through a bounded queue with a write timeout.
 
+use super::command::{Caller, Command, CommandSender, Note, Status};
 use super::config::OperatorConfig;
+use super::latest;
 use super::protocol::{
     is_blank, ok_line, parse_request, stream_line, too_long, ErrorCode, Frame, Limits, LineFramer,
     ProtoError, Request, TokenBucket,
 };
 use crate::flightlog::LogSender;
-use crate::fly::command::{Caller, Command, CommandSender, Note, Status};
-use crate::fly::latest;
 use anyhow::Context;
 use std::os::unix::fs::{FileTypeExt, MetadataExt, PermissionsExt};
 use std::path::{Path, PathBuf};

@@ -7,7 +7,7 @@
 //! the scenario file, the dotted key and what is allowed. sitl/README.md documents each key.
 
 use crate::config::{join_key, Checker, ConfigError, ProgramFile, Validate};
-use crate::fly::command::Command;
+use crate::operator::command::Command;
 use crate::link::mavlink_map::AutopilotKind;
 use crate::sitl::ClockMode;
 use crate::tasks::TaskKind;

@@ -11,7 +11,7 @@ use super::measure::{self, Check, Report, Truth};
 use super::proxy::{Cue, Due, LinkMode, LinkProxy};
 use crate::config::ProgramFile;
 use crate::fly::clock::Trigger;
-use crate::fly::command::Command as OperatorCommand;
+use crate::operator::command::Command as OperatorCommand;
 use crate::fly::config::ControllerKind;
 use crate::fly::source::SourceKind;
 use crate::operator::client::{error_text, Action, Connection};
@@ -744,7 +744,7 @@ fn last_line_with<'a>(text: &'a str, needles: &[&str]) -> Option<&'a str> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fly::command::{channel, Caller, Status};
+    use crate::operator::command::{channel, Caller, Status};
     use crate::operator::protocol::Limits;
     use crate::operator::server::{self, ServerSetup};
     use crate::tasks::TaskKind;
@@ -776,7 +776,7 @@ mod tests {
             next_gate: 0,
             done: false,
         };
-        let (_w, r) = crate::fly::latest::channel(status);
+        let (_w, r) = crate::operator::latest::channel(status);
         let limits = Limits {
             velocity_max_mps: [15.0, 15.0, 5.0],
             height_range_m: cfg.height_range_m,

@@ -2,7 +2,8 @@
 //! `quadpilot ctl`, issue 8) and the process's own signals arrive as small `Copy` values on a
 //! bounded channel that the loop drains at the start of every tick, without blocking. What the
 //! loop reports back (for `ctl status`) is a [`Status`] published through a
-//! [`super::latest`] triple buffer.
+//! [`super::latest`] triple buffer. This module and [`super::latest`] are the operator's
+//! contract with the control loop (`fly` uses them; they use nothing of `fly`).
 //!
 //! A sender that finds the channel full gets the command back as an error (the operator sees
 //! "busy"), so nothing ever waits on the control thread. A kill does not queue at all: it also
@@ -45,7 +46,7 @@ pub enum Command {
 /// Who sent a command (logged with it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Caller {
-    /// The in-process API ([`super::Daemon::send`]).
+    /// The in-process API (the daemon's `Daemon::send`).
     Process,
     /// SIGINT / SIGTERM.
     Signal,
@@ -177,6 +178,68 @@ pub fn channel(capacity: usize) -> (CommandSender, CommandReceiver) {
     )
 }
 
+/// Why the safety gate (`fly::safety`) took control away from the policy; [`Status`] carries
+/// it to the operator, whose `status` shows its text.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reason {
+    OperatorKill,
+    AutopilotLinkLost {
+        age_s: f64,
+    },
+    StateStale {
+        age_s: f64,
+    },
+    StateNonFinite,
+    ActionNonFinite,
+    DeadlineOverrun {
+        consecutive: u32,
+    },
+    Geofence {
+        position: [f64; 3],
+    },
+    Tilt {
+        tilt_deg: f64,
+    },
+    /// The operator asked for hover or land (not a fault).
+    OperatorRequest,
+    /// The autopilot left the offboard mode by itself (a pilot's switch, its own failsafe).
+    AutopilotTookOver {
+        mode: &'static str,
+    },
+}
+
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Reason::OperatorKill => write!(f, "operator kill"),
+            Reason::AutopilotLinkLost { age_s } => {
+                write!(f, "autopilot link lost: nothing from it for {age_s:.2} s")
+            }
+            Reason::StateStale { age_s } => {
+                write!(f, "state stale: newest sample {age_s:.3} s old")
+            }
+            Reason::StateNonFinite => write!(f, "state not finite"),
+            Reason::ActionNonFinite => write!(f, "policy output not finite"),
+            Reason::DeadlineOverrun { consecutive } => {
+                write!(f, "control deadline overrun {consecutive} ticks in a row")
+            }
+            Reason::Geofence { position: p } => write!(
+                f,
+                "geofence breach at ({:.2}, {:.2}, {:.2}) m ENU",
+                p[0], p[1], p[2]
+            ),
+            Reason::Tilt { tilt_deg } => write!(f, "tilt {tilt_deg:.1} deg over the limit"),
+            Reason::OperatorRequest => write!(f, "operator request"),
+            Reason::AutopilotTookOver { mode } => {
+                write!(
+                    f,
+                    "the autopilot left offboard (now {mode}) and has control"
+                )
+            }
+        }
+    }
+}
+
 /// What the loop publishes every tick for `quadpilot ctl status` and the operator socket.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Status {
@@ -186,7 +249,7 @@ pub struct Status {
     pub phase: &'static str,
     pub authority: &'static str,
     /// The failsafe (or operator request) in force, if any.
-    pub reason: Option<crate::fly::safety::Reason>,
+    pub reason: Option<Reason>,
     pub armed: bool,
     pub autopilot_mode: &'static str,
     /// Measured tick rate over the last second, Hz.
