@@ -270,7 +270,20 @@ fn show_f(x: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
+/// PX4's verdicts, in the order [`wanted`] names the parameters.
 fn px4(ctx: &Context, o: &mut Out) {
+    px4_offboard_loss_timeout(ctx, o);
+    px4_offboard_loss_action(o);
+    px4_manual_control(ctx, o);
+    hover(o, "MPC_THR_HOVER", ctx);
+    px4_instances(ctx, o);
+    if ctx.vicon && ctx.forward != MocapForward::None {
+        px4_external_vision(o);
+    }
+}
+
+/// COM_OF_LOSS_T against the control period.
+fn px4_offboard_loss_timeout(ctx: &Context, o: &mut Out) {
     use Severity::*;
     // COM_OF_LOSS_T: how long PX4 flies the last setpoint (body rates and thrust) after the
     // daemon stops.
@@ -310,6 +323,11 @@ fn px4(ctx: &Context, o: &mut Out) {
             o.push(Ok, "COM_OF_LOSS_T", "", "offboard loss acts within 1 s");
         }
     }
+}
+
+/// COM_OBL_RC_ACT: what PX4 does when the offboard stream is lost.
+fn px4_offboard_loss_action(o: &mut Out) {
+    use Severity::*;
     if !o.absent("COM_OBL_RC_ACT", "offboard loss action") {
         let a = o.read("COM_OBL_RC_ACT").unwrap_or(-1.0) as i64;
         let (sev, why) = match a {
@@ -342,6 +360,11 @@ fn px4(ctx: &Context, o: &mut Out) {
         let set = if sev == Ok { "" } else { "4" };
         o.push(sev, "COM_OBL_RC_ACT", set, format!("offboard loss: {why}"));
     }
+}
+
+/// COM_RC_IN_MODE: whether a safety pilot's transmitter can take over.
+fn px4_manual_control(ctx: &Context, o: &mut Out) {
+    use Severity::*;
     if !o.absent("COM_RC_IN_MODE", "manual control input") {
         let m = o.read("COM_RC_IN_MODE").unwrap_or(-1.0) as i64;
         match m {
@@ -381,60 +404,62 @@ fn px4(ctx: &Context, o: &mut Out) {
             ),
         }
     }
-    hover(o, "MPC_THR_HOVER", ctx);
-    px4_instances(ctx, o);
-    if ctx.vicon && ctx.forward != MocapForward::None {
-        if !o.absent("EKF2_EV_CTRL", "EKF2 external vision") {
-            let bits = o.read("EKF2_EV_CTRL").unwrap_or(0.0) as i64;
-            // bit 0 horizontal position, 1 vertical position, 2 velocity, 3 yaw.
-            let missing: Vec<&str> = [
-                (1, "horizontal position"),
-                (2, "vertical position"),
-                (8, "yaw"),
-            ]
-            .iter()
-            .filter(|(b, _)| bits & b == 0)
-            .map(|(_, n)| *n)
-            .collect();
-            if missing.is_empty() {
-                o.push(
-                    Ok,
-                    "EKF2_EV_CTRL",
-                    "",
-                    "EKF2 fuses the forwarded motion capture",
-                );
-            } else {
-                o.push(
-                    Unsafe,
-                    "EKF2_EV_CTRL",
-                    "15",
-                    format!(
-                        "EKF2 does not fuse the forwarded motion capture's {}: PX4's own \
+}
+
+/// EKF2 fusing the forwarded motion capture (EKF2_EV_CTRL, EKF2_HGT_REF).
+fn px4_external_vision(o: &mut Out) {
+    use Severity::*;
+    if !o.absent("EKF2_EV_CTRL", "EKF2 external vision") {
+        let bits = o.read("EKF2_EV_CTRL").unwrap_or(0.0) as i64;
+        // bit 0 horizontal position, 1 vertical position, 2 velocity, 3 yaw.
+        let missing: Vec<&str> = [
+            (1, "horizontal position"),
+            (2, "vertical position"),
+            (8, "yaw"),
+        ]
+        .iter()
+        .filter(|(b, _)| bits & b == 0)
+        .map(|(_, n)| *n)
+        .collect();
+        if missing.is_empty() {
+            o.push(
+                Ok,
+                "EKF2_EV_CTRL",
+                "",
+                "EKF2 fuses the forwarded motion capture",
+            );
+        } else {
+            o.push(
+                Unsafe,
+                "EKF2_EV_CTRL",
+                "15",
+                format!(
+                    "EKF2 does not fuse the forwarded motion capture's {}: PX4's own \
                          estimate (its failsafes and landing) has no position indoors",
-                        missing.join(", ")
-                    ),
-                );
-            }
+                    missing.join(", ")
+                ),
+            );
         }
-        if !o.absent("EKF2_HGT_REF", "EKF2 height reference") {
-            if o.read("EKF2_HGT_REF") == Some(3.0) {
-                o.push(Ok, "EKF2_HGT_REF", "", "height from vision");
-            } else {
-                o.push(
-                    Advisory,
-                    "EKF2_HGT_REF",
-                    "3",
-                    "height is not referenced to vision: PX4's altitude drifts from the \
+    }
+    if !o.absent("EKF2_HGT_REF", "EKF2 height reference") {
+        if o.read("EKF2_HGT_REF") == Some(3.0) {
+            o.push(Ok, "EKF2_HGT_REF", "", "height from vision");
+        } else {
+            o.push(
+                Advisory,
+                "EKF2_HGT_REF",
+                "3",
+                "height is not referenced to vision: PX4's altitude drifts from the \
                      motion capture's (barometer indoors)",
-                );
-            }
+            );
         }
     }
 }
 
+/// The MAVLink instance in Onboard mode, and whether its byte rate carries the daemon's
+/// streams.
 fn px4_instances(ctx: &Context, o: &mut Out) {
     use Severity::*;
-    let need = (ctx.stream_bytes_per_s * 1.25).ceil();
     let configured: Vec<u8> = PX4_INSTANCES
         .iter()
         .copied()
@@ -452,8 +477,18 @@ fn px4_instances(ctx: &Context, o: &mut Out) {
         );
         return;
     }
+    let Some((i, c)) = px4_onboard_instance(ctx, o, &configured) else {
+        return;
+    };
+    px4_instance_rate(ctx, o, i, c);
+}
+
+/// The first enabled instance in Onboard mode among `configured`, (instance, MAV_n_CONFIG);
+/// `None`, said as a finding, when there is none.
+fn px4_onboard_instance(ctx: &Context, o: &mut Out, configured: &[u8]) -> Option<(u8, i64)> {
+    use Severity::*;
     let mut onboard = None;
-    for i in &configured {
+    for i in configured {
         let c = o.read(&format!("MAV_{i}_CONFIG")).unwrap_or(0.0) as i64;
         let m = o.read(&format!("MAV_{i}_MODE"));
         if c != 0 && m == Some(PX4_ONBOARD as f64) {
@@ -461,7 +496,7 @@ fn px4_instances(ctx: &Context, o: &mut Out) {
             break;
         }
     }
-    let Some((i, c)) = onboard else {
+    let Some(found) = onboard else {
         let list: Vec<String> = configured
             .iter()
             .map(|i| {
@@ -489,8 +524,16 @@ fn px4_instances(ctx: &Context, o: &mut Out) {
                 }
             ),
         );
-        return;
+        return None;
     };
+    Some(found)
+}
+
+/// The Onboard instance `i` on port `c`: MAV_n_RATE (or half the port's baud) against the
+/// daemon's streams.
+fn px4_instance_rate(ctx: &Context, o: &mut Out, i: u8, c: i64) {
+    use Severity::*;
+    let need = (ctx.stream_bytes_per_s * 1.25).ceil();
     let mode = format!("MAV_{i}_MODE");
     o.push(
         Ok,
@@ -553,7 +596,20 @@ fn px4_instances(ctx: &Context, o: &mut Out) {
     }
 }
 
+/// ArduCopter's verdicts, in the order [`wanted`] names the parameters.
 fn ardupilot(ctx: &Context, o: &mut Out) {
+    ardupilot_guided_options(o);
+    ardupilot_gcs_failsafe(ctx, o);
+    hover(o, "MOT_THST_HOVER", ctx);
+    ardupilot_angle_boost(o);
+    ardupilot_ports(ctx, o);
+    if ctx.vicon && ctx.forward != MocapForward::None {
+        ardupilot_external_vision(o);
+    }
+}
+
+/// GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET's thrust read as thrust.
+fn ardupilot_guided_options(o: &mut Out) {
     use Severity::*;
     if !o.absent("GUID_OPTIONS", "guided mode options") {
         let g = o.read("GUID_OPTIONS").unwrap_or(0.0) as i64;
@@ -575,6 +631,11 @@ fn ardupilot(ctx: &Context, o: &mut Out) {
             );
         }
     }
+}
+
+/// FS_GCS_ENABLE: what a lost ground station does.
+fn ardupilot_gcs_failsafe(ctx: &Context, o: &mut Out) {
+    use Severity::*;
     if !o.absent("FS_GCS_ENABLE", "ground station failsafe") {
         let f = o.read("FS_GCS_ENABLE").unwrap_or(0.0) as i64;
         // Acts only once a ground station (MAV_GCS_SYSID, 255) was heard and then lost for
@@ -615,7 +676,11 @@ fn ardupilot(ctx: &Context, o: &mut Out) {
             ),
         }
     }
-    hover(o, "MOT_THST_HOVER", ctx);
+}
+
+/// ATC_ANGLE_BOOST: thrust raised with tilt.
+fn ardupilot_angle_boost(o: &mut Out) {
+    use Severity::*;
     if !o.absent("ATC_ANGLE_BOOST", "thrust boost with tilt") {
         if o.read("ATC_ANGLE_BOOST") == Some(0.0) {
             o.push(
@@ -634,50 +699,52 @@ fn ardupilot(ctx: &Context, o: &mut Out) {
             );
         }
     }
-    ardupilot_ports(ctx, o);
-    if ctx.vicon && ctx.forward != MocapForward::None {
-        if !o.absent("VISO_TYPE", "visual odometry") {
-            if o.read("VISO_TYPE") == Some(1.0) {
-                o.push(Ok, "VISO_TYPE", "", "MAVLink: the forwarded pose is taken");
-            } else {
-                o.push(
-                    Unsafe,
-                    "VISO_TYPE",
-                    "1",
-                    "ArduPilot ignores the forwarded motion capture without VISO_TYPE 1 \
+}
+
+/// VISO_TYPE and the EKF3 sources taking the forwarded motion capture.
+fn ardupilot_external_vision(o: &mut Out) {
+    use Severity::*;
+    if !o.absent("VISO_TYPE", "visual odometry") {
+        if o.read("VISO_TYPE") == Some(1.0) {
+            o.push(Ok, "VISO_TYPE", "", "MAVLink: the forwarded pose is taken");
+        } else {
+            o.push(
+                Unsafe,
+                "VISO_TYPE",
+                "1",
+                "ArduPilot ignores the forwarded motion capture without VISO_TYPE 1 \
                      (MAVLink): its own estimate (LAND, LOITER) has no position indoors",
-                );
-            }
+            );
         }
-        for (name, sev) in [
-            ("EK3_SRC1_POSXY", Unsafe),
-            ("EK3_SRC1_YAW", Unsafe),
-            ("EK3_SRC1_POSZ", Advisory),
-        ] {
-            if o.absent(name, "EKF3 source") {
-                continue;
-            }
-            if o.read(name) == Some(6.0) {
-                o.push(Ok, name, "", "ExternalNav (the motion capture)");
-            } else {
-                o.push(
-                    sev,
-                    name,
-                    "6",
-                    "EKF3 does not take this from the forwarded motion capture (6 = ExternalNav)",
-                );
-            }
+    }
+    for (name, sev) in [
+        ("EK3_SRC1_POSXY", Unsafe),
+        ("EK3_SRC1_YAW", Unsafe),
+        ("EK3_SRC1_POSZ", Advisory),
+    ] {
+        if o.absent(name, "EKF3 source") {
+            continue;
         }
-        if !o.absent("EK3_SRC1_VELXY", "EKF3 source") {
-            match o.read("EK3_SRC1_VELXY").map(|x| x as i64) {
-                Some(0 | 6) => o.push(Ok, "EK3_SRC1_VELXY", "", "ExternalNav or none"),
-                _ => o.push(
-                    Advisory,
-                    "EK3_SRC1_VELXY",
-                    "6",
-                    "horizontal velocity from a source indoors lacks (GPS); 6 (ExternalNav) or 0",
-                ),
-            }
+        if o.read(name) == Some(6.0) {
+            o.push(Ok, name, "", "ExternalNav (the motion capture)");
+        } else {
+            o.push(
+                sev,
+                name,
+                "6",
+                "EKF3 does not take this from the forwarded motion capture (6 = ExternalNav)",
+            );
+        }
+    }
+    if !o.absent("EK3_SRC1_VELXY", "EKF3 source") {
+        match o.read("EK3_SRC1_VELXY").map(|x| x as i64) {
+            Some(0 | 6) => o.push(Ok, "EK3_SRC1_VELXY", "", "ExternalNav or none"),
+            _ => o.push(
+                Advisory,
+                "EK3_SRC1_VELXY",
+                "6",
+                "horizontal velocity from a source indoors lacks (GPS); 6 (ExternalNav) or 0",
+            ),
         }
     }
 }
