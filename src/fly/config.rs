@@ -175,6 +175,19 @@ impl Default for FlyConfig {
 
 impl Validate for FlyConfig {
     fn validate(&self, c: &mut Checker, prefix: &str) {
+        self.validate_policy(c, prefix);
+        self.validate_loop(c, prefix);
+        self.validate_start(c, prefix);
+        self.validate_tasks(c, prefix);
+        self.validate_endings(c, prefix);
+        self.validate_log(c, prefix);
+        self.validate_sections(c, prefix);
+    }
+}
+
+impl FlyConfig {
+    /// `policy` and its pin `policy_sha256`.
+    fn validate_policy(&self, c: &mut Checker, prefix: &str) {
         if self.policy.trim().is_empty() && self.controller == ControllerKind::Policy {
             c.fail(
                 prefix,
@@ -193,6 +206,10 @@ impl Validate for FlyConfig {
                 ),
             );
         }
+    }
+
+    /// The control thread: `spin_us`, `realtime_priority`.
+    fn validate_loop(&self, c: &mut Checker, prefix: &str) {
         c.range_u(prefix, "spin_us", self.spin_us as u64, 0, 5000);
         c.range_u(
             prefix,
@@ -201,6 +218,10 @@ impl Validate for FlyConfig {
             0,
             99,
         );
+    }
+
+    /// Takeoff, racing's line-up and the handshake before it.
+    fn validate_start(&self, c: &mut Checker, prefix: &str) {
         c.range(prefix, "takeoff_height_m", self.takeoff_height_m, 0.3, 50.0);
         c.range(
             prefix,
@@ -238,6 +259,10 @@ impl Validate for FlyConfig {
             0.5,
             300.0,
         );
+    }
+
+    /// What each task flies: duration, laps, stabilize's and track's targets.
+    fn validate_tasks(&self, c: &mut Checker, prefix: &str) {
         c.range(
             prefix,
             "task_duration_s",
@@ -268,9 +293,17 @@ impl Validate for FlyConfig {
             10.0,
         );
         c.range_all(prefix, "track_speed_mps", &self.track_speed_mps, 0.0, 15.0);
+    }
+
+    /// How long hover, shutdown and handover wait.
+    fn validate_endings(&self, c: &mut Checker, prefix: &str) {
         c.range(prefix, "hover_timeout_s", self.hover_timeout_s, 0.0, 3600.0);
         c.range(prefix, "shutdown_hover_s", self.shutdown_hover_s, 0.0, 60.0);
         c.range(prefix, "handover_wait_s", self.handover_wait_s, 0.0, 3600.0);
+    }
+
+    /// The flight log: `log_dir`, `log_capacity`.
+    fn validate_log(&self, c: &mut Checker, prefix: &str) {
         if self.log_dir.trim().is_empty() {
             c.fail(prefix, "log_dir", "must name a directory");
         }
@@ -281,6 +314,10 @@ impl Validate for FlyConfig {
             16,
             1 << 20,
         );
+    }
+
+    /// The sub-tables: `[fly.hover_estimate]`, `[fly.mocap]`, `[fly.fault_injection]`.
+    fn validate_sections(&self, c: &mut Checker, prefix: &str) {
         let v = join_key(prefix, "mocap");
         self.hover_estimate
             .validate(c, &join_key(prefix, "hover_estimate"));
