@@ -227,6 +227,26 @@ fn list(items: &[&str]) -> Value {
 
 /// Parse one request line (without its newline; a trailing `\r` is fine).
 pub fn parse_request(line: &[u8], limits: &Limits) -> Result<Parsed, ProtoError> {
+    let o = json_object(line)?;
+    let id = request_id(&o)?;
+    let with_id = |mut e: ProtoError| {
+        e.id = id.clone();
+        e
+    };
+    let cmd = command_of(&o).map_err(with_id)?;
+    no_unknown_field(cmd, &o).map_err(with_id)?;
+    let reason = reason_of(&o).map_err(with_id)?;
+    let request = request_of(cmd, &o, limits).map_err(with_id)?;
+    Ok(Parsed {
+        cmd,
+        id,
+        reason,
+        request,
+    })
+}
+
+/// The line as one JSON object.
+fn json_object(line: &[u8]) -> Result<Map<String, Value>, ProtoError> {
     let v: Value = serde_json::from_slice(line).map_err(|e| {
         ProtoError::new(
             ErrorCode::Malformed,
@@ -239,97 +259,92 @@ pub fn parse_request(line: &[u8], limits: &Limits) -> Result<Parsed, ProtoError>
             "a request is a JSON object, e.g. {\"cmd\":\"status\"}",
         ));
     };
-    let id = match o.get("id") {
-        None => None,
-        Some(Value::Number(n)) if n.is_u64() || n.is_i64() => Some(Value::Number(n.clone())),
-        Some(Value::String(s)) if s.len() <= ID_BYTES => Some(Value::String(s.clone())),
-        Some(_) => {
-            return Err(ProtoError::new(
-                ErrorCode::WrongType,
-                format!("`id` must be an integer or a string of at most {ID_BYTES} bytes"),
-            )
-            .field("id")
-            .allowed("integer or string".into()))
-        }
-    };
-    let with_id = |mut e: ProtoError| {
-        e.id = id.clone();
-        e
-    };
+    Ok(o)
+}
+
+/// The client's `id` (an integer or a short string), echoed in the answer.
+fn request_id(o: &Map<String, Value>) -> Result<Option<Value>, ProtoError> {
+    match o.get("id") {
+        None => Ok(None),
+        Some(Value::Number(n)) if n.is_u64() || n.is_i64() => Ok(Some(Value::Number(n.clone()))),
+        Some(Value::String(s)) if s.len() <= ID_BYTES => Ok(Some(Value::String(s.clone()))),
+        Some(_) => Err(ProtoError::new(
+            ErrorCode::WrongType,
+            format!("`id` must be an integer or a string of at most {ID_BYTES} bytes"),
+        )
+        .field("id")
+        .allowed("integer or string".into())),
+    }
+}
+
+/// The request's `cmd`, one of [`COMMANDS`].
+fn command_of(o: &Map<String, Value>) -> Result<&'static str, ProtoError> {
     let cmd = match o.get("cmd") {
         None => {
-            return Err(with_id(
+            return Err(
                 ProtoError::new(ErrorCode::MissingField, "every request needs a `cmd`")
                     .field("cmd")
                     .allowed(list(&COMMANDS)),
-            ))
+            )
         }
         Some(Value::String(s)) => s.as_str(),
         Some(_) => {
-            return Err(with_id(
+            return Err(
                 ProtoError::new(ErrorCode::WrongType, "`cmd` must be a string")
                     .field("cmd")
                     .allowed(list(&COMMANDS)),
-            ))
+            )
         }
     };
-    let Some(cmd) = COMMANDS.iter().copied().find(|c| *c == cmd) else {
-        return Err(with_id(
-            ProtoError::new(
-                ErrorCode::UnknownCommand,
-                format!("unknown command {:?}", shown(cmd)),
-            )
-            .field("cmd")
-            .allowed(list(&COMMANDS)),
-        ));
-    };
+    COMMANDS.iter().copied().find(|c| *c == cmd).ok_or_else(|| {
+        ProtoError::new(
+            ErrorCode::UnknownCommand,
+            format!("unknown command {:?}", shown(cmd)),
+        )
+        .field("cmd")
+        .allowed(list(&COMMANDS))
+    })
+}
+
+/// Every field is a common one or one `cmd` takes.
+fn no_unknown_field(cmd: &str, o: &Map<String, Value>) -> Result<(), ProtoError> {
     let own = fields_of(cmd);
-    if let Some(k) = o
+    let Some(k) = o
         .keys()
         .find(|k| !COMMON_FIELDS.contains(&k.as_str()) && !own.contains(&k.as_str()))
-    {
-        let mut allowed: Vec<&str> = COMMON_FIELDS.to_vec();
-        allowed.extend_from_slice(own);
-        return Err(with_id(
-            ProtoError::new(
-                ErrorCode::UnknownField,
-                format!("`{cmd}` takes no field {:?}", shown(k)),
-            )
-            .field(k)
-            .allowed(list(&allowed)),
-        ));
-    }
-    let reason = match o.get("reason") {
-        None => None,
-        Some(Value::String(s)) if s.len() <= NOTE_BYTES => Some(s.clone()),
-        Some(Value::String(s)) => {
-            return Err(with_id(
-                ProtoError::new(
-                    ErrorCode::OutOfRange,
-                    format!(
-                        "`reason` is {} bytes; allowed at most {NOTE_BYTES}",
-                        s.len()
-                    ),
-                )
+    else {
+        return Ok(());
+    };
+    let mut allowed: Vec<&str> = COMMON_FIELDS.to_vec();
+    allowed.extend_from_slice(own);
+    Err(ProtoError::new(
+        ErrorCode::UnknownField,
+        format!("`{cmd}` takes no field {:?}", shown(k)),
+    )
+    .field(k)
+    .allowed(list(&allowed)))
+}
+
+/// The optional `reason`, at most [`NOTE_BYTES`].
+fn reason_of(o: &Map<String, Value>) -> Result<Option<String>, ProtoError> {
+    match o.get("reason") {
+        None => Ok(None),
+        Some(Value::String(s)) if s.len() <= NOTE_BYTES => Ok(Some(s.clone())),
+        Some(Value::String(s)) => Err(ProtoError::new(
+            ErrorCode::OutOfRange,
+            format!(
+                "`reason` is {} bytes; allowed at most {NOTE_BYTES}",
+                s.len()
+            ),
+        )
+        .field("reason")
+        .allowed(format!("string of at most {NOTE_BYTES} bytes").into())),
+        Some(_) => Err(
+            ProtoError::new(ErrorCode::WrongType, "`reason` must be a string")
                 .field("reason")
                 .allowed(format!("string of at most {NOTE_BYTES} bytes").into()),
-            ))
-        }
-        Some(_) => {
-            return Err(with_id(
-                ProtoError::new(ErrorCode::WrongType, "`reason` must be a string")
-                    .field("reason")
-                    .allowed(format!("string of at most {NOTE_BYTES} bytes").into()),
-            ))
-        }
-    };
-    let request = request_of(cmd, &o, limits).map_err(with_id)?;
-    Ok(Parsed {
-        cmd,
-        id,
-        reason,
-        request,
-    })
+        ),
+    }
 }
 
 fn number(o: &Map<String, Value>, key: &str, what: &str) -> Result<Option<f64>, ProtoError> {
@@ -358,134 +373,146 @@ fn required<T>(v: Option<T>, key: &str, allowed: Value) -> Result<T, ProtoError>
 
 fn request_of(cmd: &str, o: &Map<String, Value>, l: &Limits) -> Result<Request, ProtoError> {
     Ok(match cmd {
-        "task" => {
-            let allowed = list(&TASK_VALUES);
-            let t = required(o.get("task"), "task", allowed.clone())?;
-            let Value::String(t) = t else {
-                return Err(
-                    ProtoError::new(ErrorCode::WrongType, "`task` must be a string")
-                        .field("task")
-                        .allowed(allowed),
-                );
-            };
-            match t.as_str() {
-                "hover" => Request::Hover,
-                "land" => Request::Land,
-                s => match s.parse::<TaskKind>() {
-                    Ok(k) => Request::Task(k),
-                    Err(_) => {
-                        return Err(ProtoError::new(
-                            ErrorCode::OutOfRange,
-                            format!("unknown task {:?}", shown(s)),
-                        )
-                        .field("task")
-                        .allowed(allowed))
-                    }
-                },
-            }
-        }
-        "race" => {
-            let allowed = format!("integer 1 ..= {}", l.gates);
-            if l.gates == 0 {
-                return Err(
-                    ProtoError::new(ErrorCode::OutOfRange, "the race track has no gates")
-                        .field("gate"),
-                );
-            }
-            let gate = match o.get("gate") {
-                None => 1,
-                Some(Value::Number(n)) if n.is_u64() || n.is_i64() => {
-                    match n.as_u64().filter(|g| (1..=l.gates as u64).contains(g)) {
-                        Some(g) => g as u16,
-                        None => {
-                            return Err(ProtoError::new(
-                                ErrorCode::OutOfRange,
-                                format!("gate {n} is not on the track"),
-                            )
-                            .field("gate")
-                            .allowed(allowed.into()))
-                        }
-                    }
-                }
-                Some(_) => {
-                    return Err(ProtoError::new(
-                        ErrorCode::WrongType,
-                        "`gate` must be an integer (1 = the first gate)",
-                    )
-                    .field("gate")
-                    .allowed(allowed.into()))
-                }
-            };
-            Request::Race { gate }
-        }
-        "vel" => {
-            let allowed: Value = "array of 3 numbers [vx, vy, vz], m/s, world ENU".into();
-            let v = required(o.get("v"), "v", allowed.clone())?;
-            let wrong = || {
-                ProtoError::new(
-                    ErrorCode::WrongType,
-                    "`v` must be an array of 3 numbers [vx, vy, vz] (m/s, world ENU)",
-                )
-                .field("v")
-                .allowed(allowed.clone())
-            };
-            let Value::Array(a) = v else {
-                return Err(wrong());
-            };
-            if a.len() != 3 {
-                return Err(wrong());
-            }
-            let mut requested = [0.0; 3];
-            for (r, x) in requested.iter_mut().zip(a) {
-                *r = x.as_f64().ok_or_else(wrong)?;
-            }
-            let mut v = requested;
-            for (x, m) in v.iter_mut().zip(l.velocity_max_mps) {
-                *x = x.clamp(-m, m);
-            }
-            Request::Velocity {
-                v,
-                requested,
-                clamped: v != requested,
-            }
-        }
-        "height" => {
-            let [lo, hi] = l.height_range_m;
-            let allowed: Value = format!("number {lo} ..= {hi} (world ENU z, m)").into();
-            let z = required(number(o, "z", "world ENU z, m")?, "z", allowed.clone())?;
-            if !(lo..=hi).contains(&z) {
-                return Err(ProtoError::new(
-                    ErrorCode::OutOfRange,
-                    format!("height {z} m is outside [operator] height_range_m"),
-                )
-                .field("z")
-                .allowed(allowed));
-            }
-            Request::Height(z)
-        }
-        "watch" => {
-            let max = l.max_watch_hz;
-            let hz = number(o, "hz", "status lines per second")?.unwrap_or(5.0f64.min(max));
-            // Bounded where it is parsed: a tiny rate (1e-300) would make a period no timer can
-            // hold, so the slowest stream is one line every 10 s.
-            if !(hz == 0.0 || (MIN_WATCH_HZ..=max).contains(&hz)) {
-                return Err(ProtoError::new(
-                    ErrorCode::OutOfRange,
-                    format!("{hz} Hz is outside the stream's rates"),
-                )
-                .field("hz")
-                .allowed(
-                    format!("0 (stops the stream) or a number {MIN_WATCH_HZ} ..= {max}").into(),
-                ));
-            }
-            Request::Watch { hz }
-        }
+        "task" => task_request(o)?,
+        "race" => race_request(o, l)?,
+        "vel" => velocity_request(o, l)?,
+        "height" => height_request(o, l)?,
+        "watch" => watch_request(o, l)?,
         "hover" => Request::Hover,
         "land" => Request::Land,
         "kill" => Request::Kill,
         "resume" => Request::Resume,
         _ => Request::Status,
     })
+}
+
+/// `task`: a task, or hover / land.
+fn task_request(o: &Map<String, Value>) -> Result<Request, ProtoError> {
+    let allowed = list(&TASK_VALUES);
+    let t = required(o.get("task"), "task", allowed.clone())?;
+    let Value::String(t) = t else {
+        return Err(
+            ProtoError::new(ErrorCode::WrongType, "`task` must be a string")
+                .field("task")
+                .allowed(allowed),
+        );
+    };
+    Ok(match t.as_str() {
+        "hover" => Request::Hover,
+        "land" => Request::Land,
+        s => match s.parse::<TaskKind>() {
+            Ok(k) => Request::Task(k),
+            Err(_) => {
+                return Err(ProtoError::new(
+                    ErrorCode::OutOfRange,
+                    format!("unknown task {:?}", shown(s)),
+                )
+                .field("task")
+                .allowed(allowed))
+            }
+        },
+    })
+}
+
+/// `race`: from a gate on the track (1-based; 1 when not given).
+fn race_request(o: &Map<String, Value>, l: &Limits) -> Result<Request, ProtoError> {
+    let allowed = format!("integer 1 ..= {}", l.gates);
+    if l.gates == 0 {
+        return Err(
+            ProtoError::new(ErrorCode::OutOfRange, "the race track has no gates").field("gate"),
+        );
+    }
+    let gate = match o.get("gate") {
+        None => 1,
+        Some(Value::Number(n)) if n.is_u64() || n.is_i64() => {
+            match n.as_u64().filter(|g| (1..=l.gates as u64).contains(g)) {
+                Some(g) => g as u16,
+                None => {
+                    return Err(ProtoError::new(
+                        ErrorCode::OutOfRange,
+                        format!("gate {n} is not on the track"),
+                    )
+                    .field("gate")
+                    .allowed(allowed.into()))
+                }
+            }
+        }
+        Some(_) => {
+            return Err(ProtoError::new(
+                ErrorCode::WrongType,
+                "`gate` must be an integer (1 = the first gate)",
+            )
+            .field("gate")
+            .allowed(allowed.into()))
+        }
+    };
+    Ok(Request::Race { gate })
+}
+
+/// `vel`: track's v_d, clamped to the trained range.
+fn velocity_request(o: &Map<String, Value>, l: &Limits) -> Result<Request, ProtoError> {
+    let allowed: Value = "array of 3 numbers [vx, vy, vz], m/s, world ENU".into();
+    let v = required(o.get("v"), "v", allowed.clone())?;
+    let wrong = || {
+        ProtoError::new(
+            ErrorCode::WrongType,
+            "`v` must be an array of 3 numbers [vx, vy, vz] (m/s, world ENU)",
+        )
+        .field("v")
+        .allowed(allowed.clone())
+    };
+    let Value::Array(a) = v else {
+        return Err(wrong());
+    };
+    if a.len() != 3 {
+        return Err(wrong());
+    }
+    let mut requested = [0.0; 3];
+    for (r, x) in requested.iter_mut().zip(a) {
+        *r = x.as_f64().ok_or_else(wrong)?;
+    }
+    let mut v = requested;
+    for (x, m) in v.iter_mut().zip(l.velocity_max_mps) {
+        *x = x.clamp(-m, m);
+    }
+    Ok(Request::Velocity {
+        v,
+        requested,
+        clamped: v != requested,
+    })
+}
+
+/// `height`: stabilize's z_d within `[operator] height_range_m`.
+fn height_request(o: &Map<String, Value>, l: &Limits) -> Result<Request, ProtoError> {
+    let [lo, hi] = l.height_range_m;
+    let allowed: Value = format!("number {lo} ..= {hi} (world ENU z, m)").into();
+    let z = required(number(o, "z", "world ENU z, m")?, "z", allowed.clone())?;
+    if !(lo..=hi).contains(&z) {
+        return Err(ProtoError::new(
+            ErrorCode::OutOfRange,
+            format!("height {z} m is outside [operator] height_range_m"),
+        )
+        .field("z")
+        .allowed(allowed));
+    }
+    Ok(Request::Height(z))
+}
+
+/// `watch`: the stream's rate (5 Hz when not given; 0 stops it).
+fn watch_request(o: &Map<String, Value>, l: &Limits) -> Result<Request, ProtoError> {
+    let max = l.max_watch_hz;
+    let hz = number(o, "hz", "status lines per second")?.unwrap_or(5.0f64.min(max));
+    // Bounded where it is parsed: a tiny rate (1e-300) would make a period no timer can
+    // hold, so the slowest stream is one line every 10 s.
+    if !(hz == 0.0 || (MIN_WATCH_HZ..=max).contains(&hz)) {
+        return Err(ProtoError::new(
+            ErrorCode::OutOfRange,
+            format!("{hz} Hz is outside the stream's rates"),
+        )
+        .field("hz")
+        .allowed(format!("0 (stops the stream) or a number {MIN_WATCH_HZ} ..= {max}").into()));
+    }
+    Ok(Request::Watch { hz })
 }
 
 /// The status as JSON (the `status` field of `status` answers and stream lines).
