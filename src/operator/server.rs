@@ -374,133 +374,47 @@ async fn client(
         rx,
         Duration::from_secs_f64(cfg.write_timeout_s),
     ));
-    let max = cfg.max_line_bytes as usize;
-    let mut framer = LineFramer::new(max);
-    let mut buf = vec![0u8; max + 1];
-    let now_s = |s: &Shared| s.epoch.elapsed().as_secs_f64();
-    let mut bucket = TokenBucket::new(cfg.max_requests_per_s, cfg.burst as f64, now_s(&shared));
-    let mut watch_every: Option<tokio::time::Interval> = None;
-    let (mut seq, mut dropped) = (0u64, 0u64);
-    // The client hung up cleanly: its last answers still go out.
-    let mut flush = false;
-    'client: loop {
+    let mut buf = vec![0u8; cfg.max_line_bytes as usize + 1];
+    let mut c = Client::new(shared.clone(), caller, reserved, tx);
+    // Whether the client's queued answers still go out (it hung up cleanly, or was answered
+    // one last time).
+    let flush = loop {
         // Answer what is buffered while the budget lasts.
-        let mut pace = None;
-        loop {
-            let wait = bucket.wait_s(now_s(&shared));
-            if wait > 0.0 {
-                pace = Some(Duration::from_secs_f64(wait));
-                break;
-            }
-            let Some(frame) = framer.next_frame() else {
-                break;
-            };
-            bucket.take(now_s(&shared));
-            let answer = match frame {
-                Frame::Skipped => continue,
-                Frame::TooLong => too_long(max).to_line(),
-                Frame::Line(l) if is_blank(&l) => continue,
-                Frame::Line(l) => match parse_request(&l, &shared.limits) {
-                    Err(e) => e.to_line(),
-                    Ok(p)
-                        if reserved
-                            && !matches!(
-                                p.request,
-                                Request::Kill | Request::Hover | Request::Land
-                            ) =>
-                    {
-                        let e = ProtoError::new(
-                            ErrorCode::TooManyClients,
-                            format!(
-                                "{} clients are connected, the most [operator] max_clients allows; \
-                                 this connection is on a slot kept for kill, hover and land",
-                                cfg.max_clients
-                            ),
-                        );
-                        let _ = tx.try_send(e.to_line());
-                        flush = true;
-                        break 'client;
-                    }
-                    Ok(p) if reserved => {
-                        // One safety command on a reserved slot, then the slot is free again.
-                        let _ = tx.try_send(carry_out(&shared, &p, caller));
-                        flush = true;
-                        break 'client;
-                    }
-                    Ok(p) => {
-                        if let Request::Watch { hz } = p.request {
-                            // The parser bounds hz; a period that still cannot be a
-                            // Duration stops the stream instead of panicking.
-                            let period = Duration::try_from_secs_f64(1.0 / hz).ok();
-                            watch_every = period.filter(|_| hz > 0.0).map(|p| {
-                                let mut i = tokio::time::interval(p);
-                                i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-                                i
-                            });
-                        }
-                        carry_out(&shared, &p, caller)
-                    }
-                },
-            };
-            // A client that lets its answers pile up is not reading: drop it.
-            if tx.try_send(answer).is_err() {
-                tracing::debug!("operator socket: dropping {caller}: not reading its answers");
-                break 'client;
-            }
-        }
-        let room = framer.room();
+        let pace = match c.answer_buffered() {
+            Answered::Pace(pace) => pace,
+            Answered::Close { flush } => break flush,
+        };
+        let room = c.framer.room();
         // Biased, in this order: a read that is ready always wins over the idle timer, so a
         // daemon thread that was starved for a while (a loaded host) never closes a client
         // whose request is already waiting in the socket.
         tokio::select! {
             biased;
-            _ = stop.changed() => break,
+            _ = stop.changed() => break false,
             // The writer gave up (write timeout or a closed socket).
-            _ = tx.closed() => break,
+            _ = c.tx.closed() => break false,
             _ = async { tokio::time::sleep(pace.unwrap_or_default()).await }, if pace.is_some() => {}
             r = rd.read(&mut buf[..room]), if pace.is_none() && room > 0 => match r {
-                Ok(0) => {
-                    flush = true;
-                    break;
-                }
-                Err(_) => break,
+                Ok(0) => break true,
+                Err(_) => break false,
                 Ok(n) => {
                     idle_timer.as_mut().reset(tokio::time::Instant::now() + idle);
-                    framer.push(&buf[..n]);
+                    c.framer.push(&buf[..n]);
                 }
             },
             // Not idle while requests wait for the budget (pace) either.
-            _ = &mut idle_timer, if watch_every.is_none() && pace.is_none() => {
-                let e = ProtoError::new(
-                    ErrorCode::IdleTimeout,
-                    format!(
-                        "nothing received for {:.1} s ([operator] idle_timeout_s); closing",
-                        idle.as_secs_f64()
-                    ),
-                );
-                let _ = tx.try_send(e.to_line());
-                flush = true;
-                break;
+            _ = &mut idle_timer, if c.watch_every.is_none() && pace.is_none() => {
+                c.say_idle(idle);
+                break true;
             }
-            _ = async {
-                match watch_every.as_mut() {
-                    Some(i) => { i.tick().await; }
-                    None => std::future::pending::<()>().await,
-                }
-            }, if watch_every.is_some() => {
-                if let Some(s) = shared.status() {
-                    seq += 1;
-                    match tx.try_send(stream_line(seq, dropped, &s)) {
-                        Ok(()) => {}
-                        // A slow reader misses lines, counted in the next one it gets.
-                        Err(mpsc::error::TrySendError::Full(_)) => dropped += 1,
-                        Err(mpsc::error::TrySendError::Closed(_)) => break,
-                    }
+            _ = next_tick(&mut c.watch_every), if c.watch_every.is_some() => {
+                if !c.stream_status() {
+                    break false;
                 }
             }
         }
-    }
-    drop(tx);
+    };
+    drop(c);
     if flush {
         // Queued answers go out (bounded by the write timeout), then the socket closes.
         let _ = writer.await;
@@ -508,6 +422,186 @@ async fn client(
         // Dropped or stopped: its slot is free now, not after a write timeout.
         writer.abort();
     }
+}
+
+/// The next tick of a `watch` stream (never, without one).
+async fn next_tick(every: &mut Option<tokio::time::Interval>) {
+    match every.as_mut() {
+        Some(i) => {
+            i.tick().await;
+        }
+        None => std::future::pending::<()>().await,
+    }
+}
+
+/// One connected client's side of the conversation: its framer, request budget, answer queue
+/// and status stream.
+struct Client {
+    shared: Arc<Shared>,
+    caller: Caller,
+    /// On a slot kept for kill, hover and land: one of those, then closed.
+    reserved: bool,
+    /// Answers and status lines to the writer.
+    tx: mpsc::Sender<String>,
+    framer: LineFramer,
+    bucket: TokenBucket,
+    /// The `watch` stream's period, while one runs.
+    watch_every: Option<tokio::time::Interval>,
+    /// Status lines sent, and those a slow reader missed.
+    seq: u64,
+    dropped: u64,
+}
+
+/// What answering the buffered requests came to.
+enum Answered {
+    /// All answered (`None`), or the request budget allows the next one after `Some(wait)`.
+    Pace(Option<Duration>),
+    /// The connection ends; `flush`: its queued answers go out first.
+    Close { flush: bool },
+}
+
+/// One frame's answer.
+enum Answer {
+    /// Nothing to answer (a blank line, the rest of an over-long one).
+    Nothing,
+    Line(String),
+    /// The answer, and then the connection closes.
+    Last(String),
+}
+
+impl Client {
+    fn new(shared: Arc<Shared>, caller: Caller, reserved: bool, tx: mpsc::Sender<String>) -> Self {
+        let cfg = &shared.cfg;
+        let framer = LineFramer::new(cfg.max_line_bytes as usize);
+        let bucket = TokenBucket::new(
+            cfg.max_requests_per_s,
+            cfg.burst as f64,
+            shared.epoch.elapsed().as_secs_f64(),
+        );
+        Client {
+            shared,
+            caller,
+            reserved,
+            tx,
+            framer,
+            bucket,
+            watch_every: None,
+            seq: 0,
+            dropped: 0,
+        }
+    }
+
+    fn now_s(&self) -> f64 {
+        self.shared.epoch.elapsed().as_secs_f64()
+    }
+
+    /// Answer the buffered requests while the budget lasts.
+    fn answer_buffered(&mut self) -> Answered {
+        loop {
+            let wait = self.bucket.wait_s(self.now_s());
+            if wait > 0.0 {
+                return Answered::Pace(Some(Duration::from_secs_f64(wait)));
+            }
+            let Some(frame) = self.framer.next_frame() else {
+                return Answered::Pace(None);
+            };
+            self.bucket.take(self.now_s());
+            let line = match self.answer(frame) {
+                Answer::Nothing => continue,
+                Answer::Line(l) => l,
+                Answer::Last(l) => {
+                    let _ = self.tx.try_send(l);
+                    return Answered::Close { flush: true };
+                }
+            };
+            // A client that lets its answers pile up is not reading: drop it.
+            if self.tx.try_send(line).is_err() {
+                tracing::debug!(
+                    "operator socket: dropping {}: not reading its answers",
+                    self.caller
+                );
+                return Answered::Close { flush: false };
+            }
+        }
+    }
+
+    fn answer(&mut self, frame: Frame) -> Answer {
+        let l = match frame {
+            Frame::Skipped => return Answer::Nothing,
+            Frame::TooLong => return Answer::Line(too_long(self.framer_max()).to_line()),
+            Frame::Line(l) if is_blank(&l) => return Answer::Nothing,
+            Frame::Line(l) => l,
+        };
+        match parse_request(&l, &self.shared.limits) {
+            Err(e) => Answer::Line(e.to_line()),
+            Ok(p) if self.reserved => Answer::Last(self.answer_on_reserved_slot(&p)),
+            Ok(p) => {
+                if let Request::Watch { hz } = p.request {
+                    self.watch_every = watch_interval(hz);
+                }
+                Answer::Line(carry_out(&self.shared, &p, self.caller))
+            }
+        }
+    }
+
+    fn framer_max(&self) -> usize {
+        self.shared.cfg.max_line_bytes as usize
+    }
+
+    /// A reserved slot carries out one kill, hover or land; anything else is refused.
+    fn answer_on_reserved_slot(&self, p: &super::protocol::Parsed) -> String {
+        if matches!(p.request, Request::Kill | Request::Hover | Request::Land) {
+            // One safety command on a reserved slot, then the slot is free again.
+            return carry_out(&self.shared, p, self.caller);
+        }
+        ProtoError::new(
+            ErrorCode::TooManyClients,
+            format!(
+                "{} clients are connected, the most [operator] max_clients allows; \
+                 this connection is on a slot kept for kill, hover and land",
+                self.shared.cfg.max_clients
+            ),
+        )
+        .to_line()
+    }
+
+    /// Tell the client it is closed for idling.
+    fn say_idle(&self, idle: Duration) {
+        let e = ProtoError::new(
+            ErrorCode::IdleTimeout,
+            format!(
+                "nothing received for {:.1} s ([operator] idle_timeout_s); closing",
+                idle.as_secs_f64()
+            ),
+        );
+        let _ = self.tx.try_send(e.to_line());
+    }
+
+    /// One line of the `watch` stream; `false` once the answer queue is closed.
+    fn stream_status(&mut self) -> bool {
+        if let Some(s) = self.shared.status() {
+            self.seq += 1;
+            match self.tx.try_send(stream_line(self.seq, self.dropped, &s)) {
+                Ok(()) => {}
+                // A slow reader misses lines, counted in the next one it gets.
+                Err(mpsc::error::TrySendError::Full(_)) => self.dropped += 1,
+                Err(mpsc::error::TrySendError::Closed(_)) => return false,
+            }
+        }
+        true
+    }
+}
+
+/// A `watch` stream's timer at `hz` (`None`: 0 stops the stream).
+fn watch_interval(hz: f64) -> Option<tokio::time::Interval> {
+    // The parser bounds hz; a period that still cannot be a Duration stops the stream instead
+    // of panicking.
+    let period = Duration::try_from_secs_f64(1.0 / hz).ok();
+    period.filter(|_| hz > 0.0).map(|p| {
+        let mut i = tokio::time::interval(p);
+        i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        i
+    })
 }
 
 /// Hand a parsed request to the loop (or answer it here) and build its answer line.
