@@ -11,10 +11,10 @@ use super::measure::{self, Check, Report, Truth};
 use super::proxy::{Cue, Due, LinkMode, LinkProxy};
 use crate::config::ProgramFile;
 use crate::fly::clock::Trigger;
-use crate::operator::command::Command as OperatorCommand;
 use crate::fly::config::ControllerKind;
 use crate::fly::source::SourceKind;
 use crate::operator::client::{error_text, Action, Connection};
+use crate::operator::command::Command as OperatorCommand;
 use crate::sitl::ClockMode;
 use anyhow::Context;
 use std::net::{SocketAddr, UdpSocket};
@@ -382,10 +382,13 @@ fn write_config(s: &Scenario, dir: &Path, program: &ProgramFile) -> crate::Resul
     Ok(program_path)
 }
 
+/// One step of the timeline: `(what, wanted at, done at, the reply or what went wrong)`,
+/// simulated seconds.
+type Fired = (String, f64, Option<f64>, Option<String>);
+
 /// What happened during the flight, for the verdict.
 struct Timeline {
-    /// `(what, wanted at, done at)`, simulated seconds.
-    fired: Vec<(String, f64, Option<f64>, Option<String>)>,
+    fired: Vec<Fired>,
     killed: bool,
     timed_out: bool,
     exit: Option<ExitStatus>,
@@ -395,27 +398,77 @@ struct Timeline {
 pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
     let started = Instant::now();
     let dir = opts.out.join(&s.name);
-    let mut report = Report {
+    let mut report = empty_report(s, &dir);
+    fresh_dir(&dir)?;
+    let daemon_port = free_udp_port()?;
+    let vicon_port = free_udp_port()?;
+    let daemon_addr: SocketAddr = format!("127.0.0.1:{daemon_port}").parse()?;
+    let steps = timeline_steps(s);
+    let (proxy, due) =
+        LinkProxy::start(daemon_addr, cues_of(&steps)).context("starting the link relay")?;
+    let socket = operator_socket_path(&dir, &s.name);
+    let mut program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side(), &socket);
+    if s.file.sitl.signed {
+        let key = write_run_key(&dir)?;
+        program.link.signing_key = key.display().to_string();
+        program.sitl.signing_key = key.display().to_string();
+    }
+    let files = RunFiles::in_dir(&dir);
+    let program_path = write_config(s, &dir, &program)?;
+    let mut sitl = spawn_emulator(&opts.exe, &program_path, &program, &files)?;
+    let fly = spawn_daemon(&opts.exe, &program_path, &files)?;
+    let deadline = started + Duration::from_secs_f64(s.file.timeout_s);
+    let mut flight = Flight {
+        fly,
+        daemon_addr,
+        socket,
+        idle_clients: Vec::new(),
+        floods: Vec::new(),
+    };
+    let tl = flight.fly_steps(&steps, &due, deadline, &proxy);
+    flight.end_faults();
+    settle(&proxy, &tl, &mut report);
+    report.sim_s = proxy.observed().sim_t;
+    sitl.terminate(Duration::from_secs(5));
+    drop(proxy);
+    let log = measure::read_flight_log(&files.flight_csv);
+    judge(s, &program, &files, log.as_ref(), &tl, &mut report);
+    plot_flight(opts, log.as_ref(), &dir, &mut report);
+    report.wall_s = started.elapsed().as_secs_f64();
+    report.files = files_in(&dir)?;
+    std::fs::write(dir.join("verdict.txt"), report.describe())?;
+    Ok(report)
+}
+
+/// The report before anything was flown.
+fn empty_report(s: &Scenario, dir: &Path) -> Report {
+    Report {
         name: s.name.clone(),
         file: s.path.clone(),
         controller: s.controller.describe(),
         outcome: None,
         checks: Vec::new(),
         measured: Default::default(),
-        out_dir: dir.clone(),
+        out_dir: dir.to_path_buf(),
         files: Vec::new(),
         wall_s: 0.0,
         sim_s: 0.0,
         notes: Vec::new(),
-    };
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("emptying {}", dir.display()))?;
     }
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let daemon_port = free_udp_port()?;
-    let vicon_port = free_udp_port()?;
-    let daemon_addr: SocketAddr = format!("127.0.0.1:{daemon_port}").parse()?;
-    // The flight's timeline: injections and operator steps, due on the emulator's clock.
+}
+
+/// `dir`, emptied (or created).
+fn fresh_dir(dir: &Path) -> crate::Result<()> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("emptying {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(())
+}
+
+/// The flight's timeline: injections and operator steps, due on the emulator's clock, in time
+/// order.
+fn timeline_steps(s: &Scenario) -> Vec<(f64, Step)> {
     let mut steps: Vec<(f64, Step)> = s
         .file
         .inject
@@ -430,135 +483,204 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
         )
         .collect();
     steps.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let cues = steps
+    steps
+}
+
+/// The relay's cues for the timeline, one per step (its index is the cue's id).
+fn cues_of(steps: &[(f64, Step)]) -> Vec<Cue> {
+    steps
         .iter()
         .enumerate()
         .map(|(id, (at_s, st))| Cue {
             when: Due::At(*at_s),
             id,
-            link: match st {
-                Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
-                Step::Inject(FaultKind::CutLink) => Some(LinkMode::Cut),
-                Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
-                Step::Inject(FaultKind::GlitchState) => Some(LinkMode::GlitchState),
-                Step::Inject(FaultKind::Replay) => Some(LinkMode::Replay),
-                Step::Inject(FaultKind::Forge) => Some(LinkMode::Forge),
-                Step::Inject(FaultKind::Spoof) => Some(LinkMode::SpoofSystem),
-                Step::Inject(FaultKind::GcsFlood | FaultKind::IdleClients) => None,
-                // Cut at the exact time, so the kill that follows acts then too.
-                Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
-                Step::Operator(..) => None,
-            },
+            link: link_mode_of(st),
             // An operator step lands on its tick: the relay holds the clock until it is sent.
             hold: matches!(st, Step::Operator(..)),
         })
-        .collect();
-    let (proxy, due) = LinkProxy::start(daemon_addr, cues).context("starting the link relay")?;
-    let socket = operator_socket_path(&dir, &s.name);
-    let mut program = program_for_run(s, daemon_port, vicon_port, proxy.sitl_side(), &socket);
-    if s.file.sitl.signed {
-        let key = write_run_key(&dir)?;
-        program.link.signing_key = key.display().to_string();
-        program.sitl.signing_key = key.display().to_string();
+        .collect()
+}
+
+/// What the relay does to the link at a step (`None`: the runner acts, the link is left).
+fn link_mode_of(st: &Step) -> Option<LinkMode> {
+    match st {
+        Step::Inject(FaultKind::DropState) => Some(LinkMode::DropState),
+        Step::Inject(FaultKind::CutLink) => Some(LinkMode::Cut),
+        Step::Inject(FaultKind::RestoreLink) => Some(LinkMode::Pass),
+        Step::Inject(FaultKind::GlitchState) => Some(LinkMode::GlitchState),
+        Step::Inject(FaultKind::Replay) => Some(LinkMode::Replay),
+        Step::Inject(FaultKind::Forge) => Some(LinkMode::Forge),
+        Step::Inject(FaultKind::Spoof) => Some(LinkMode::SpoofSystem),
+        Step::Inject(FaultKind::GcsFlood | FaultKind::IdleClients) => None,
+        // Cut at the exact time, so the kill that follows acts then too.
+        Step::Inject(FaultKind::KillDaemon) => Some(LinkMode::Cut),
+        Step::Operator(..) => None,
     }
-    // Operator clients that connect and say nothing (IdleClients), held to the end.
-    let mut idle_clients = Vec::new();
-    let mut floods = Vec::new();
-    let program_path = write_config(s, &dir, &program)?;
-    let (flight_csv, truth_csv) = (dir.join("flight.csv"), dir.join("truth.csv"));
-    let (fly_out, sitl_out) = (dir.join("fly.log"), dir.join("sitl.log"));
-    let path = |p: &Path| p.display().to_string();
-    let mut sitl_args = vec![
+}
+
+/// The files one run writes in its folder.
+struct RunFiles {
+    flight_csv: PathBuf,
+    truth_csv: PathBuf,
+    fly_out: PathBuf,
+    sitl_out: PathBuf,
+}
+
+impl RunFiles {
+    fn in_dir(dir: &Path) -> Self {
+        RunFiles {
+            flight_csv: dir.join("flight.csv"),
+            truth_csv: dir.join("truth.csv"),
+            fly_out: dir.join("fly.log"),
+            sitl_out: dir.join("sitl.log"),
+        }
+    }
+}
+
+fn path_arg(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// `quadpilot sitl` on the run's config, writing the truth log.
+fn spawn_emulator(
+    exe: &Path,
+    program_path: &Path,
+    program: &ProgramFile,
+    files: &RunFiles,
+) -> crate::Result<Proc> {
+    let mut args = vec![
         "sitl".to_string(),
         "--config".into(),
-        path(&program_path),
+        path_arg(program_path),
         "--vehicle".into(),
-        path(&program_path.with_file_name("quadrotor.toml")),
+        path_arg(&program_path.with_file_name("quadrotor.toml")),
         "--truth-log".into(),
-        path(&truth_csv),
+        path_arg(&files.truth_csv),
     ];
     if program.sitl.vicon.rate_hz <= 0.0 {
-        sitl_args.extend(["--vicon".to_string(), "off".to_string()]);
+        args.extend(["--vicon".to_string(), "off".to_string()]);
     }
-    let mut sitl = Proc::spawn(&opts.exe, &sitl_args, &sitl_out)?;
-    let fly_args = vec![
+    Proc::spawn(exe, &args, &files.sitl_out)
+}
+
+/// `quadpilot fly` on the run's config, writing the flight log.
+fn spawn_daemon(exe: &Path, program_path: &Path, files: &RunFiles) -> crate::Result<Proc> {
+    let args = vec![
         "fly".to_string(),
         "--config".into(),
-        path(&program_path),
+        path_arg(program_path),
         "--flight-log".into(),
-        path(&flight_csv),
+        path_arg(&files.flight_csv),
     ];
-    let mut fly = Proc::spawn(&opts.exe, &fly_args, &fly_out)?;
-    let deadline = started + Duration::from_secs_f64(s.file.timeout_s);
+    Proc::spawn(exe, &args, &files.fly_out)
+}
 
-    // The flight: act on each step as the relay reports it due.
-    let mut tl = Timeline {
-        fired: steps
-            .iter()
-            .map(|(at, st)| (st.name(), *at, None, None))
-            .collect(),
-        killed: false,
-        timed_out: false,
-        exit: None,
-    };
-    loop {
-        if let Some(st) = fly.exited() {
-            tl.exit = Some(st);
-            break;
-        }
-        if Instant::now() > deadline {
-            tl.timed_out = true;
-            tl.exit = fly.kill();
-            break;
-        }
-        let Ok((id, sim_t)) = due.recv_timeout(Duration::from_millis(5)) else {
-            continue;
+/// The flight under way: the daemon, and what the runner's own faults hold.
+struct Flight {
+    fly: Proc,
+    daemon_addr: SocketAddr,
+    socket: PathBuf,
+    /// Operator clients that connect and say nothing (IdleClients), held to the end.
+    idle_clients: Vec<std::os::unix::net::UnixStream>,
+    floods: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Flight {
+    /// Act on each step as the relay reports it due, until the daemon exits, is killed or the
+    /// run's deadline passes.
+    fn fly_steps(
+        &mut self,
+        steps: &[(f64, Step)],
+        due: &std::sync::mpsc::Receiver<(usize, f64)>,
+        deadline: Instant,
+        proxy: &LinkProxy,
+    ) -> Timeline {
+        let mut tl = Timeline {
+            fired: steps
+                .iter()
+                .map(|(at, st)| (st.name(), *at, None, None))
+                .collect(),
+            killed: false,
+            timed_out: false,
+            exit: None,
         };
-        tl.fired[id].2 = Some(sim_t);
-        match &steps[id].1 {
-            Step::Inject(FaultKind::KillDaemon) => {
-                tl.exit = fly.kill();
+        loop {
+            if let Some(st) = self.fly.exited() {
+                tl.exit = Some(st);
+                break;
+            }
+            if Instant::now() > deadline {
+                tl.timed_out = true;
+                tl.exit = self.fly.kill();
+                break;
+            }
+            let Ok((id, sim_t)) = due.recv_timeout(Duration::from_millis(5)) else {
+                continue;
+            };
+            let (Some((_, step)), Some(fired)) = (steps.get(id), tl.fired.get_mut(id)) else {
+                continue;
+            };
+            fired.2 = Some(sim_t);
+            if let Step::Inject(FaultKind::KillDaemon) = step {
+                tl.exit = self.fly.kill();
                 tl.killed = true;
                 break;
             }
+            self.act(step, fired, proxy);
+        }
+        tl
+    }
+
+    /// Carry out one due step (all but the daemon's kill); what it came to goes in `fired`.
+    fn act(&mut self, step: &Step, fired: &mut Fired, proxy: &LinkProxy) {
+        match step {
             Step::Inject(FaultKind::Spoof) => {
                 // The proxy sent the other system's half; the other port's half is ours.
-                if let Err(e) = spoof_from_another_port(daemon_addr) {
-                    tl.fired[id].3 = Some(format!("{e:#}"));
+                if let Err(e) = spoof_from_another_port(self.daemon_addr) {
+                    fired.3 = Some(format!("{e:#}"));
                 }
             }
-            Step::Inject(FaultKind::GcsFlood) => floods.push(gcs_flood(daemon_addr)),
+            Step::Inject(FaultKind::GcsFlood) => self.floods.push(gcs_flood(self.daemon_addr)),
             Step::Inject(FaultKind::IdleClients) => {
                 for _ in 0..8 {
-                    match std::os::unix::net::UnixStream::connect(&socket) {
-                        Ok(c) => idle_clients.push(c),
-                        Err(e) => tl.fired[id].3 = Some(format!("operator socket: {e}")),
+                    match std::os::unix::net::UnixStream::connect(&self.socket) {
+                        Ok(c) => self.idle_clients.push(c),
+                        Err(e) => fired.3 = Some(format!("operator socket: {e}")),
                     }
                 }
             }
             Step::Inject(_) => {}
             // The reason names the step as errors in the file do, for the flight log.
             Step::Operator(k, c) => {
-                let sent =
-                    send_operator_command(&socket, c, Some(&format!("scenario operator[{k}]")));
+                let sent = send_operator_command(
+                    &self.socket,
+                    c,
+                    Some(&format!("scenario operator[{k}]")),
+                );
                 proxy.release();
                 match sent {
-                    Ok(r) => tl.fired[id].3 = Some(r),
+                    Ok(r) => fired.3 = Some(r),
                     Err(e) => {
-                        tl.fired[id].2 = None;
-                        tl.fired[id].3 = Some(format!("{e:#}"));
+                        fired.2 = None;
+                        fired.3 = Some(format!("{e:#}"));
                     }
                 }
             }
         }
     }
 
-    drop(idle_clients);
-    for f in floods {
-        let _ = f.join();
+    /// The idle clients let go and the floods finished.
+    fn end_faults(&mut self) {
+        self.idle_clients.clear();
+        for f in self.floods.drain(..) {
+            let _ = f.join();
+        }
     }
-    // The daemon is gone: wait for the autopilot to be down and disarmed (its own failsafe
-    // may still be landing), then let the truth log record a few steps on the ground.
+}
+
+/// The daemon is gone: wait for the autopilot to be down and disarmed (its own failsafe may
+/// still be landing), then let the truth log record a few steps on the ground.
+fn settle(proxy: &LinkProxy, tl: &Timeline, report: &mut Report) {
     let settle_end = Instant::now() + SETTLE_LIMIT;
     loop {
         let o = proxy.observed();
@@ -581,85 +703,35 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
             std::thread::sleep(Duration::from_millis(10));
         }
     }
-    report.sim_s = proxy.observed().sim_t;
-    sitl.terminate(Duration::from_secs(5));
-    drop(proxy);
+}
 
-    // The verdict.
-    let daemon_out = std::fs::read_to_string(&fly_out).unwrap_or_default();
-    let truth = Truth::parse(&std::fs::read_to_string(&truth_csv).unwrap_or_default());
-    let log = measure::read_flight_log(&flight_csv);
-    let measured = measure::measure(
-        &daemon_out,
-        log.as_ref(),
-        &truth,
-        program.fly.stabilize_height_m,
-    );
+/// The verdict: the logs measured, the outcome and every expectation checked.
+fn judge(
+    s: &Scenario,
+    program: &ProgramFile,
+    files: &RunFiles,
+    log: Option<&crate::flightlog::Table>,
+    tl: &Timeline,
+    report: &mut Report,
+) {
+    let daemon_out = std::fs::read_to_string(&files.fly_out).unwrap_or_default();
+    let truth = Truth::parse(&std::fs::read_to_string(&files.truth_csv).unwrap_or_default());
+    let measured = measure::measure(&daemon_out, log, &truth, program.fly.stabilize_height_m);
     let armed = matches!(measured.get("armed_ever"), Some(measure::Value::Flag(true)));
-    let outcome = if tl.timed_out {
-        Outcome::TimedOut
-    } else if tl.killed {
-        Outcome::Killed
-    } else if tl.exit.is_some_and(|e| e.success()) {
-        Outcome::Clean
-    } else if armed {
-        Outcome::Failsafe
-    } else {
-        Outcome::Refused
-    };
+    let outcome = outcome_of(tl, armed);
     report.outcome = Some(outcome);
     let want = &s.file.expect;
-    report.checks.push(Check {
-        name: "outcome".into(),
-        pass: outcome == want.outcome,
-        detail: format!(
-            "{} (expected {}){}",
-            outcome.name(),
-            want.outcome.name(),
-            match outcome {
-                Outcome::TimedOut => format!(
-                    ": the run did not end within timeout_s = {} s",
-                    s.file.timeout_s
-                ),
-                _ => match last_line_with(&daemon_out, &["flight ended", "error:"]) {
-                    Some(l) if outcome != want.outcome => format!("; the daemon said: {l}"),
-                    _ => String::new(),
-                },
-            }
-        ),
-    });
+    report.checks.push(outcome_check(
+        outcome,
+        want.outcome,
+        s.file.timeout_s,
+        &daemon_out,
+    ));
     if let Some(r) = &want.reason {
-        let found = daemon_out.contains(r.as_str());
-        report.checks.push(Check {
-            name: "reason".into(),
-            pass: found,
-            detail: format!(
-                "{r:?} {} the daemon's output{}",
-                if found { "in" } else { "NOT in" },
-                match last_line_with(&daemon_out, &["flight ended", "error:"]) {
-                    Some(l) if !found => format!(" (it said: {l})"),
-                    _ => String::new(),
-                }
-            ),
-        });
+        report.checks.push(reason_check(r, &daemon_out));
     }
     for e in &want.events {
-        let found = log
-            .as_ref()
-            .map(|l| !l.events_containing(e).is_empty())
-            .unwrap_or(false);
-        report.checks.push(Check {
-            name: "event".into(),
-            pass: found,
-            detail: format!(
-                "{e:?} {}",
-                match (&log, found) {
-                    (_, true) => "in the flight log's events",
-                    (Some(_), false) => "NOT in the flight log's events",
-                    (None, false) => "NOT found: there is no flight log",
-                }
-            ),
-        });
+        report.checks.push(event_check(e, log));
     }
     for (what, at, done, reply) in &tl.fired {
         report.checks.push(Check {
@@ -682,7 +754,88 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
             .push(measure::check_threshold(name, th, &measured));
     }
     report.measured = measured;
+}
 
+/// How the flight ended, from the timeline and whether the vehicle ever armed.
+fn outcome_of(tl: &Timeline, armed: bool) -> Outcome {
+    if tl.timed_out {
+        Outcome::TimedOut
+    } else if tl.killed {
+        Outcome::Killed
+    } else if tl.exit.is_some_and(|e| e.success()) {
+        Outcome::Clean
+    } else if armed {
+        Outcome::Failsafe
+    } else {
+        Outcome::Refused
+    }
+}
+
+/// The outcome against the expected one, with the daemon's last word when they differ.
+fn outcome_check(outcome: Outcome, want: Outcome, timeout_s: f64, daemon_out: &str) -> Check {
+    Check {
+        name: "outcome".into(),
+        pass: outcome == want,
+        detail: format!(
+            "{} (expected {}){}",
+            outcome.name(),
+            want.name(),
+            match outcome {
+                Outcome::TimedOut =>
+                    format!(": the run did not end within timeout_s = {} s", timeout_s),
+                _ => match last_line_with(daemon_out, &["flight ended", "error:"]) {
+                    Some(l) if outcome != want => format!("; the daemon said: {l}"),
+                    _ => String::new(),
+                },
+            }
+        ),
+    }
+}
+
+/// The expected reason in the daemon's output.
+fn reason_check(r: &str, daemon_out: &str) -> Check {
+    let found = daemon_out.contains(r);
+    Check {
+        name: "reason".into(),
+        pass: found,
+        detail: format!(
+            "{r:?} {} the daemon's output{}",
+            if found { "in" } else { "NOT in" },
+            match last_line_with(daemon_out, &["flight ended", "error:"]) {
+                Some(l) if !found => format!(" (it said: {l})"),
+                _ => String::new(),
+            }
+        ),
+    }
+}
+
+/// An expected event in the flight log.
+fn event_check(e: &str, log: Option<&crate::flightlog::Table>) -> Check {
+    let found = log
+        .map(|l| !l.events_containing(e).is_empty())
+        .unwrap_or(false);
+    Check {
+        name: "event".into(),
+        pass: found,
+        detail: format!(
+            "{e:?} {}",
+            match (log, found) {
+                (_, true) => "in the flight log's events",
+                (Some(_), false) => "NOT in the flight log's events",
+                (None, false) => "NOT found: there is no flight log",
+            }
+        ),
+    }
+}
+
+/// The flight log drawn to `flight.png` (with the `plot` feature), or a note why not.
+#[cfg_attr(not(feature = "plot"), allow(unused_variables))]
+fn plot_flight(
+    opts: &RunOptions,
+    log: Option<&crate::flightlog::Table>,
+    dir: &Path,
+    report: &mut Report,
+) {
     #[cfg(not(feature = "plot"))]
     if opts.plot {
         report
@@ -691,7 +844,7 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
     }
     #[cfg(feature = "plot")]
     if opts.plot {
-        match &log {
+        match log {
             Some(l) if !l.ticks.is_empty() => {
                 let png = dir.join("flight.png");
                 if let Err(e) =
@@ -705,16 +858,17 @@ pub fn run(s: &Scenario, opts: &RunOptions) -> crate::Result<Report> {
                 .push("no flight log ticks, so no plot (nothing flew)".into()),
         }
     }
-    report.wall_s = started.elapsed().as_secs_f64();
-    let mut files: Vec<String> = std::fs::read_dir(&dir)?
+}
+
+/// The run folder's files, with the verdict about to be written, sorted.
+fn files_in(dir: &Path) -> crate::Result<Vec<String>> {
+    let mut files: Vec<String> = std::fs::read_dir(dir)?
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .collect();
     files.push("verdict.txt".into());
     files.sort();
-    report.files = files;
-    std::fs::write(dir.join("verdict.txt"), report.describe())?;
-    Ok(report)
+    Ok(files)
 }
 
 /// A step of the flight's timeline.
