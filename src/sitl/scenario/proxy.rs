@@ -11,7 +11,7 @@
 //! lockstep flight that runs 30 times faster than the wall clock still gets its faults on
 //! time, and a test can cut the link mid-climb.
 
-use crate::link::codec::{decode_one, Step};
+use crate::link::codec::{decode_one, Frame, Step};
 use crate::link::mavlink_map::parse_heartbeat;
 use mavlink::dialects::common::MavMessage;
 use std::net::{SocketAddr, UdpSocket};
@@ -175,7 +175,7 @@ fn observe(o: &mut Observed, m: &MavMessage) {
 
 /// What [`LinkMode::Replay`], [`LinkMode::Forge`] and [`LinkMode::SpoofSystem`] add to the
 /// downlink, given the autopilot's first HEARTBEAT as sent (`bytes`) and as read.
-fn inject(mode: u8, bytes: &[u8], first: &crate::link::codec::Frame, out: &mut Vec<u8>) {
+fn inject(mode: u8, bytes: &[u8], first: &Frame, out: &mut Vec<u8>) {
     use crate::link::codec::Encoder;
     use crate::link::signing::{LinkKey, Signer};
     let Some(claimed) = (match &first.msg {
@@ -217,7 +217,7 @@ impl LinkProxy {
     /// act, and are reported, in the order given (give timed ones in time order).
     pub fn start(
         daemon: SocketAddr,
-        mut cues: Vec<Cue>,
+        cues: Vec<Cue>,
     ) -> std::io::Result<(LinkProxy, Receiver<(usize, f64)>)> {
         let (due_tx, due_rx): (Sender<(usize, f64)>, _) = channel();
         let (release_tx, release_rx) = channel::<()>();
@@ -233,131 +233,27 @@ impl LinkProxy {
         let observed = Arc::new(Mutex::new(Observed::default()));
         // The emulator's address, learned from its first datagram (it binds port 0).
         let sitl_addr: Arc<Mutex<Option<SocketAddr>>> = Arc::new(Mutex::new(None));
-        // The autopilot's first HEARTBEAT, as sent (for Replay) and as read (for Forge).
-        let mut first_heartbeat: Option<(Vec<u8>, crate::link::codec::Frame)> = None;
-
-        let down = {
-            let (a, b) = (to_sitl.clone(), to_daemon.clone());
-            let (mode, stop, observed, sitl_addr) = (
-                mode.clone(),
-                stop.clone(),
-                observed.clone(),
-                sitl_addr.clone(),
-            );
-            std::thread::Builder::new()
-                .name("scenario-link-down".into())
-                .spawn(move || {
-                    let mut buf = vec![0u8; 65536];
-                    let mut out = Vec::with_capacity(4096);
-                    while !stop.load(Ordering::Relaxed) {
-                        let Ok((n, from)) = a.recv_from(&mut buf) else {
-                            continue;
-                        };
-                        if let Ok(mut s) = sitl_addr.lock() {
-                            s.get_or_insert(from);
-                        }
-                        let mut m = mode.load(Ordering::Relaxed);
-                        out.clear();
-                        let mut at = 0;
-                        while at < n {
-                            match decode_one(&buf[at..n]) {
-                                Step::Frame(f, used) => {
-                                    let o = match observed.lock() {
-                                        Ok(mut o) => {
-                                            observe(&mut o, &f.msg);
-                                            *o
-                                        }
-                                        Err(_) => Observed::default(),
-                                    };
-                                    let mut held = 0;
-                                    cues.retain(|c| {
-                                        if !c.when.met(&o) {
-                                            return true;
-                                        }
-                                        if let Some(l) = c.link {
-                                            mode.store(l as u8, Ordering::Relaxed);
-                                            m = l as u8;
-                                        }
-                                        held += usize::from(c.hold);
-                                        let _ = due_tx.send((c.id, o.sim_t));
-                                        false
-                                    });
-                                    for _ in 0..held {
-                                        let _ = release_rx.recv_timeout(HOLD_LIMIT);
-                                    }
-                                    if first_heartbeat.is_none()
-                                        && matches!(f.msg, MavMessage::HEARTBEAT(_))
-                                    {
-                                        first_heartbeat =
-                                            Some((buf[at..at + used].to_vec(), (*f).clone()));
-                                    }
-                                    if let (4..=6, Some((bytes, hb))) = (m, &first_heartbeat) {
-                                        inject(m, bytes, hb, &mut out);
-                                        mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
-                                        m = LinkMode::Pass as u8;
-                                    }
-                                    let glitched = match (m, &f.msg) {
-                                        (3, MavMessage::ODOMETRY(o)) => {
-                                            let mut o = o.clone();
-                                            o.x += GLITCH_M;
-                                            Some(MavMessage::ODOMETRY(o))
-                                        }
-                                        (3, MavMessage::LOCAL_POSITION_NED(p)) => {
-                                            let mut p = p.clone();
-                                            p.x += GLITCH_M;
-                                            Some(MavMessage::LOCAL_POSITION_NED(p))
-                                        }
-                                        _ => None,
-                                    };
-                                    let forward = match m {
-                                        0 | 3..=6 => true,
-                                        1 => !is_state(&f.msg),
-                                        _ => false,
-                                    };
-                                    if let Some(g) = glitched {
-                                        let _ = mavlink::write_versioned_msg(
-                                            &mut out,
-                                            mavlink::MavlinkVersion::V2,
-                                            f.header,
-                                            &g,
-                                        );
-                                        mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
-                                        m = LinkMode::Pass as u8;
-                                    } else if forward {
-                                        out.extend_from_slice(&buf[at..at + used]);
-                                    }
-                                    at += used;
-                                }
-                                Step::Bad(_, used) => at += used.max(1),
-                                Step::NeedMore { .. } => break,
-                            }
-                        }
-                        if !out.is_empty() {
-                            let _ = b.send_to(&out, daemon);
-                        }
-                    }
-                })?
+        let downlink = Downlink {
+            from_sitl: to_sitl.clone(),
+            to_daemon: to_daemon.clone(),
+            daemon,
+            mode: mode.clone(),
+            stop: stop.clone(),
+            observed: observed.clone(),
+            sitl_addr: sitl_addr.clone(),
+            cues,
+            due: due_tx,
+            release: release_rx,
+            first_heartbeat: None,
         };
+        let down = std::thread::Builder::new()
+            .name("scenario-link-down".into())
+            .spawn(move || downlink.run())?;
         let up = {
-            let (a, b) = (to_sitl, to_daemon);
             let stop = stop.clone();
             std::thread::Builder::new()
                 .name("scenario-link-up".into())
-                .spawn(move || {
-                    let mut buf = vec![0u8; 65536];
-                    while !stop.load(Ordering::Relaxed) {
-                        let Ok(n) = b.recv(&mut buf) else {
-                            continue;
-                        };
-                        if mode.load(Ordering::Relaxed) == LinkMode::Cut as u8 {
-                            continue;
-                        }
-                        let to = sitl_addr.lock().ok().and_then(|s| *s);
-                        if let Some(to) = to {
-                            let _ = a.send_to(&buf[..n], to);
-                        }
-                    }
-                })?
+                .spawn(move || uplink(&to_sitl, &to_daemon, &mode, &stop, &sitl_addr))?
         };
         Ok((
             LinkProxy {
@@ -383,6 +279,159 @@ impl LinkProxy {
 
     pub fn observed(&self) -> Observed {
         self.observed.lock().map(|o| *o).unwrap_or_default()
+    }
+}
+
+/// The daemon's frames to the emulator (at the address it first sent from), unless the link
+/// is cut.
+fn uplink(
+    to_sitl: &UdpSocket,
+    from_daemon: &UdpSocket,
+    mode: &AtomicU8,
+    stop: &AtomicBool,
+    sitl_addr: &Mutex<Option<SocketAddr>>,
+) {
+    let mut buf = vec![0u8; 65536];
+    while !stop.load(Ordering::Relaxed) {
+        let Ok(n) = from_daemon.recv(&mut buf) else {
+            continue;
+        };
+        if mode.load(Ordering::Relaxed) == LinkMode::Cut as u8 {
+            continue;
+        }
+        let to = sitl_addr.lock().ok().and_then(|s| *s);
+        if let (Some(to), Some(data)) = (to, buf.get(..n)) {
+            let _ = to_sitl.send_to(data, to);
+        }
+    }
+}
+
+/// The downlink thread: the autopilot's frames read, watched, cued on and passed to the daemon
+/// as the link's mode says.
+struct Downlink {
+    from_sitl: Arc<UdpSocket>,
+    to_daemon: Arc<UdpSocket>,
+    daemon: SocketAddr,
+    mode: Arc<AtomicU8>,
+    stop: Arc<AtomicBool>,
+    observed: Arc<Mutex<Observed>>,
+    sitl_addr: Arc<Mutex<Option<SocketAddr>>>,
+    /// The cues not yet due.
+    cues: Vec<Cue>,
+    due: Sender<(usize, f64)>,
+    release: Receiver<()>,
+    /// The autopilot's first HEARTBEAT, as sent (for Replay) and as read (for Forge).
+    first_heartbeat: Option<(Vec<u8>, Frame)>,
+}
+
+impl Downlink {
+    fn run(mut self) {
+        let mut buf = vec![0u8; 65536];
+        let mut out = Vec::with_capacity(4096);
+        while !self.stop.load(Ordering::Relaxed) {
+            let Ok((n, from)) = self.from_sitl.recv_from(&mut buf) else {
+                continue;
+            };
+            if let Ok(mut s) = self.sitl_addr.lock() {
+                s.get_or_insert(from);
+            }
+            out.clear();
+            self.relay(buf.get(..n).unwrap_or_default(), &mut out);
+            if !out.is_empty() {
+                let _ = self.to_daemon.send_to(&out, self.daemon);
+            }
+        }
+    }
+
+    /// One datagram's frames, each handled in turn; what goes on to the daemon into `out`.
+    fn relay(&mut self, data: &[u8], out: &mut Vec<u8>) {
+        let mut m = self.mode.load(Ordering::Relaxed);
+        let mut at = 0;
+        while let Some(rest) = data.get(at..).filter(|r| !r.is_empty()) {
+            match decode_one(rest) {
+                Step::Frame(f, used) => {
+                    let bytes = rest.get(..used).unwrap_or(rest);
+                    m = self.on_frame(&f, bytes, m, out);
+                    at += used;
+                }
+                Step::Bad(_, used) => at += used.max(1),
+                Step::NeedMore { .. } => break,
+            }
+        }
+    }
+
+    /// One frame (`bytes` as sent) under link mode `m`: observed, the cues it makes due fired,
+    /// then passed on, dropped, glitched or followed by injected frames. Returns the mode the
+    /// next frame meets.
+    fn on_frame(&mut self, f: &Frame, bytes: &[u8], mut m: u8, out: &mut Vec<u8>) -> u8 {
+        let o = match self.observed.lock() {
+            Ok(mut o) => {
+                observe(&mut o, &f.msg);
+                *o
+            }
+            Err(_) => Observed::default(),
+        };
+        m = self.fire_due(&o, m);
+        if self.first_heartbeat.is_none() && matches!(f.msg, MavMessage::HEARTBEAT(_)) {
+            self.first_heartbeat = Some((bytes.to_vec(), f.clone()));
+        }
+        if let (4..=6, Some((sent, hb))) = (m, &self.first_heartbeat) {
+            inject(m, sent, hb, out);
+            self.mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
+            m = LinkMode::Pass as u8;
+        }
+        let forward = match m {
+            0 | 3..=6 => true,
+            1 => !is_state(&f.msg),
+            _ => false,
+        };
+        if let Some(g) = glitched(m, &f.msg) {
+            let _ = mavlink::write_versioned_msg(out, mavlink::MavlinkVersion::V2, f.header, &g);
+            self.mode.store(LinkMode::Pass as u8, Ordering::Relaxed);
+            m = LinkMode::Pass as u8;
+        } else if forward {
+            out.extend_from_slice(bytes);
+        }
+        m
+    }
+
+    /// Fire the cues `o` makes due, in order: their link change made, the caller told; then
+    /// wait for the caller's release of each held one. Returns the link mode after them.
+    fn fire_due(&mut self, o: &Observed, mut m: u8) -> u8 {
+        let mut held = 0;
+        self.cues.retain(|c| {
+            if !c.when.met(o) {
+                return true;
+            }
+            if let Some(l) = c.link {
+                self.mode.store(l as u8, Ordering::Relaxed);
+                m = l as u8;
+            }
+            held += usize::from(c.hold);
+            let _ = self.due.send((c.id, o.sim_t));
+            false
+        });
+        for _ in 0..held {
+            let _ = self.release.recv_timeout(HOLD_LIMIT);
+        }
+        m
+    }
+}
+
+/// A position sample moved [`GLITCH_M`] in x, under [`LinkMode::GlitchState`] (mode 3).
+fn glitched(m: u8, msg: &MavMessage) -> Option<MavMessage> {
+    match (m, msg) {
+        (3, MavMessage::ODOMETRY(o)) => {
+            let mut o = o.clone();
+            o.x += GLITCH_M;
+            Some(MavMessage::ODOMETRY(o))
+        }
+        (3, MavMessage::LOCAL_POSITION_NED(p)) => {
+            let mut p = p.clone();
+            p.x += GLITCH_M;
+            Some(MavMessage::LOCAL_POSITION_NED(p))
+        }
+        _ => None,
     }
 }
 
