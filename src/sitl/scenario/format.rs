@@ -7,8 +7,8 @@
 //! the scenario file, the dotted key and what is allowed. sitl/README.md documents each key.
 
 use crate::config::{join_key, Checker, ConfigError, ProgramFile, Validate};
-use crate::operator::command::Command;
 use crate::link::mavlink_map::AutopilotKind;
+use crate::operator::command::Command;
 use crate::sitl::ClockMode;
 use crate::tasks::TaskKind;
 use serde::Deserialize;
@@ -402,6 +402,29 @@ fn default_timeout_s() -> f64 {
 
 impl Validate for ScenarioFile {
     fn validate(&self, c: &mut Checker, prefix: &str) {
+        self.validate_top(c, prefix);
+        self.validate_vehicle(c, prefix);
+        self.validate_flight(c, prefix);
+        for (i, inj) in self.inject.iter().enumerate() {
+            c.range(
+                &format!("{}[{i}]", join_key(prefix, "inject")),
+                "at_s",
+                inj.at_s,
+                0.0,
+                3600.0,
+            );
+        }
+        for (i, o) in self.operator.iter().enumerate() {
+            validate_operator_step(o, c, &format!("{}[{i}]", join_key(prefix, "operator")));
+        }
+        self.validate_expect(c, prefix);
+        self.validate_thresholds(c, prefix);
+    }
+}
+
+impl ScenarioFile {
+    /// `description`, `timeout_s` and who flies (`controller`, `policy`).
+    fn validate_top(&self, c: &mut Checker, prefix: &str) {
         if self.description.trim().is_empty() {
             c.fail(prefix, "description", "must say what the flight proves");
         }
@@ -422,6 +445,10 @@ impl Validate for ScenarioFile {
                 ),
             ),
         }
+    }
+
+    /// `[vehicle]`.
+    fn validate_vehicle(&self, c: &mut Checker, prefix: &str) {
         let v = join_key(prefix, "vehicle");
         if self.vehicle.file.trim().is_empty() {
             c.fail(&v, "file", "must name a vehicle file");
@@ -434,6 +461,10 @@ impl Validate for ScenarioFile {
             -360.0,
             360.0,
         );
+    }
+
+    /// `[flight]`: its length, laps, and that something ends it.
+    fn validate_flight(&self, c: &mut Checker, prefix: &str) {
         let f = join_key(prefix, "flight");
         c.range(&f, "duration_s", self.flight.duration_s, 0.0, 3600.0);
         c.range_u(&f, "racing_laps", self.flight.racing_laps as u64, 0, 100);
@@ -461,60 +492,10 @@ impl Validate for ScenarioFile {
                 c.fail(&f, "racing_laps", "only counts with the racing task");
             }
         }
-        for (i, inj) in self.inject.iter().enumerate() {
-            c.range(
-                &format!("{}[{i}]", join_key(prefix, "inject")),
-                "at_s",
-                inj.at_s,
-                0.0,
-                3600.0,
-            );
-        }
-        for (i, o) in self.operator.iter().enumerate() {
-            let p = format!("{}[{i}]", join_key(prefix, "operator"));
-            c.range(&p, "at_s", o.at_s, 0.0, 3600.0);
-            let (needs, has): (Option<&str>, [(&str, bool); 4]) = (
-                match o.command {
-                    OperatorVerb::Task => Some("task"),
-                    OperatorVerb::Race => Some("gate"),
-                    OperatorVerb::Vel => Some("velocity_mps"),
-                    OperatorVerb::Height => Some("height_m"),
-                    _ => None,
-                },
-                [
-                    ("task", o.task.is_some()),
-                    ("velocity_mps", o.velocity_mps.is_some()),
-                    ("height_m", o.height_m.is_some()),
-                    ("gate", o.gate.is_some()),
-                ],
-            );
-            for (key, present) in has {
-                if Some(key) == needs && !present {
-                    c.fail(&p, key, format!("command {:?} needs {key}", o.command));
-                }
-                if Some(key) != needs && present {
-                    c.fail(
-                        &p,
-                        key,
-                        format!(
-                            "not used by command {:?} (task goes with \"task\", velocity_mps \
-                             with \"vel\", height_m with \"height\", gate with \"race\")",
-                            o.command
-                        ),
-                    );
-                }
-            }
-            if let Some(v) = o.velocity_mps {
-                c.range_all(&p, "velocity_mps", &v, -20.0, 20.0);
-            }
-            if let Some(h) = o.height_m {
-                c.range(&p, "height_m", h, 0.3, 50.0);
-            }
-            if let Some(g) = o.gate {
-                // The track's own gate count is the daemon's to check (its answer says it).
-                c.range_u(&p, "gate", u64::from(g), 1, 1000);
-            }
-        }
+    }
+
+    /// `[expect]`.
+    fn validate_expect(&self, c: &mut Checker, prefix: &str) {
         let e = join_key(prefix, "expect");
         if self.expect.outcome == Outcome::Killed
             && !self.inject.iter().any(|i| i.fault == FaultKind::KillDaemon)
@@ -528,6 +509,10 @@ impl Validate for ScenarioFile {
         if self.expect.reason.as_deref().is_some_and(|r| r.is_empty()) {
             c.fail(&e, "reason", "must not be empty (leave it out instead)");
         }
+    }
+
+    /// `[thresholds]`: each set bound a number range.
+    fn validate_thresholds(&self, c: &mut Checker, prefix: &str) {
         let t = join_key(prefix, "thresholds");
         for (name, th) in self.thresholds.set() {
             if let Threshold::Number(b) = th {
@@ -545,6 +530,52 @@ impl Validate for ScenarioFile {
                 }
             }
         }
+    }
+}
+
+/// One `[[operator]]` step at `p`: its time, the one field its command needs, the values' ranges.
+fn validate_operator_step(o: &OperatorStep, c: &mut Checker, p: &str) {
+    c.range(p, "at_s", o.at_s, 0.0, 3600.0);
+    let (needs, has): (Option<&str>, [(&str, bool); 4]) = (
+        match o.command {
+            OperatorVerb::Task => Some("task"),
+            OperatorVerb::Race => Some("gate"),
+            OperatorVerb::Vel => Some("velocity_mps"),
+            OperatorVerb::Height => Some("height_m"),
+            _ => None,
+        },
+        [
+            ("task", o.task.is_some()),
+            ("velocity_mps", o.velocity_mps.is_some()),
+            ("height_m", o.height_m.is_some()),
+            ("gate", o.gate.is_some()),
+        ],
+    );
+    for (key, present) in has {
+        if Some(key) == needs && !present {
+            c.fail(p, key, format!("command {:?} needs {key}", o.command));
+        }
+        if Some(key) != needs && present {
+            c.fail(
+                p,
+                key,
+                format!(
+                    "not used by command {:?} (task goes with \"task\", velocity_mps \
+                     with \"vel\", height_m with \"height\", gate with \"race\")",
+                    o.command
+                ),
+            );
+        }
+    }
+    if let Some(v) = o.velocity_mps {
+        c.range_all(p, "velocity_mps", &v, -20.0, 20.0);
+    }
+    if let Some(h) = o.height_m {
+        c.range(p, "height_m", h, 0.3, 50.0);
+    }
+    if let Some(g) = o.gate {
+        // The track's own gate count is the daemon's to check (its answer says it).
+        c.range_u(p, "gate", u64::from(g), 1, 1000);
     }
 }
 
