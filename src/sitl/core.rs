@@ -394,8 +394,9 @@ impl SitlCore {
             if *release > self.t + 1e-9 {
                 break;
             }
-            let (_, sp) = self.uplink.pop_front().expect("checked non-empty");
-            self.autopilot.on_setpoint(self.t, &sp);
+            if let Some((_, sp)) = self.uplink.pop_front() {
+                self.autopilot.on_setpoint(self.t, &sp);
+            }
         }
         let est = self.est;
         let cmd = self.autopilot.control(self.t, self.dt, &est);
@@ -536,8 +537,9 @@ impl SitlCore {
             if *release > t + 1e-9 {
                 break;
             }
-            let (_, m) = self.downlink.pop_front().expect("checked non-empty");
-            self.send_down(m, out);
+            if let Some((_, m)) = self.downlink.pop_front() {
+                self.send_down(m, out);
+            }
         }
         if lockstep {
             // The step's clock: never lost or delayed, so a lockstep client can always count.

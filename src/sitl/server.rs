@@ -6,7 +6,7 @@
 use super::core::{Intake, Outbox, SitlCore};
 use super::settings::ClockMode;
 use super::signing::{EmulatorSigning, SetupOutcome};
-use crate::link::codec::{decode_datagram_signed, DecodeError, Encoder};
+use crate::link::codec::{decode_datagram_signed, DecodeError, Encoder, Frame};
 use crate::link::signing::key_id;
 use mavlink::dialects::common::MavMessage;
 use std::net::SocketAddr;
@@ -46,9 +46,9 @@ impl Server {
         let vicon_socket = match vicon_target {
             Some(t) => {
                 let any: SocketAddr = if t.is_ipv4() {
-                    "0.0.0.0:0".parse().expect("literal")
+                    (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
                 } else {
-                    "[::]:0".parse().expect("literal")
+                    (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
                 };
                 Some((UdpSocket::bind(any).await?, t))
             }
@@ -182,20 +182,14 @@ impl Server {
 
     /// Run until a stop signal or the duration limit.
     pub async fn run(mut self) -> std::io::Result<SitlCore> {
-        let dt = self.core.dt;
-        let lockstep = self.core.cfg.clock == ClockMode::Lockstep;
-        let idle_timeout = Duration::from_secs_f64(self.core.cfg.lockstep_idle_timeout_s);
-        let hb_period = Duration::from_secs_f64(1.0 / self.core.cfg.rates.heartbeat_hz);
-        let mut tick = tokio::time::interval(Duration::from_secs_f64(dt));
-        tick.set_missed_tick_behavior(if lockstep {
+        let mut pacing = Pacing::new(&self.core);
+        let mut tick = tokio::time::interval(Duration::from_secs_f64(self.core.dt));
+        tick.set_missed_tick_behavior(if pacing.lockstep {
             tokio::time::MissedTickBehavior::Delay
         } else {
             tokio::time::MissedTickBehavior::Burst
         });
         let mut out = Outbox::default();
-        let mut last_setpoint_wall: Option<Instant> = None;
-        let mut last_status_wall = Instant::now() - hb_period;
-        let mut last_hb_steps = u64::MAX;
         let mut stop = Box::pin(shutdown_signal());
         loop {
             if self.done() {
@@ -212,70 +206,12 @@ impl Server {
                             continue;
                         }
                     };
-                    let mut frames = Vec::new();
-                    let mut bad = 0u64;
-                    let mut refused = Vec::new();
-                    let signer = self.signing.signer().cloned();
-                    decode_datagram_signed(&self.rx[..n], signer.as_deref(), |f| frames.push(f), |e| {
-                        if let DecodeError::Refused { verdict, .. } = e {
-                            refused.push((verdict, e));
-                            return;
-                        }
-                        bad += 1;
-                        tracing::debug!("bad frame from {from}: {e}");
-                    });
-                    for (v, e) in refused {
-                        if self.signing.refused.count(v) {
-                            tracing::warn!(
-                                unsigned = self.signing.refused.unsigned,
-                                bad_signature = self.signing.refused.bad_signature,
-                                replayed = self.signing.refused.replayed,
-                                "from {from}: {e}"
-                            );
-                        }
-                    }
-                    if bad > 0 {
-                        self.core.stats.bad_frames += bad;
-                        if self.core.stats.bad_frames == bad || self.core.stats.bad_frames.is_multiple_of(100) {
-                            tracing::warn!(total = self.core.stats.bad_frames, "bad MAVLink frames from {from}");
-                        }
-                    }
-                    if !frames.is_empty() {
-                        self.learn(from);
-                    }
-                    for f in &frames {
-                        if let MavMessage::SETUP_SIGNING(m) = &f.msg {
-                            self.setup_signing(m, from);
-                            self.core.drain_responses(&mut out);
-                            continue;
-                        }
-                        let intake = self.core.intake(f);
-                        self.core.drain_responses(&mut out);
-                        if intake == Intake::Setpoint {
-                            last_setpoint_wall = Some(Instant::now());
-                            if lockstep && !self.done() {
-                                self.core.step(&mut out);
-                            }
-                        }
-                    }
+                    self.on_datagram(n, from, &mut out, &mut pacing);
                     self.flush(&mut out).await;
                     self.log_events();
                 }
                 _ = tick.tick() => {
-                    let idle = last_setpoint_wall
-                        .map(|w| w.elapsed() >= idle_timeout)
-                        .unwrap_or(false);
-                    if !lockstep || idle {
-                        self.core.step(&mut out);
-                    }
-                    // Heartbeats on the wall clock when simulated time did not send one.
-                    if lockstep && last_status_wall.elapsed() >= hb_period {
-                        if self.core.steps == last_hb_steps || last_setpoint_wall.is_none() || idle {
-                            self.core.wall_status(&mut out);
-                        }
-                        last_hb_steps = self.core.steps;
-                        last_status_wall = Instant::now();
-                    }
+                    self.on_tick(&mut out, &mut pacing);
                     self.flush(&mut out).await;
                     self.log_events();
                     if self.core.steps.is_multiple_of(50) {
@@ -300,6 +236,124 @@ impl Server {
         }
         self.core.flush_log()?;
         Ok(self.core)
+    }
+
+    /// The `n` bytes received from `from`: each frame taken in; in lockstep a setpoint steps
+    /// the simulation.
+    fn on_datagram(&mut self, n: usize, from: SocketAddr, out: &mut Outbox, pacing: &mut Pacing) {
+        let frames = self.decode(n, from);
+        if !frames.is_empty() {
+            self.learn(from);
+        }
+        for f in &frames {
+            if let MavMessage::SETUP_SIGNING(m) = &f.msg {
+                self.setup_signing(m, from);
+                self.core.drain_responses(out);
+                continue;
+            }
+            let intake = self.core.intake(f);
+            self.core.drain_responses(out);
+            if intake == Intake::Setpoint {
+                pacing.last_setpoint_wall = Some(Instant::now());
+                if pacing.lockstep && !self.done() {
+                    self.core.step(out);
+                }
+            }
+        }
+    }
+
+    /// The frames of the `n` bytes received from `from`; those refused for their signature
+    /// and those that do not decode are counted and logged.
+    fn decode(&mut self, n: usize, from: SocketAddr) -> Vec<Frame> {
+        let mut frames = Vec::new();
+        let mut bad = 0u64;
+        let mut refused = Vec::new();
+        let signer = self.signing.signer().cloned();
+        let data = self.rx.get(..n).unwrap_or_default();
+        decode_datagram_signed(
+            data,
+            signer.as_deref(),
+            |f| frames.push(f),
+            |e| {
+                if let DecodeError::Refused { verdict, .. } = e {
+                    refused.push((verdict, e));
+                    return;
+                }
+                bad += 1;
+                tracing::debug!("bad frame from {from}: {e}");
+            },
+        );
+        for (v, e) in refused {
+            if self.signing.refused.count(v) {
+                tracing::warn!(
+                    unsigned = self.signing.refused.unsigned,
+                    bad_signature = self.signing.refused.bad_signature,
+                    replayed = self.signing.refused.replayed,
+                    "from {from}: {e}"
+                );
+            }
+        }
+        if bad > 0 {
+            self.core.stats.bad_frames += bad;
+            if self.core.stats.bad_frames == bad || self.core.stats.bad_frames.is_multiple_of(100) {
+                tracing::warn!(
+                    total = self.core.stats.bad_frames,
+                    "bad MAVLink frames from {from}"
+                );
+            }
+        }
+        frames
+    }
+
+    /// A wall-clock tick: in real time (or in lockstep once setpoints stopped) the simulation
+    /// steps; in lockstep heartbeats go out on the wall clock when simulated time sent none.
+    fn on_tick(&mut self, out: &mut Outbox, pacing: &mut Pacing) {
+        let idle = pacing
+            .last_setpoint_wall
+            .map(|w| w.elapsed() >= pacing.idle_timeout)
+            .unwrap_or(false);
+        if !pacing.lockstep || idle {
+            self.core.step(out);
+        }
+        // Heartbeats on the wall clock when simulated time did not send one.
+        if pacing.lockstep && pacing.last_status_wall.elapsed() >= pacing.hb_period {
+            if self.core.steps == pacing.last_hb_steps
+                || pacing.last_setpoint_wall.is_none()
+                || idle
+            {
+                self.core.wall_status(out);
+            }
+            pacing.last_hb_steps = self.core.steps;
+            pacing.last_status_wall = Instant::now();
+        }
+    }
+}
+
+/// What the wall clock decides in the emulator's loop: whether setpoints still come (lockstep
+/// runs on in real time when they stop) and when heartbeats last went out.
+struct Pacing {
+    lockstep: bool,
+    /// Setpoints stopped this long ago: the simulation runs on in real time.
+    idle_timeout: Duration,
+    hb_period: Duration,
+    last_setpoint_wall: Option<Instant>,
+    last_status_wall: Instant,
+    /// The step count at the last wall-clock heartbeat check.
+    last_hb_steps: u64,
+}
+
+impl Pacing {
+    fn new(core: &SitlCore) -> Self {
+        let hb_period = Duration::from_secs_f64(1.0 / core.cfg.rates.heartbeat_hz);
+        let now = Instant::now();
+        Pacing {
+            lockstep: core.cfg.clock == ClockMode::Lockstep,
+            idle_timeout: Duration::from_secs_f64(core.cfg.lockstep_idle_timeout_s),
+            hb_period,
+            last_setpoint_wall: None,
+            last_status_wall: now.checked_sub(hb_period).unwrap_or(now),
+            last_hb_steps: u64::MAX,
+        }
     }
 }
 
