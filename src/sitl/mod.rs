@@ -279,6 +279,33 @@ pub fn run(args: Args) -> crate::Result<()> {
         return scenario::run_cli(a);
     }
     let (cfg, vehicle_file) = resolve_config(&args)?;
+    let (bind, peers, vicon_target) = addresses(&cfg)?;
+    let signing = emulator_signing(&cfg, &args)?;
+    let core = emulator_core(&cfg, &vehicle_file)?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let server =
+            server::Server::bind(core, bind, peers, vicon_target, args.duration_s, signing).await?;
+        print_banner(&server, &cfg, vicon_target)?;
+        let core = server.run().await?;
+        tracing::info!(
+            t = core.t,
+            steps = core.steps,
+            frames_in = core.stats.frames_in,
+            bad_frames = core.stats.bad_frames,
+            dropped_up = core.stats.dropped_uplink,
+            dropped_down = core.stats.dropped_downlink,
+            "sitl stopped"
+        );
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
+/// The emulator's MAVLink address, its configured peers and the Vicon stream's target (none
+/// when the stream is off).
+fn addresses(cfg: &SitlConfig) -> crate::Result<(SocketAddr, Vec<SocketAddr>, Option<SocketAddr>)> {
     let bind: SocketAddr = cfg.bind.parse().context("sitl.bind")?;
     let peers: Vec<SocketAddr> = cfg
         .peers
@@ -291,6 +318,11 @@ pub fn run(args: Args) -> crate::Result<()> {
     } else {
         None
     };
+    Ok((bind, peers, vicon_target))
+}
+
+/// MAVLink 2 signing as the configured stack does it, with `sitl.signing_key` if set.
+fn emulator_signing(cfg: &SitlConfig, args: &Args) -> crate::Result<signing::EmulatorSigning> {
     let key = if cfg.signing_key.is_empty() {
         None
     } else {
@@ -305,90 +337,86 @@ pub fn run(args: Args) -> crate::Result<()> {
             args.signing_clock_behind_s
         );
     }
-    let signing = signing::EmulatorSigning::new(cfg.profile, key)
-        .with_clock_behind(args.signing_clock_behind_s);
-    let mut core = core::SitlCore::new(cfg.clone(), &vehicle_file);
+    Ok(signing::EmulatorSigning::new(cfg.profile, key)
+        .with_clock_behind(args.signing_clock_behind_s))
+}
+
+/// The emulated vehicle and autopilot, writing the truth log where one is asked for.
+fn emulator_core(cfg: &SitlConfig, vehicle_file: &QuadrotorFile) -> crate::Result<core::SitlCore> {
+    let mut core = core::SitlCore::new(cfg.clone(), vehicle_file);
     if let Some(path) = &cfg.log_path {
         let f = std::fs::File::create(path)
             .with_context(|| format!("creating truth log {}", path.display()))?;
         core.set_log(Box::new(std::io::BufWriter::new(f)))?;
     }
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    rt.block_on(async move {
-        let server =
-            server::Server::bind(core, bind, peers, vicon_target, args.duration_s, signing).await?;
-        let addr = server.local_addr()?;
-        let mut o = std::io::stdout().lock();
-        let c = &server.core;
+    Ok(core)
+}
+
+/// What the emulator is, on standard output: profile and clock, addresses, the vehicle, its
+/// faults, parameters set and signing.
+fn print_banner(
+    server: &server::Server,
+    cfg: &SitlConfig,
+    vicon_target: Option<SocketAddr>,
+) -> crate::Result<()> {
+    let addr = server.local_addr()?;
+    let mut o = std::io::stdout().lock();
+    let c = &server.core;
+    writeln!(
+        o,
+        "quadpilot sitl: profile {}, clock {}, control period {:.3} s, step {:.3} s, seed {}",
+        cfg.profile.name(),
+        cfg.clock.name(),
+        c.control_dt,
+        c.dt,
+        cfg.seed
+    )?;
+    let peers: Vec<String> = server.peers().iter().map(|p| p.to_string()).collect();
+    writeln!(
+        o,
+        "mavlink udp {addr} -> {} (and every address that sends to it)",
+        if peers.is_empty() {
+            "-".to_string()
+        } else {
+            peers.join(" ")
+        }
+    )?;
+    match vicon_target {
+        Some(t) => writeln!(
+            o,
+            "vicon udp -> {t} (object {:?}, {} Hz, world {})",
+            cfg.vicon.object,
+            cfg.vicon.rate_hz,
+            cfg.vicon.world.name()
+        )?,
+        None => writeln!(o, "vicon off")?,
+    }
+    writeln!(
+        o,
+        "emulated vehicle: mass {:.3} kg, max thrust {:.2} N, faults: {}",
+        c.vehicle.params().mass,
+        c.vehicle.thrust_max(),
+        describe_faults(&cfg.faults)
+    )?;
+    if cfg.profile == AutopilotKind::Ardupilot && !cfg.ardupilot.thrust_is_thrust() {
         writeln!(
             o,
-            "quadpilot sitl: profile {}, clock {}, control period {:.3} s, step {:.3} s, seed {}",
-            cfg.profile.name(),
-            cfg.clock.name(),
-            c.control_dt,
-            c.dt,
-            cfg.seed
+            "GUID_OPTIONS bit 3 unset: thrust is a climb rate, 0.5 holds altitude"
         )?;
-        let peers: Vec<String> = server.peers().iter().map(|p| p.to_string()).collect();
-        writeln!(
-            o,
-            "mavlink udp {addr} -> {} (and every address that sends to it)",
-            if peers.is_empty() {
-                "-".to_string()
-            } else {
-                peers.join(" ")
-            }
-        )?;
-        match vicon_target {
-            Some(t) => writeln!(
-                o,
-                "vicon udp -> {t} (object {:?}, {} Hz, world {})",
-                cfg.vicon.object,
-                cfg.vicon.rate_hz,
-                cfg.vicon.world.name()
-            )?,
-            None => writeln!(o, "vicon off")?,
-        }
-        writeln!(
-            o,
-            "emulated vehicle: mass {:.3} kg, max thrust {:.2} N, faults: {}",
-            c.vehicle.params().mass,
-            c.vehicle.thrust_max(),
-            describe_faults(&cfg.faults)
-        )?;
-        if cfg.profile == AutopilotKind::Ardupilot && !cfg.ardupilot.thrust_is_thrust() {
-            writeln!(
-                o,
-                "GUID_OPTIONS bit 3 unset: thrust is a climb rate, 0.5 holds altitude"
-            )?;
-        }
-        writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
-        if !cfg.param_overrides.is_empty() {
-            let set: Vec<String> = cfg
-                .param_overrides
-                .iter()
-                .map(|(n, x)| format!("{n}={x}"))
-                .collect();
-            writeln!(o, "parameters set: {}", set.join(" "))?;
-        }
-        match server.signing_key_id() {
-            Some(id) => writeln!(o, "mavlink signing on (key {id}): unsigned frames refused")?,
-            None => writeln!(o, "mavlink signing off (a SETUP_SIGNING can set a key)")?,
-        }
-        o.flush()?;
-        drop(o);
-        let core = server.run().await?;
-        tracing::info!(
-            t = core.t,
-            steps = core.steps,
-            frames_in = core.stats.frames_in,
-            bad_frames = core.stats.bad_frames,
-            dropped_up = core.stats.dropped_uplink,
-            dropped_down = core.stats.dropped_downlink,
-            "sitl stopped"
-        );
-        Ok::<(), anyhow::Error>(())
-    })
+    }
+    writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
+    if !cfg.param_overrides.is_empty() {
+        let set: Vec<String> = cfg
+            .param_overrides
+            .iter()
+            .map(|(n, x)| format!("{n}={x}"))
+            .collect();
+        writeln!(o, "parameters set: {}", set.join(" "))?;
+    }
+    match server.signing_key_id() {
+        Some(id) => writeln!(o, "mavlink signing on (key {id}): unsigned frames refused")?,
+        None => writeln!(o, "mavlink signing off (a SETUP_SIGNING can set a key)")?,
+    }
+    o.flush()?;
+    Ok(())
 }
