@@ -443,3 +443,26 @@ impl Drop for LinkProxy {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{LOCAL_POSITION_NED_DATA, SYSTEM_TIME_DATA};
+
+    /// A glitch moves a position sample 1 km in x and nothing else; outside GlitchState
+    /// nothing is glitched.
+    #[test]
+    fn a_glitch_moves_only_position_samples() {
+        let p = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            x: 1.0,
+            ..Default::default()
+        });
+        match glitched(LinkMode::GlitchState as u8, &p) {
+            Some(MavMessage::LOCAL_POSITION_NED(g)) => assert_eq!(g.x, 1.0 + GLITCH_M),
+            other => panic!("{other:?}"),
+        }
+        assert!(glitched(LinkMode::Pass as u8, &p).is_none());
+        let t = MavMessage::SYSTEM_TIME(SYSTEM_TIME_DATA::default());
+        assert!(glitched(LinkMode::GlitchState as u8, &t).is_none());
+    }
+}

@@ -1003,4 +1003,70 @@ mod tests {
         let p = operator_socket_path(&deep, "hover");
         assert!(p.as_os_str().len() <= MAX_SOCKET_PATH && p.starts_with(std::env::temp_dir()));
     }
+
+    fn timeline(timed_out: bool, killed: bool, exit: Option<i32>) -> Timeline {
+        use std::os::unix::process::ExitStatusExt;
+        Timeline {
+            fired: Vec::new(),
+            killed,
+            timed_out,
+            exit: exit.map(ExitStatus::from_raw),
+        }
+    }
+
+    /// A run past its deadline is timed out whatever else happened; a kill is a kill; then the
+    /// daemon's exit status and whether it ever armed decide.
+    #[test]
+    fn the_outcome_follows_the_timeline() {
+        assert_eq!(
+            outcome_of(&timeline(true, true, Some(0)), true),
+            Outcome::TimedOut
+        );
+        assert_eq!(
+            outcome_of(&timeline(false, true, Some(0)), true),
+            Outcome::Killed
+        );
+        assert_eq!(
+            outcome_of(&timeline(false, false, Some(0)), false),
+            Outcome::Clean
+        );
+        // Exit code 1 (a raw wait status of 1 << 8).
+        assert_eq!(
+            outcome_of(&timeline(false, false, Some(256)), true),
+            Outcome::Failsafe
+        );
+        assert_eq!(
+            outcome_of(&timeline(false, false, Some(256)), false),
+            Outcome::Refused
+        );
+        assert_eq!(
+            outcome_of(&timeline(false, false, None), false),
+            Outcome::Refused
+        );
+    }
+
+    /// Only operator steps hold the relayed clock; a daemon kill cuts the link at its time; the
+    /// runner's own faults leave the link alone; each cue's id is its step's index.
+    #[test]
+    fn cues_follow_the_steps() {
+        let steps = vec![
+            (1.0, Step::Inject(FaultKind::KillDaemon)),
+            (2.0, Step::Operator(0, OperatorCommand::Land)),
+            (3.0, Step::Inject(FaultKind::GcsFlood)),
+            (4.0, Step::Inject(FaultKind::DropState)),
+        ];
+        let cues = cues_of(&steps);
+        let got: Vec<(usize, Option<LinkMode>, bool)> =
+            cues.iter().map(|c| (c.id, c.link, c.hold)).collect();
+        assert_eq!(
+            got,
+            vec![
+                (0, Some(LinkMode::Cut), false),
+                (1, None, true),
+                (2, None, false),
+                (3, Some(LinkMode::DropState), false),
+            ]
+        );
+        assert_eq!(cues[3].when, Due::At(4.0));
+    }
 }
