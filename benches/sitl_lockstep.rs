@@ -12,6 +12,7 @@ use quadpilot::physics::{Command, QuadrotorFile};
 use quadpilot::program::ProgramFile;
 use quadpilot::sitl::core::SitlCore;
 use quadpilot::sitl::server::Server;
+use quadpilot::sitl::signing::EmulatorSigning;
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 
@@ -77,12 +78,11 @@ fn lockstep(c: &mut Criterion) {
     let program = ProgramFile::load(&root.join("config/quadpilot.toml")).expect("config");
     let vehicle = QuadrotorFile::load(&root.join("config/quadrotor.toml")).expect("vehicle");
     let mut cfg = program.sitl;
-    let cfg_profile = cfg.profile;
     cfg.vicon.rate_hz = 0.0;
     cfg.lockstep_idle_timeout_s = 60.0;
+    let signing = EmulatorSigning::new(cfg.profile, None);
     let core = SitlCore::new(cfg, &vehicle);
     let hover = core.hover_throttle;
-    let signing = quadpilot::sitl::signing::EmulatorSigning::new(cfg_profile, None);
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_current_thread()
