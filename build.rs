@@ -13,16 +13,28 @@ fn main() {
     if let Some(rev) = rev {
         println!("cargo:rustc-env=QUADPILOT_GIT_REVISION={rev}");
     }
-    let git_dir = Command::new("git")
-        .args(["rev-parse", "--git-dir"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
-    if let Some(dir) = git_dir {
-        println!("cargo:rerun-if-changed={dir}/HEAD");
-        println!("cargo:rerun-if-changed={dir}/refs/heads");
-        println!("cargo:rerun-if-changed={dir}/logs/HEAD");
+    // HEAD is the checkout's own (a worktree has its own git dir); the branches are in the
+    // common dir. A path that does not exist would make cargo rerun this (and rebuild the
+    // crate) on every build.
+    let git = |arg: &str| {
+        Command::new("git")
+            .args(["rev-parse", arg])
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    if let (Some(dir), Some(common)) = (git("--git-dir"), git("--git-common-dir")) {
+        for path in [
+            format!("{dir}/HEAD"),
+            format!("{dir}/logs/HEAD"),
+            format!("{common}/refs/heads"),
+            format!("{common}/packed-refs"),
+        ] {
+            if std::path::Path::new(&path).exists() {
+                println!("cargo:rerun-if-changed={path}");
+            }
+        }
     }
     println!("cargo:rerun-if-changed=build.rs");
 }

@@ -18,6 +18,7 @@ pub mod physics;
 pub mod plot;
 pub mod policy;
 pub mod program;
+pub mod scenario;
 pub mod sim;
 pub mod sitl;
 pub mod tasks;

@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use quadpilot::plot;
 #[cfg(feature = "train")]
 use quadpilot::train;
-use quadpilot::{eval, fly, operator, sim, sitl};
+use quadpilot::{eval, fly, operator, scenario, sim, sitl};
 
 /// Fly quadrotors with one learned multi-task controller: train it, evaluate it, emulate the
 /// flight controller, and fly it on real hardware over MAVLink.
@@ -47,7 +47,7 @@ enum Command {
     /// Offboard controller daemon: state in, policy, SET_ATTITUDE_TARGET out.
     Fly(fly::Args),
     /// Emulated flight controller (PX4 or ArduPilot) over MAVLink, flying the shared physics.
-    Sitl(sitl::Args),
+    Sitl(SitlCli),
     /// Train a multi-task policy with PPO.
     #[cfg(feature = "train")]
     Train(train::Args),
@@ -75,6 +75,24 @@ enum Command {
     Plot(Absent),
     /// A short open-loop simulated flight printed as a table.
     Sim(sim::Args),
+}
+
+/// `quadpilot sitl`: the emulator's flags, or `run` and scenarios.
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct SitlCli {
+    #[command(subcommand)]
+    command: Option<SitlCommand>,
+    #[command(flatten)]
+    emulator: sitl::Args,
+}
+
+/// What `quadpilot sitl` does besides emulating.
+#[derive(Debug, Subcommand)]
+enum SitlCommand {
+    /// Fly regression scenarios (sitl/scenarios/*.toml) with the daemon and the emulator as
+    /// real processes, and print a verdict per threshold.
+    Run(scenario::RunArgs),
 }
 
 /// The arguments of a subcommand this build leaves out: taken as they come, so the user hears
@@ -117,7 +135,11 @@ fn main() {
     };
     let result = match command {
         Command::Fly(a) => quadpilot::program::fly(a),
-        Command::Sitl(a) => sitl::run(a),
+        Command::Sitl(SitlCli {
+            command: Some(SitlCommand::Run(a)),
+            ..
+        }) => scenario::run_cli(a),
+        Command::Sitl(a) => quadpilot::program::sitl(a.emulator),
         #[cfg(feature = "train")]
         Command::Train(a) => train::run(a),
         #[cfg(feature = "train")]

@@ -112,6 +112,12 @@ pub fn fly(args: crate::fly::Args) -> crate::Result<()> {
     crate::fly::run(args, loaded)
 }
 
+/// `quadpilot sitl` (the emulator) with the program file's `[sitl]` section.
+pub fn sitl(args: crate::sitl::Args) -> crate::Result<()> {
+    let program = ProgramFile::load_resolved(&program_path(args.config.as_deref()))?;
+    crate::sitl::run(args, program.sitl)
+}
+
 /// `quadpilot ctl`: to `--socket`, else to the program file's `[operator] socket`.
 pub fn ctl(args: crate::operator::Args) -> crate::Result<()> {
     let socket = match &args.socket {

@@ -12,7 +12,7 @@
 mod fly_rig;
 
 use fly_rig::*;
-use quadpilot::sitl::scenario::proxy::{Cue, Due, LinkMode};
+use quadpilot::scenario::proxy::{Cue, Due, LinkMode};
 use std::time::Duration;
 
 const LIMIT: Duration = Duration::from_secs(60);

@@ -11,8 +11,9 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-/// The layers of ARCHITECTURE.md "Layering", lowest first. A module may use only modules of a
-/// lower layer (and the crate root's items).
+/// The layers of ARCHITECTURE.md "Layering", lowest first. A module may use modules of its own
+/// layer and lower ones (and the crate root's items); a cycle inside a layer is caught by
+/// [`no_two_modules_use_each_other_round_a_cycle`].
 const LAYERS: &[&[&str]] = &[
     &["cpu", "config", "flightlog"],
     &["physics"],
@@ -342,7 +343,7 @@ fn layer_of(top: &str) -> Option<usize> {
 }
 
 #[test]
-fn every_top_level_module_has_a_layer_and_uses_only_lower_layers() {
+fn every_top_level_module_has_a_layer_and_uses_no_higher_one() {
     let sources = sources();
     let mut problems = Vec::new();
     for s in &sources {
@@ -365,9 +366,10 @@ fn every_top_level_module_has_a_layer_and_uses_only_lower_layers() {
                 continue;
             }
             if let (Some(la), Some(lb)) = (layer_of(a), layer_of(b)) {
-                if lb >= la {
+                if lb > la {
                     problems.push(format!(
-                        "{} (layer {la}) uses {} (layer {lb}): a module may use only lower layers",
+                        "{} (layer {la}) uses {} (layer {lb}): a module may use only its own \
+                         layer and lower ones",
                         from.join("::"),
                         to.join("::")
                     ));

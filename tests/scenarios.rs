@@ -6,7 +6,7 @@
 //! Output goes to `target/tmp/scenarios/NAME/` (flight log, plot, truth log, process output,
 //! the run's config and its verdict), kept after the run for a look.
 
-use quadpilot::sitl::scenario::{self, RunOptions};
+use quadpilot::scenario::{self, RunOptions};
 use std::path::PathBuf;
 use std::time::Instant;
 

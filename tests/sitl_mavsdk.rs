@@ -21,7 +21,7 @@ fn mavsdk_arms_flies_offboard_and_lands_the_emulated_px4() {
     }
     // MAVSDK listens (udpin) on a port of its own; the emulator streams to it from the start,
     // as PX4 SITL streams to 14540.
-    let port = quadpilot::sitl::scenario::runner::free_udp_port().expect("a free UDP port");
+    let port = quadpilot::scenario::runner::free_udp_port().expect("a free UDP port");
     let peer = format!("127.0.0.1:{port}");
     let sitl = harness::Sitl::start("mavsdk", &["--realtime", "--peer", &peer]);
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/mavsdk_offboard.py");

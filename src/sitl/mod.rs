@@ -23,7 +23,7 @@
 //! - [`vehicle`]: physics plus ground contact, crash detection and airframe faults.
 //! - [`core`]: one deterministic step: setpoints in, physics, telemetry and truth log out.
 //! - [`server`]: sockets and the clock.
-//! - [`scenario`]: `quadpilot sitl run`, the regression flights of `sitl/scenarios/`.
+//! (`quadpilot sitl run`, the regression flights of `sitl/scenarios/`, is [`crate::scenario`].)
 //!
 //! Clock. `lockstep`: simulated time advances exactly one control period (`action.
 //! control_rate_hz` of `quadrotor.toml`, 20 ms) per SET_ATTITUDE_TARGET received — a lost one
@@ -51,7 +51,6 @@ pub mod core;
 pub mod fc_control;
 pub mod messages;
 pub mod params;
-pub mod scenario;
 pub mod server;
 mod settings;
 pub mod signing;
@@ -66,18 +65,15 @@ pub use settings::{
 use crate::config::{Checker, Validate};
 use crate::link::mavlink_map::AutopilotKind;
 use crate::physics::QuadrotorFile;
-use crate::program::ProgramFile;
 use anyhow::Context;
 use std::io::Write;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-/// Command-line arguments of `quadpilot sitl`: the emulator's flags, or `run` and scenarios.
+/// Command-line arguments of `quadpilot sitl` (the emulator; `sitl run` is
+/// [`crate::scenario`]'s).
 #[derive(Debug, Clone, clap::Args)]
-#[command(args_conflicts_with_subcommands = true)]
 pub struct Args {
-    #[command(subcommand)]
-    pub command: Option<SitlCommand>,
     /// Program file ([sitl] section; default: quadpilot.toml of the config directory).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -136,14 +132,6 @@ pub struct Args {
     pub signing_clock_behind_s: f64,
 }
 
-/// What `quadpilot sitl` does besides emulating.
-#[derive(Debug, Clone, clap::Subcommand)]
-pub enum SitlCommand {
-    /// Fly regression scenarios (sitl/scenarios/*.toml) with the daemon and the emulator as
-    /// real processes, and print a verdict per threshold.
-    Run(scenario::RunArgs),
-}
-
 fn parse_profile(s: &str) -> Result<AutopilotKind, String> {
     s.parse()
 }
@@ -156,27 +144,19 @@ fn parse_loss_action(s: &str) -> Result<LossAction, String> {
     }
 }
 
-/// The [sitl] configuration after the command line's overrides, validated.
-pub fn resolve_config(args: &Args) -> crate::Result<(SitlConfig, QuadrotorFile)> {
-    let dir = crate::config::default_config_dir();
-    let program_path = args
-        .config
-        .clone()
-        .unwrap_or_else(|| dir.join("quadpilot.toml"));
-    let program = ProgramFile::load(&program_path)?;
+/// The [sitl] configuration (`program`: the program file's, paths resolved against its folder
+/// by [`crate::program::sitl`]) after the command line's overrides (paths relative to the
+/// working directory), validated; and the vehicle file.
+pub fn resolve_config(
+    args: &Args,
+    program: SitlConfig,
+) -> crate::Result<(SitlConfig, QuadrotorFile)> {
     let vehicle_path = args
         .vehicle
         .clone()
-        .unwrap_or_else(|| dir.join("quadrotor.toml"));
+        .unwrap_or_else(|| crate::config::default_config_dir().join("quadrotor.toml"));
     let vehicle = QuadrotorFile::load(&vehicle_path)?;
-    let mut cfg = program.sitl;
-    // Paths in the file are relative to its folder; those on the command line to the
-    // working directory.
-    let folder = crate::config::folder_of(&program_path);
-    cfg.signing_key = crate::config::resolve_path(&folder, &cfg.signing_key);
-    if let Some(p) = &cfg.log_path {
-        cfg.log_path = Some(crate::config::resolve_path(&folder, &p.to_string_lossy()).into());
-    }
+    let mut cfg = program;
     if let Some(p) = args.profile {
         cfg.profile = p;
     }
@@ -275,11 +255,9 @@ fn describe_faults(f: &FaultConfig) -> String {
     }
 }
 
-pub fn run(args: Args) -> crate::Result<()> {
-    if let Some(SitlCommand::Run(a)) = args.command {
-        return scenario::run_cli(a);
-    }
-    let (cfg, vehicle_file) = resolve_config(&args)?;
+/// `quadpilot sitl`: the emulator with the program file's `[sitl]` section (`program`).
+pub fn run(args: Args, program: SitlConfig) -> crate::Result<()> {
+    let (cfg, vehicle_file) = resolve_config(&args, program)?;
     let (bind, peers, vicon_target) = addresses(&cfg)?;
     let signing = emulator_signing(&cfg, &args)?;
     let core = emulator_core(&cfg, &vehicle_file)?;

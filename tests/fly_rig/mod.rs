@@ -6,8 +6,8 @@
 #![allow(dead_code)]
 
 use quadpilot::flightlog::{self, Table};
-use quadpilot::sitl::scenario::measure::Truth;
-use quadpilot::sitl::scenario::proxy::{Cue, LinkProxy};
+use quadpilot::scenario::measure::Truth;
+use quadpilot::scenario::proxy::{Cue, LinkProxy};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -19,7 +19,7 @@ pub const BIN: &str = env!("CARGO_BIN_EXE_quadpilot");
 /// A free UDP port on loopback for a process under test (below the ephemeral range, never the
 /// same twice in this test binary).
 pub fn free_port() -> u16 {
-    quadpilot::sitl::scenario::runner::free_udp_port().expect("a free UDP port")
+    quadpilot::scenario::runner::free_udp_port().expect("a free UDP port")
 }
 
 /// A child process killed (SIGKILL) on drop unless it already exited.
