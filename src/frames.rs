@@ -41,6 +41,24 @@ pub fn frd_to_flu(v: &Vector3<f64>) -> Vector3<f64> {
     Vector3::new(v.x, -v.y, -v.z)
 }
 
+/// Body rates FRD -> FLU per axis where an axis may be absent (a setpoint's ignored axes):
+/// x kept, y and z negated, `None` stays `None`.
+pub fn frd_to_flu_axes(r: [Option<f64>; 3]) -> [Option<f64>; 3] {
+    [r[0], r[1].map(|v| -v), r[2].map(|v| -v)]
+}
+
+/// A body-frame vector in world coordinates, by the attitude `q` (body -> world): FRD -> NED
+/// with a MAVLink attitude, FLU -> ENU with the program's.
+pub fn body_to_world(q: &UnitQuaternion<f64>, v_body: &Vector3<f64>) -> Vector3<f64> {
+    q * v_body
+}
+
+/// A world vector in body coordinates, by the attitude `q` (body -> world): NED -> FRD with a
+/// MAVLink attitude, ENU -> FLU with the program's.
+pub fn world_to_body(q: &UnitQuaternion<f64>, v_world: &Vector3<f64>) -> Vector3<f64> {
+    q.inverse_transform_vector(v_world)
+}
+
 /// Rotation taking ENU coordinates to NED coordinates (pi about (1, 1, 0)/sqrt 2).
 fn q_ned_from_enu() -> UnitQuaternion<f64> {
     UnitQuaternion::new_unchecked(Quaternion::new(0.0, FRAC_1_SQRT_2, FRAC_1_SQRT_2, 0.0))
@@ -215,5 +233,48 @@ impl NedState {
             omega: frd_to_flu(&self.omega),
             acc: ned_to_enu(&self.acc),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rates_per_axis_flip_y_and_z_and_keep_absent_axes() {
+        assert_eq!(
+            frd_to_flu_axes([Some(0.5), Some(1.0), Some(-2.0)]),
+            [Some(0.5), Some(-1.0), Some(2.0)]
+        );
+        assert_eq!(
+            frd_to_flu_axes([None, Some(1.0), None]),
+            [None, Some(-1.0), None]
+        );
+        // The same flip as the whole-vector conversion.
+        let w = frd_to_flu(&Vector3::new(0.3, -0.2, 0.1));
+        assert_eq!(
+            frd_to_flu_axes([Some(0.3), Some(-0.2), Some(0.1)]),
+            [Some(w.x), Some(w.y), Some(w.z)]
+        );
+    }
+
+    #[test]
+    fn body_and_world_vectors_by_attitude() {
+        // Body FRD -> world NED, yawed 90 degrees right: forward is east, right is south.
+        let q = quat_from_euler_ned_frd(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let fwd = body_to_world(&q, &Vector3::new(1.0, 0.0, 0.0));
+        assert!(
+            (fwd - Vector3::new(0.0, 1.0, 0.0)).norm() < 1e-12,
+            "{fwd:?}"
+        );
+        let right = body_to_world(&q, &Vector3::new(0.0, 1.0, 0.0));
+        assert!(
+            (right - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-12,
+            "{right:?}"
+        );
+        let v = Vector3::new(0.5, -1.0, 2.0);
+        let q = quat_from_euler_ned_frd(0.1, -0.2, 0.3);
+        assert!((world_to_body(&q, &body_to_world(&q, &v)) - v).norm() < 1e-12);
+        assert!((world_to_body(&q, &v) - q.inverse() * v).norm() < 1e-12);
     }
 }
