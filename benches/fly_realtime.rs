@@ -18,7 +18,8 @@
 
 use mavlink::dialects::common::*;
 use quadpilot::link::codec::{decode_datagram, Encoder};
-use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+use quadpilot::link::mavlink::modes::{FlightMode, Px4Mode};
+use quadpilot::link::mavlink::{command, modes, state};
 use quadpilot::physics::{QuadState, QuadrotorFile};
 use quadpilot::policy::network::ActorNetwork;
 use quadpilot::policy::{export, PolicyMetadata, Provenance};
@@ -258,7 +259,7 @@ fn measure(rate_hz: f64, trigger: &str, prio: i64) -> Figures {
                                     st.armed = c.param1 == 1.0;
                                     st.up = false;
                                 }
-                                replies.push(mavlink_map::command_ack(
+                                replies.push(command::command_ack(
                                     c.command,
                                     MavResult::MAV_RESULT_ACCEPTED,
                                     f.header.system_id as u8,
@@ -325,8 +326,8 @@ fn measure(rate_hz: f64, trigger: &str, prio: i64) -> Figures {
                 // the stream's rate on these stamps.
                 let usec = start.elapsed().as_micros() as u64;
                 let mut msgs = vec![
-                    mavlink_map::highres_imu(&s, 9.81, usec),
-                    mavlink_map::odometry(&s, usec, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT),
+                    state::highres_imu(&s, 9.81, usec),
+                    state::odometry(&s, usec, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT),
                 ];
                 if Instant::now() - last_hb >= Duration::from_secs(1) {
                     last_hb = Instant::now();
@@ -335,10 +336,7 @@ fn measure(rate_hz: f64, trigger: &str, prio: i64) -> Figures {
                     } else {
                         FlightMode::Px4(Px4Mode::Posctl)
                     };
-                    msgs.insert(
-                        0,
-                        mavlink_map::heartbeat(mode, armed, MavState::MAV_STATE_ACTIVE),
-                    );
+                    msgs.insert(0, modes::heartbeat(mode, armed, MavState::MAV_STATE_ACTIVE));
                 }
                 buf.clear();
                 for m in &msgs {

@@ -14,7 +14,7 @@ use quadpilot::fly::hover_throttle::HoverThrottle;
 use quadpilot::fly::pilot::{CommandReport, Inputs, Phase, Pilot, PilotSetup};
 use quadpilot::fly::profile::{AutopilotStatus, Profile};
 use quadpilot::fly::safety::{SafetyConfig, SafetyGate};
-use quadpilot::link::mavlink_map::{FlightMode, Px4Mode};
+use quadpilot::link::mavlink::modes::{FlightMode, Px4Mode};
 use quadpilot::link::streams::Readiness;
 use quadpilot::link::thrust_curve::ThrustCurve;
 use quadpilot::physics::{QuadState, QuadrotorFile};

@@ -8,7 +8,8 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use mavlink::dialects::common::{MavMessage, MavResult};
 use quadpilot::config::ProgramFile;
 use quadpilot::link::codec::{decode_datagram, Encoder};
-use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+use quadpilot::link::mavlink::modes::{FlightMode, Px4Mode};
+use quadpilot::link::mavlink::{command, setpoint};
 use quadpilot::physics::{Command, QuadrotorFile};
 use quadpilot::sitl::core::SitlCore;
 use quadpilot::sitl::server::Server;
@@ -113,7 +114,7 @@ fn lockstep(c: &mut Criterion) {
         0.0,
     );
     let sp = |k: f64| {
-        mavlink_map::set_attitude_target_rates(
+        setpoint::set_attitude_target_rates(
             &Command {
                 thrust: curve.thrust(hover + k),
                 rates: [0.0; 3],
@@ -128,11 +129,11 @@ fn lockstep(c: &mut Criterion) {
     for _ in 0..60 {
         cl.step(&idle);
     }
-    let mode = mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1);
+    let mode = command::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1);
     assert_eq!(cl.command(&mode), MavResult::MAV_RESULT_ACCEPTED);
     cl.step(&idle);
     assert_eq!(
-        cl.command(&mavlink_map::arm_disarm(true, false, 1, 1)),
+        cl.command(&command::arm_disarm(true, false, 1, 1)),
         MavResult::MAV_RESULT_ACCEPTED
     );
     let fly = sp(0.005);

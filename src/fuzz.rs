@@ -10,7 +10,7 @@
 //! stays inside the limits it was parsed against.
 
 use crate::link::codec::{decode_datagram, Encoder, StreamDecoder};
-use crate::link::mavlink_map;
+use crate::link::mavlink::{command, modes, setpoint, state, status};
 use mavlink::dialects::common::MavMessage;
 
 /// The targets, by name (the `fuzz/` binaries and the corpus folders are named the same).
@@ -29,7 +29,7 @@ pub const TARGETS: &[(&str, fn(&[u8]))] = &[
 pub fn mavlink_frames(data: &[u8]) {
     let mut frames = Vec::new();
     decode_datagram(data, |f| frames.push(f), |e| drop(e.to_string()));
-    let mut asm = mavlink_map::StateAssembler::new(9.81);
+    let mut asm = state::StateAssembler::new(9.81);
     for f in &frames {
         map_message(&f.msg, &mut asm);
         // What was read is what is written: re-encoded, it decodes to the same message.
@@ -52,7 +52,7 @@ pub fn mavlink_stream(data: &[u8]) {
         .map(|&b| b as usize % (data.len() + 1))
         .unwrap_or(0);
     let mut d = StreamDecoder::new();
-    let mut asm = mavlink_map::StateAssembler::new(9.81);
+    let mut asm = state::StateAssembler::new(9.81);
     for part in [&data[..cut], &data[cut..]] {
         d.push(part);
         while let Some(r) = d.next_frame() {
@@ -75,39 +75,39 @@ pub fn mavlink_signed(data: &[u8]) {
 }
 
 /// Every mapping from a received message to the domain.
-fn map_message(m: &MavMessage, asm: &mut mavlink_map::StateAssembler) {
-    use crate::link::mavlink_map::AutopilotKind;
+fn map_message(m: &MavMessage, asm: &mut state::StateAssembler) {
+    use crate::link::mavlink::modes::AutopilotKind;
     let _ = asm.update(m);
     let _ = asm.state();
     let _ = crate::link::streams::sample_time_s(m);
     match m {
         MavMessage::HEARTBEAT(h) => {
-            let _ = mavlink_map::parse_heartbeat(h);
+            let _ = modes::parse_heartbeat(h);
             for k in [AutopilotKind::Px4, AutopilotKind::Ardupilot] {
                 let _ = k.decode_mode(h.custom_mode);
             }
         }
         MavMessage::SET_ATTITUDE_TARGET(t) => {
-            if let Ok(t) = mavlink_map::parse_set_attitude_target(t) {
+            if let Ok(t) = setpoint::parse_set_attitude_target(t) {
                 let curve = crate::link::thrust_curve::ThrustCurve::new(34.0, 0.3);
-                let _ = mavlink_map::command_from_target(&t, &curve);
+                let _ = setpoint::command_from_target(&t, &curve);
             }
         }
         MavMessage::ODOMETRY(o) => {
-            let _ = mavlink_map::state_from_odometry(o);
+            let _ = state::state_from_odometry(o);
         }
         MavMessage::STATUSTEXT(s) => {
-            let _ = mavlink_map::statustext_str(s);
+            let _ = status::statustext_str(s);
         }
         MavMessage::COMMAND_LONG(c) => {
             for k in [AutopilotKind::Px4, AutopilotKind::Ardupilot] {
-                let _ = mavlink_map::parse_set_mode_command(k, c);
+                let _ = command::parse_set_mode_command(k, c);
             }
         }
         #[allow(deprecated)]
         MavMessage::SET_MODE(s) => {
             for k in [AutopilotKind::Px4, AutopilotKind::Ardupilot] {
-                let _ = mavlink_map::parse_set_mode_message(k, s);
+                let _ = command::parse_set_mode_message(k, s);
             }
         }
         _ => {}

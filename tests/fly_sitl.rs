@@ -724,7 +724,8 @@ fn spoofed_frames_from_another_port_and_system_change_nothing() {
     // IN_PROGRESS and DENIED acks for what the daemon asks), and a ground station (system 255)
     // flooding HEARTBEATs at 500 Hz and sending the daemon a command.
     use mavlink::dialects::common::*;
-    use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+    use quadpilot::link::mavlink::modes;
+    use quadpilot::link::mavlink::modes::{FlightMode, Px4Mode};
     let f = Flight::new("spoofed");
     // In real time, so the attack runs through the whole flight (a lockstep one is over in
     // about a second).
@@ -740,7 +741,7 @@ fn spoofed_frames_from_another_port_and_system_change_nothing() {
             let gcs = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
             gcs.set_read_timeout(Some(Duration::from_millis(1)))
                 .unwrap();
-            let posctl = mavlink_map::heartbeat(
+            let posctl = modes::heartbeat(
                 FlightMode::Px4(Px4Mode::Posctl),
                 false,
                 MavState::MAV_STATE_STANDBY,
@@ -789,7 +790,7 @@ fn spoofed_frames_from_another_port_and_system_change_nothing() {
             let mut buf = [0u8; 512];
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
                 seq = seq.wrapping_add(1);
-                let hb = mavlink_map::onboard_heartbeat();
+                let hb = modes::onboard_heartbeat();
                 let _ = gcs.send_to(&frame(255, 190, seq, &hb), &daemon);
                 if seq % 25 == 0 && std::time::Instant::now() > spoof_from {
                     for m in &spoofs {
@@ -896,7 +897,8 @@ fn ctl_status(sock: &std::path::Path) -> serde_json::Value {
 fn status_and_log_agree_when_the_autopilot_takes_over() {
     // A ground station switches PX4 to AUTO.LAND mid-task: the daemon hands over, and `ctl
     // status` says authority autopilot with the reason, as the flight log does.
-    use quadpilot::link::mavlink_map::{self, FlightMode, Px4Mode};
+    use quadpilot::link::mavlink::command;
+    use quadpilot::link::mavlink::modes::{FlightMode, Px4Mode};
     let f = Flight::new("taken-over");
     f.set("fly.trigger", "\"clock\"")
         .set("fly.task_duration_s", "30.0");
@@ -912,7 +914,7 @@ fn status_and_log_agree_when_the_autopilot_takes_over() {
         std::thread::sleep(Duration::from_millis(200));
     }
     let gcs = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    let land = mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::AutoLand), 1, 1);
+    let land = command::set_mode_command(FlightMode::Px4(Px4Mode::AutoLand), 1, 1);
     gcs.send_to(&frame(255, 190, 1, &land), ("127.0.0.1", f.sitl_port))
         .unwrap();
     let end = std::time::Instant::now() + Duration::from_secs(10);

@@ -115,7 +115,7 @@ fn every_fuzz_target_survives_its_corpus_and_mutations_of_it() {
 fn write_seed_corpus() {
     use mavlink::dialects::common::*;
     use quadpilot::link::codec::Encoder;
-    use quadpilot::link::mavlink_map as mm;
+    use quadpilot::link::mavlink::{command, modes, setpoint, state, status};
     use quadpilot::link::signing::{LinkKey, Signer};
     use quadpilot::physics::QuadState;
     let put = |target: &str, name: &str, bytes: &[u8]| {
@@ -129,51 +129,51 @@ fn write_seed_corpus() {
     let mut msgs: Vec<(&str, MavMessage)> = vec![
         (
             "heartbeat-px4",
-            mm::heartbeat(
-                mm::FlightMode::Px4(mm::Px4Mode::Offboard),
+            modes::heartbeat(
+                modes::FlightMode::Px4(modes::Px4Mode::Offboard),
                 true,
                 MavState::MAV_STATE_ACTIVE,
             ),
         ),
-        ("heartbeat-onboard", mm::onboard_heartbeat()),
+        ("heartbeat-onboard", modes::onboard_heartbeat()),
         (
             "odometry",
-            mm::odometry(&s, 123_456, MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO),
+            state::odometry(&s, 123_456, MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO),
         ),
-        ("local-position-ned", mm::local_position_ned(&s, 1234)),
-        ("attitude-quaternion", mm::attitude_quaternion(&s, 1234)),
-        ("attitude", mm::attitude(&s, 1234)),
-        ("highres-imu", mm::highres_imu(&s, 9.81, 99)),
+        ("local-position-ned", state::local_position_ned(&s, 1234)),
+        ("attitude-quaternion", state::attitude_quaternion(&s, 1234)),
+        ("attitude", state::attitude(&s, 1234)),
+        ("highres-imu", state::highres_imu(&s, 9.81, 99)),
         (
             "set-attitude-target",
-            mm::set_attitude_target(0.2, [0.1, 0.2, 0.3], 1, 1, 5),
+            setpoint::set_attitude_target(0.2, [0.1, 0.2, 0.3], 1, 1, 5),
         ),
-        ("arm", mm::arm_disarm(true, false, 1, 1)),
+        ("arm", command::arm_disarm(true, false, 1, 1)),
         (
             "set-mode",
-            mm::set_mode_command(mm::FlightMode::Px4(mm::Px4Mode::Offboard), 1, 1),
+            command::set_mode_command(modes::FlightMode::Px4(modes::Px4Mode::Offboard), 1, 1),
         ),
         (
             "ack",
-            mm::command_ack(
+            command::command_ack(
                 MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
                 MavResult::MAV_RESULT_IN_PROGRESS,
                 1,
                 191,
             ),
         ),
-        ("timesync", mm::timesync(0, 42, 1, 1)),
-        ("system-time", mm::system_time(1234)),
+        ("timesync", status::timesync(0, 42, 1, 1)),
+        ("system-time", status::system_time(1234)),
         (
             "extended-sys-state",
-            mm::extended_sys_state(MavLandedState::MAV_LANDED_STATE_IN_AIR),
+            status::extended_sys_state(MavLandedState::MAV_LANDED_STATE_IN_AIR),
         ),
         (
             "set-message-interval",
-            MavMessage::COMMAND_LONG(mm::set_message_interval(32, 50.0, 1, 1)),
+            MavMessage::COMMAND_LONG(command::set_message_interval(32, 50.0, 1, 1)),
         ),
     ];
-    for (i, t) in mm::statustext(MavSeverity::MAV_SEVERITY_WARNING, "PreArm: a long text that is cut into several STATUSTEXT chunks because it is longer than fifty bytes", 7).into_iter().enumerate() {
+    for (i, t) in status::statustext(MavSeverity::MAV_SEVERITY_WARNING, "PreArm: a long text that is cut into several STATUSTEXT chunks because it is longer than fifty bytes", 7).into_iter().enumerate() {
         msgs.push(if i == 0 { ("statustext-1", t) } else { ("statustext-2", t) });
     }
     let signer = std::sync::Arc::new(Signer::new(LinkKey([0x42; 32]), 0, &[]));

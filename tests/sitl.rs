@@ -7,7 +7,8 @@ mod harness;
 use harness::Sitl;
 use mavlink::dialects::common::*;
 use mavlink::{MavConnection, MavHeader, MessageData};
-use quadpilot::link::mavlink_map::{self, CopterMode, FlightMode, Px4Mode};
+use quadpilot::link::mavlink::modes::{CopterMode, FlightMode, Px4Mode};
+use quadpilot::link::mavlink::{command, modes, status};
 use quadpilot::link::vicon;
 use std::time::{Duration, Instant};
 
@@ -41,7 +42,7 @@ impl Link {
             last_odom: None,
             log: Vec::new(),
         };
-        l.send(&mavlink_map::onboard_heartbeat());
+        l.send(&modes::onboard_heartbeat());
         l
     }
 
@@ -57,7 +58,7 @@ impl Link {
 
     fn note(&mut self, m: &MavMessage) {
         match m {
-            MavMessage::STATUSTEXT(t) => self.texts.push(mavlink_map::statustext_str(t)),
+            MavMessage::STATUSTEXT(t) => self.texts.push(status::statustext_str(t)),
             MavMessage::HEARTBEAT(h) if h.mavtype == MavType::MAV_TYPE_QUADROTOR => {
                 self.hb = Some(h.clone())
             }
@@ -122,11 +123,11 @@ impl Link {
     }
 
     fn set_mode(&mut self, mode: FlightMode) -> MavResult {
-        self.command(mavlink_map::set_mode_command(mode, 1, 1))
+        self.command(command::set_mode_command(mode, 1, 1))
     }
 
     fn arm(&mut self, arm: bool, force: bool) -> MavResult {
-        self.command(mavlink_map::arm_disarm(arm, force, 1, 1))
+        self.command(command::arm_disarm(arm, force, 1, 1))
     }
 
     /// One lockstep step: a rates + thrust setpoint, then the burst up to its SYSTEM_TIME.
@@ -263,7 +264,7 @@ fn heartbeat_modes_and_refusals_then_acceptance() {
     assert_eq!(px4(&hb), Px4Mode::Offboard);
     assert_eq!(hb.system_status, MavState::MAV_STATE_ACTIVE);
     // Unsupported commands are answered, not ignored.
-    let r = l.command(mavlink_map::command_long(
+    let r = l.command(command::command_long(
         MavCmd::MAV_CMD_NAV_TAKEOFF,
         [0.0; 7],
         1,
@@ -395,7 +396,7 @@ fn ardupilot_profile_guided_nogps_and_thrust_semantics() {
     assert!(l.has_text("Arm: AHRS: EKF3 still initialising", WAIT));
     // No ODOMETRY in ArduPilot; LOCAL_POSITION_NED by interval, ATTITUDE by its group.
     let interval =
-        |id: u32| MavMessage::COMMAND_LONG(mavlink_map::set_message_interval(id, 50.0, 1, 1));
+        |id: u32| MavMessage::COMMAND_LONG(command::set_message_interval(id, 50.0, 1, 1));
     assert_eq!(
         l.command(interval(ODOMETRY_DATA::ID)),
         MavResult::MAV_RESULT_DENIED
@@ -406,7 +407,7 @@ fn ardupilot_profile_guided_nogps_and_thrust_semantics() {
         MavResult::MAV_RESULT_ACCEPTED
     );
     #[allow(deprecated)]
-    l.send(&mavlink_map::request_data_stream(
+    l.send(&command::request_data_stream(
         MavDataStream::MAV_DATA_STREAM_EXTRA1,
         10.0,
         1,
@@ -486,7 +487,7 @@ fn ardupilot_without_guid_options_bit_3_reads_thrust_as_climb_rate() {
         MavResult::MAV_RESULT_ACCEPTED
     );
     assert_eq!(
-        l.command(MavMessage::COMMAND_LONG(mavlink_map::set_message_interval(
+        l.command(MavMessage::COMMAND_LONG(command::set_message_interval(
             LOCAL_POSITION_NED_DATA::ID,
             50.0,
             1,
@@ -634,7 +635,7 @@ fn malformed_packets_are_counted_and_survived() {
     // A heartbeat frame with one payload byte flipped: bad checksum.
     let mut enc = quadpilot::link::codec::Encoder::new(1, 191);
     let mut frame = Vec::new();
-    enc.encode_into(&mavlink_map::onboard_heartbeat(), &mut frame);
+    enc.encode_into(&modes::onboard_heartbeat(), &mut frame);
     frame[12] ^= 0x55;
     sock.send_to(&frame, &sitl.addr).unwrap();
     let mut l = Link::new(&sitl.addr);
@@ -749,7 +750,7 @@ impl Link {
         let mut p = [0.0f32; 7];
         p[0] = p1;
         p[1] = p2;
-        self.command(mavlink_map::command_long(command, p, 1, 1, 0))
+        self.command(command::command_long(command, p, 1, 1, 0))
     }
 
     fn param(&mut self, m: MavMessage, name: &str) -> Option<PARAM_VALUE_DATA> {
@@ -1002,7 +1003,7 @@ fn parameters_read_list_and_set_change_the_failsafe() {
     for m in &l.log {
         match m {
             MavMessage::SYSTEM_TIME(s) => clock_ms = s.time_boot_ms,
-            MavMessage::STATUSTEXT(t) if mavlink_map::statustext_str(t).contains("failsafe") => {
+            MavMessage::STATUSTEXT(t) if status::statustext_str(t).contains("failsafe") => {
                 fs_ms.get_or_insert(clock_ms);
             }
             _ => {}

@@ -272,7 +272,7 @@ impl Client {
                 return;
             }
             if now >= self.next_heartbeat {
-                self.send(&quadpilot::link::mavlink_map::onboard_heartbeat());
+                self.send(&quadpilot::link::mavlink::modes::onboard_heartbeat());
                 self.next_heartbeat = now + 1.0;
             }
             if let Some(thrust) = self.streaming {

@@ -18,7 +18,8 @@ use super::source::{Input, MocapPose, StateSource};
 use crate::flightlog::LogSender;
 use crate::frames;
 use crate::link::connection::MavConnection;
-use crate::link::mavlink_map::{self, statustext_str};
+use crate::link::mavlink::status::statustext_str;
+use crate::link::mavlink::{command, modes, setpoint, state, status};
 use crate::link::streams::{self, Readiness, StreamMonitor};
 use crate::link::vicon;
 use crate::link::LinkConfig;
@@ -244,7 +245,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                     MavMessage::TIMESYNC(ts) if f.header.system_id == target.0 as u32 => {
                         if ts.tc1 == 0 {
                             // The autopilot's request: answer with our clock, its ts1 echoed.
-                            let answer = mavlink_map::timesync(
+                            let answer = status::timesync(
                                 now_ns(s.epoch),
                                 ts.ts1,
                                 f.header.system_id as u8,
@@ -332,7 +333,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 if !streaming {
                     continue;
                 }
-                let msg = mavlink_map::set_attitude_target(sp.thrust, sp.rates_frd, target.0, target.1, boot_ms(s.epoch));
+                let msg = setpoint::set_attitude_target(sp.thrust, sp.rates_frd, target.0, target.1, boot_ms(s.epoch));
                 if let Ok(true) = conn.send(&msg).await {
                     stats.setpoints_sent += 1;
                     if sp.state_t.is_finite() && stats.latency_us.len() < LATENCY_SAMPLES {
@@ -344,10 +345,10 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 request(r, &s.profile, target, &mut commander, &mut streaming, &e.log);
             }
             _ = heartbeat.tick() => {
-                let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
+                let _ = conn.send(&modes::onboard_heartbeat()).await;
                 // A signed sender whose clock is behind ours: one signed HEARTBEAT moves it on.
                 if let Some(addr) = conn.clock_behind() {
-                    if conn.send_to(&mavlink_map::onboard_heartbeat(), addr).await.is_ok() {
+                    if conn.send_to(&modes::onboard_heartbeat(), addr).await.is_ok() {
                         let line = format!(
                             "link signing: {addr} signs with this key but its timestamps are more \
                              than a minute behind ours (an autopilot whose signing clock restarted \
@@ -364,7 +365,7 @@ pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
                 // offset between the autopilot's clock and ours, so the logs line up.
                 let ts1 = now_ns(s.epoch);
                 timesync.sent(ts1);
-                let _ = conn.send(&mavlink_map::timesync(0, ts1, target.0, target.1)).await;
+                let _ = conn.send(&status::timesync(0, ts1, target.0, target.1)).await;
             }
             _ = poll.tick() => {}
         }
@@ -529,30 +530,12 @@ fn forward(how: MocapForward, s: &QuadState, epoch: Instant) -> Option<MavMessag
     let usec = epoch.elapsed().as_micros() as u64;
     match how {
         MocapForward::None => None,
-        MocapForward::Odometry => Some(mavlink_map::odometry(
+        MocapForward::Odometry => Some(state::odometry(
             s,
             usec,
             MavEstimatorType::MAV_ESTIMATOR_TYPE_MOCAP,
         )),
-        MocapForward::VisionPositionEstimate => {
-            let n = frames::NedState::from_enu(s);
-            let [roll, pitch, yaw] = frames::euler_ned_frd(&n.q);
-            let mut covariance = [0.0f32; 21];
-            covariance[0] = f32::NAN; // unknown
-            Some(MavMessage::VISION_POSITION_ESTIMATE(
-                VISION_POSITION_ESTIMATE_DATA {
-                    usec,
-                    x: n.p.x as f32,
-                    y: n.p.y as f32,
-                    z: n.p.z as f32,
-                    roll: roll as f32,
-                    pitch: pitch as f32,
-                    yaw: yaw as f32,
-                    covariance,
-                    reset_counter: 0,
-                },
-            ))
-        }
+        MocapForward::VisionPositionEstimate => Some(state::vision_position_estimate(s, usec)),
     }
 }
 
@@ -649,7 +632,7 @@ fn answer_command(msg: &MavMessage, us: (u8, u8), sender: (u8, u8)) -> Option<Ma
         _ => return None,
     };
     (sys == us.0 && (comp == us.1 || comp == 0)).then(|| {
-        mavlink_map::command_ack(
+        command::command_ack(
             command,
             MavResult::MAV_RESULT_UNSUPPORTED,
             sender.0,

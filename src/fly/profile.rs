@@ -1,12 +1,13 @@
 //! What differs between PX4 and ArduPilot for an offboard controller, on top of the shared
-//! MAVLink mapping ([`crate::link::mavlink_map`], which both the daemon and the SITL use for
+//! MAVLink mapping ([`crate::link::mavlink`], which both the daemon and the SITL use for
 //! the numbers): which mode means "the companion computer flies" (PX4 OFFBOARD; ArduCopter
 //! GUIDED or GUIDED_NOGPS, which read SET_ATTITUDE_TARGET thrust as thrust only with
 //! GUID_OPTIONS bit 3), which mode the vehicle is handed back in, and what the autopilot's
 //! HEARTBEAT says. Pure functions, unit-tested without a socket.
 
-use crate::link::mavlink_map::{
-    arm_disarm, parse_heartbeat, set_mode_command, AutopilotKind, CopterMode, FlightMode, Px4Mode,
+use crate::link::mavlink::command::{arm_disarm, set_mode_command};
+use crate::link::mavlink::modes::{
+    parse_heartbeat, AutopilotKind, CopterMode, FlightMode, Px4Mode,
 };
 use crate::link::streams::Readiness;
 use mavlink::dialects::common::{MavMessage, COMMAND_LONG_DATA, HEARTBEAT_DATA};
@@ -181,7 +182,7 @@ fn long(m: MavMessage) -> COMMAND_LONG_DATA {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::mavlink_map::heartbeat;
+    use crate::link::mavlink::modes::heartbeat;
     use mavlink::dialects::common::{MavCmd, MavState};
 
     fn hb(mode: FlightMode, armed: bool) -> HEARTBEAT_DATA {

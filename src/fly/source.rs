@@ -9,7 +9,7 @@
 //! [`crate::frames`]. So every source is unit-tested with hand-made messages, no socket.
 
 use crate::frames;
-use crate::link::mavlink_map::StateAssembler;
+use crate::link::mavlink::state::StateAssembler;
 use crate::physics::QuadState;
 use mavlink::dialects::common::MavMessage;
 use nalgebra::{UnitQuaternion, Vector3};

@@ -655,7 +655,7 @@ impl MavConnection {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::mavlink_map;
+    use crate::link::mavlink::modes;
     use std::time::Duration;
 
     fn hp(h: &str, p: u16) -> HostPort {
@@ -724,10 +724,7 @@ mod tests {
             .await
             .unwrap();
         let port = server.local_addr().unwrap().port();
-        assert!(!server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(!server.send(&modes::onboard_heartbeat()).await.unwrap());
         let mut client =
             MavConnection::open(&format!("udpout:127.0.0.1:{port}").parse().unwrap(), 2, 191)
                 .await
@@ -739,20 +736,14 @@ mod tests {
                 .await
                 .unwrap();
         }
-        client
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap();
+        client.send(&modes::onboard_heartbeat()).await.unwrap();
         let f = tokio::time::timeout(Duration::from_secs(5), server.recv())
             .await
             .unwrap()
             .unwrap();
         assert_eq!(f.header.system_id, 2);
         assert_eq!(server.stats().bad_frames, 1);
-        assert!(server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(server.send(&modes::onboard_heartbeat()).await.unwrap());
         let back = tokio::time::timeout(Duration::from_secs(5), client.recv())
             .await
             .unwrap()
@@ -779,16 +770,13 @@ mod tests {
             .unwrap();
         let port_of = |c: &MavConnection| c.local_addr().unwrap().port();
         // A ground station before the autopilot: taken in, but no peer learnt from it.
-        gcs.send(&mavlink_map::onboard_heartbeat()).await.unwrap();
+        gcs.send(&modes::onboard_heartbeat()).await.unwrap();
         recv_within_5s(&mut daemon).await;
         assert_eq!(daemon.last_stranger(), None);
-        assert!(!daemon
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(!daemon.send(&modes::onboard_heartbeat()).await.unwrap());
         // The autopilot's HEARTBEAT locks the link onto its address.
-        let hb = mavlink_map::heartbeat(
-            mavlink_map::FlightMode::Px4(mavlink_map::Px4Mode::AutoLoiter),
+        let hb = modes::heartbeat(
+            modes::FlightMode::Px4(modes::Px4Mode::AutoLoiter),
             false,
             mavlink::dialects::common::MavState::MAV_STATE_STANDBY,
         );
@@ -804,10 +792,7 @@ mod tests {
             assert_eq!(from, Some(port_of(&spoofer)));
         }
         assert_eq!(daemon.stats().stranger_frames, 2);
-        assert!(daemon
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(daemon.send(&modes::onboard_heartbeat()).await.unwrap());
         let back = recv_within_5s(&mut autopilot).await;
         assert_eq!(
             back.header.component_id, 191,
@@ -819,7 +804,7 @@ mod tests {
         let gcs_addr: std::net::SocketAddr =
             format!("127.0.0.1:{}", port_of(&gcs)).parse().unwrap();
         daemon
-            .send_to(&mavlink_map::onboard_heartbeat(), gcs_addr)
+            .send_to(&modes::onboard_heartbeat(), gcs_addr)
             .await
             .unwrap();
         assert_eq!(recv_within_5s(&mut gcs).await.header.system_id, 1);
@@ -843,10 +828,7 @@ mod tests {
                 .await
                 .unwrap();
         for _ in 0..3 {
-            client
-                .send(&mavlink_map::onboard_heartbeat())
-                .await
-                .unwrap();
+            client.send(&modes::onboard_heartbeat()).await.unwrap();
         }
         for _ in 0..3 {
             let f = tokio::time::timeout(Duration::from_secs(5), server.recv())
@@ -855,10 +837,7 @@ mod tests {
                 .unwrap();
             assert_eq!(f.header.component_id, 191);
         }
-        assert!(server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(server.send(&modes::onboard_heartbeat()).await.unwrap());
         let f = tokio::time::timeout(Duration::from_secs(5), client.recv())
             .await
             .unwrap()
@@ -875,7 +854,7 @@ mod tests {
         };
         let mut a = MavConnection::from_serial_port(Box::new(a), 1, 1).unwrap();
         let mut b = MavConnection::from_serial_port(Box::new(b), 2, 191).unwrap();
-        a.send(&mavlink_map::onboard_heartbeat()).await.unwrap();
+        a.send(&modes::onboard_heartbeat()).await.unwrap();
         let f = tokio::time::timeout(Duration::from_secs(5), b.recv())
             .await
             .unwrap()

@@ -3,7 +3,8 @@
 //! same bytes.
 //!
 //! - [`codec`]: MAVLink 2 frames <-> bytes, every bad frame classified (no I/O).
-//! - [`mavlink_map`]: messages <-> domain types (modes, setpoints, state), pure functions.
+//! - [`mavlink`]: messages <-> domain types, pure functions, one file per idea (modes,
+//!   setpoint, state, commands, status).
 //! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
 //! - [`signing`]: MAVLink 2 message signing: the key file, signing and judging frames.
 //! - [`params`]: the parameter protocol's value encodings (PX4, ArduPilot) and name field.
@@ -14,7 +15,7 @@
 
 pub mod codec;
 pub mod connection;
-pub mod mavlink_map;
+pub mod mavlink;
 pub mod params;
 pub mod signing;
 pub mod streams;

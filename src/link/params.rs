@@ -4,7 +4,7 @@
 //! INT8 / INT16 / INT32 / REAL32 type, as each real stack answered on the wire), and the 16-byte
 //! `param_id` name field.
 
-use super::mavlink_map::AutopilotKind;
+use super::mavlink::modes::AutopilotKind;
 use mavlink::dialects::common::{MavMessage, MavParamType, PARAM_REQUEST_READ_DATA};
 
 /// One parameter's value, in its stack's type.

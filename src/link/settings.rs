@@ -3,7 +3,7 @@
 //! [`Endpoint`] so a typo is caught when the file loads, not when the vehicle is on the pad.
 
 use super::connection::Endpoint;
-use super::mavlink_map::AutopilotKind;
+use super::mavlink::modes::AutopilotKind;
 use super::thrust_curve::ThrustCurveConfig;
 use crate::config::{join_key, Checker, Validate};
 use crate::frames::MocapWorld;

@@ -13,7 +13,7 @@
 //!
 //! Pure: the I/O side feeds it messages, acks and times, and sends what it hands out.
 
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 #[allow(deprecated)] // MAV_DATA_STREAM: the groups of ArduPilot's REQUEST_DATA_STREAM fallback
 use mavlink::dialects::common::MavDataStream;
 use mavlink::dialects::common::{
@@ -343,7 +343,7 @@ impl StreamMonitor {
             .iter()
             .map(|s| {
                 (
-                    crate::link::mavlink_map::set_message_interval(
+                    crate::link::mavlink::command::set_message_interval(
                         s.id, s.asked_hz, target.0, target.1,
                     ),
                     s.name,
@@ -354,7 +354,7 @@ impl StreamMonitor {
             // Its estimator's health (not measured, not needed to fly): PX4 streams SYS_STATUS
             // on its onboard link, ArduPilot only when asked.
             cmds.push((
-                crate::link::mavlink_map::set_message_interval(
+                crate::link::mavlink::command::set_message_interval(
                     SYS_STATUS,
                     SYS_STATUS_RATE_HZ,
                     target.0,
@@ -416,7 +416,7 @@ impl StreamMonitor {
         let group = ardupilot_group(s.id)?;
         match (self.kind, ack) {
             (AutopilotKind::Ardupilot, Ack::Refused(_) | Ack::NoAnswer) => {
-                Some(crate::link::mavlink_map::request_data_stream(
+                Some(crate::link::mavlink::command::request_data_stream(
                     group, s.asked_hz, target.0, target.1,
                 ))
             }

@@ -17,9 +17,10 @@ use super::fc_control::{FcControl, Horizontal, Vertical};
 use super::params::{self, ParamTable, SetOutcome, Settings};
 use super::settings::{ArduPilotParams, LossAction, Px4Params};
 use super::vehicle::VehicleEvent;
-use crate::link::mavlink_map::{
-    self, AttitudeTarget, AutopilotKind, CopterMode, FlightMode, Px4Mode, FORCE_DISARM_MAGIC,
-};
+use crate::link::mavlink::command::FORCE_DISARM_MAGIC;
+use crate::link::mavlink::modes::{AutopilotKind, CopterMode, FlightMode, Px4Mode};
+use crate::link::mavlink::setpoint::AttitudeTarget;
+use crate::link::mavlink::{command, modes, setpoint, status};
 use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::{Command, QuadState};
 use mavlink::dialects::common::{
@@ -222,13 +223,13 @@ impl Autopilot {
     pub fn statustext(&mut self, severity: MavSeverity, text: &str) {
         self.text_id = self.text_id.wrapping_add(1).max(1);
         self.out
-            .extend(mavlink_map::statustext(severity, text, self.text_id));
+            .extend(status::statustext(severity, text, self.text_id));
         self.events.push(format!("STATUSTEXT {severity:?}: {text}"));
     }
 
     /// HEARTBEAT, through the shared mapping (which carries PX4's base-mode flags per mode).
     pub fn heartbeat(&self) -> MavMessage {
-        mavlink_map::heartbeat(self.mode, self.armed, self.system_status())
+        modes::heartbeat(self.mode, self.armed, self.system_status())
     }
 
     pub fn system_status(&self) -> MavState {
@@ -275,7 +276,7 @@ impl Autopilot {
         if m.target_system != self.cfg.system_id && m.target_system != 0 {
             return;
         }
-        let parsed = match mavlink_map::parse_set_attitude_target(m) {
+        let parsed = match setpoint::parse_set_attitude_target(m) {
             Ok(p) => p,
             Err(e) => {
                 self.bad_setpoints += 1;
@@ -318,7 +319,7 @@ impl Autopilot {
             }
             #[allow(deprecated)]
             MavMessage::SET_MODE(m) if ours(m.target_system) => {
-                let result = match mavlink_map::parse_set_mode_message(self.cfg.kind, m) {
+                let result = match command::parse_set_mode_message(self.cfg.kind, m) {
                     Ok(mode) => self.request_mode(t, mode, est),
                     Err(e) => {
                         self.events.push(format!("SET_MODE refused: {e}"));
@@ -442,7 +443,7 @@ impl Autopilot {
     /// COMMAND_ACK to (`sys`, `comp`), logged.
     pub fn ack(&mut self, command: MavCmd, result: MavResult, sys: u8, comp: u8) {
         self.out
-            .push(mavlink_map::command_ack(command, result, sys, comp));
+            .push(command::command_ack(command, result, sys, comp));
         self.events
             .push(format!("COMMAND_ACK {command:?} -> {result:?}"));
     }
@@ -459,7 +460,7 @@ impl Autopilot {
                     param4: c.p[3],
                     ..Default::default()
                 };
-                match mavlink_map::parse_set_mode_command(self.cfg.kind, &long) {
+                match command::parse_set_mode_command(self.cfg.kind, &long) {
                     Ok(mode) => self.request_mode(t, mode, est),
                     Err(e) => {
                         self.events.push(format!("DO_SET_MODE refused: {e}"));
@@ -909,7 +910,7 @@ mod tests {
         a.on_setpoint(3.0, &sp(0.0, rates()));
         a.handle(
             3.0,
-            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            &command::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
             1,
             191,
             &est,
@@ -1057,18 +1058,12 @@ mod tests {
         a.on_setpoint(1.0, &sp(0.3, rates()));
         a.handle(
             1.0,
-            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            &command::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
             1,
             191,
             &est,
         );
-        a.handle(
-            1.0,
-            &mavlink_map::arm_disarm(true, false, 1, 1),
-            1,
-            191,
-            &est,
-        );
+        a.handle(1.0, &command::arm_disarm(true, false, 1, 1), 1, 191, &est);
         assert!(a.armed);
         a.control(1.25, 0.02, &est);
         assert_eq!(a.mode, FlightMode::Px4(Px4Mode::Offboard));
@@ -1087,7 +1082,7 @@ mod tests {
         s.target_system = 7;
         a.on_setpoint(0.0, &s);
         assert!(a.last_setpoint_t.is_none());
-        let m = mavlink_map::arm_disarm(true, false, 7, 1);
+        let m = command::arm_disarm(true, false, 7, 1);
         a.handle(0.0, &m, 1, 191, &rest());
         assert!(a.out.is_empty() && !a.armed);
     }
@@ -1111,7 +1106,7 @@ mod tests {
         sitl.ardupilot.arming_ready_s = 4.0;
         sitl.ardupilot.ekf_position_s = 20.0;
         let mut a = booting(AutopilotKind::Ardupilot, sitl);
-        let arm = mavlink_map::arm_disarm(true, false, 1, 1);
+        let arm = command::arm_disarm(true, false, 1, 1);
         a.after_step(1.0, true, &[]);
         a.handle(1.0, &arm, 255, 190, &rest());
         assert!(!a.armed);
@@ -1169,7 +1164,7 @@ mod tests {
         assert_eq!(a.mode, FlightMode::Copter(CopterMode::GuidedNoGps));
         a.handle(
             0.0,
-            &mavlink_map::arm_disarm(true, false, 1, 1),
+            &command::arm_disarm(true, false, 1, 1),
             255,
             190,
             &rest(),
@@ -1187,18 +1182,12 @@ mod tests {
         let est = rest();
         a.handle(
             0.0,
-            &mavlink_map::set_mode_command(FlightMode::Copter(CopterMode::Guided), 1, 1),
+            &command::set_mode_command(FlightMode::Copter(CopterMode::Guided), 1, 1),
             1,
             191,
             &est,
         );
-        a.handle(
-            0.0,
-            &mavlink_map::arm_disarm(true, false, 1, 1),
-            1,
-            191,
-            &est,
-        );
+        a.handle(0.0, &command::arm_disarm(true, false, 1, 1), 1, 191, &est);
         let mut s = sp(0.6, rates());
         s.body_roll_rate = 2.0;
         a.on_setpoint(0.0, &s);
@@ -1220,18 +1209,12 @@ mod tests {
         }
         a.handle(
             1.2,
-            &mavlink_map::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
+            &command::set_mode_command(FlightMode::Px4(Px4Mode::Offboard), 1, 1),
             1,
             191,
             &est,
         );
-        a.handle(
-            1.2,
-            &mavlink_map::arm_disarm(true, false, 1, 1),
-            1,
-            191,
-            &est,
-        );
+        a.handle(1.2, &command::arm_disarm(true, false, 1, 1), 1, 191, &est);
         assert!(a.armed && a.mode == FlightMode::Px4(Px4Mode::Offboard));
         a.out.clear();
         a.control(2.1, 0.02, &est);

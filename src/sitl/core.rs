@@ -18,7 +18,7 @@ use super::settings::{ClockMode, SitlConfig};
 use super::streams::{realtime_step, StreamKind, Streams};
 use super::vehicle::{EmulatedVehicle, VehicleEvent};
 use crate::link::codec::Frame;
-use crate::link::mavlink_map;
+use crate::link::mavlink::{state, status};
 use crate::link::thrust_curve::ThrustCurve;
 use crate::link::vicon::{self, ViconObject};
 use crate::physics::sensors::SensorModel;
@@ -113,9 +113,9 @@ impl SitlCore {
             cfg.seed,
         );
         let factor = match cfg.profile {
-            crate::link::mavlink_map::AutopilotKind::Px4 => cfg.thrust_model_factor,
+            crate::link::mavlink::modes::AutopilotKind::Px4 => cfg.thrust_model_factor,
             // ArduCopter linearises thrust itself (MOT_THST_EXPO).
-            crate::link::mavlink_map::AutopilotKind::Ardupilot => 0.0,
+            crate::link::mavlink::modes::AutopilotKind::Ardupilot => 0.0,
         };
         let curve = ThrustCurve::new(vehicle.thrust_max(), factor);
         let hover_throttle = curve.throttle(vehicle.hover_thrust());
@@ -267,7 +267,7 @@ impl SitlCore {
     }
 
     fn ardupilot(&self) -> bool {
-        self.cfg.profile == crate::link::mavlink_map::AutopilotKind::Ardupilot
+        self.cfg.profile == crate::link::mavlink::modes::AutopilotKind::Ardupilot
     }
 
     /// Addressed to the emulated autopilot: its system and component, or broadcast.
@@ -464,17 +464,17 @@ impl SitlCore {
             StreamKind::Heartbeat => self.autopilot.heartbeat(),
             StreamKind::SysStatus => self.sys_status(),
             StreamKind::ExtendedSysState => {
-                mavlink_map::extended_sys_state(self.autopilot.landed_state())
+                status::extended_sys_state(self.autopilot.landed_state())
             }
-            StreamKind::Attitude => mavlink_map::attitude(est, ms),
-            StreamKind::AttitudeQuaternion => mavlink_map::attitude_quaternion(est, ms),
-            StreamKind::LocalPositionNed => mavlink_map::local_position_ned(est, ms),
-            StreamKind::HighresImu => mavlink_map::highres_imu(est, self.gravity, us),
+            StreamKind::Attitude => state::attitude(est, ms),
+            StreamKind::AttitudeQuaternion => state::attitude_quaternion(est, ms),
+            StreamKind::LocalPositionNed => state::local_position_ned(est, ms),
+            StreamKind::HighresImu => state::highres_imu(est, self.gravity, us),
             StreamKind::Odometry => {
-                mavlink_map::odometry(est, us, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT)
+                state::odometry(est, us, MavEstimatorType::MAV_ESTIMATOR_TYPE_AUTOPILOT)
             }
             StreamKind::Timesync => messages::timesync_request(self.t),
-            StreamKind::SystemTime => mavlink_map::system_time(ms),
+            StreamKind::SystemTime => status::system_time(ms),
             StreamKind::BatteryStatus => messages::battery_status(),
             StreamKind::EstimatorStatus => messages::estimator_status(us, self.est_accuracy_m),
             StreamKind::Altitude => messages::altitude(est, us),
@@ -488,7 +488,7 @@ impl SitlCore {
         } else {
             (10_000 * self.stats.dropped_downlink / total).min(10_000) as u16
         };
-        mavlink_map::sys_status(
+        status::sys_status(
             messages::BATTERY_MV,
             100,
             drop,
@@ -542,7 +542,7 @@ impl SitlCore {
         if lockstep {
             // The step's clock: never lost or delayed, so a lockstep client can always count.
             out.mavlink
-                .push(mavlink_map::system_time((t * 1000.0).round() as u32));
+                .push(status::system_time((t * 1000.0).round() as u32));
         }
         self.vicon(out);
     }
@@ -591,9 +591,7 @@ impl SitlCore {
             msgs.push(self.sys_status());
         }
         if !self.ardupilot() {
-            msgs.push(mavlink_map::extended_sys_state(
-                self.autopilot.landed_state(),
-            ));
+            msgs.push(status::extended_sys_state(self.autopilot.landed_state()));
         }
         for m in msgs {
             if !Self::lose(&mut self.rng_wall, self.cfg.faults.loss_downlink) {

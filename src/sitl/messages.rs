@@ -1,9 +1,9 @@
 //! Messages only the emulator sends (the daemon never builds them), shaped as real PX4 sends
 //! them on its onboard link (`../shared/data/px4_sih_offboard_link.jsonl.gz`): TIMESYNC
 //! requests and answers, AUTOPILOT_VERSION, BATTERY_STATUS, ESTIMATOR_STATUS, ALTITUDE,
-//! MESSAGE_INTERVAL. The state messages both sides share live in `link::mavlink_map`.
+//! MESSAGE_INTERVAL. The state messages both sides share live in `link::mavlink::state`.
 
-use crate::link::mavlink_map;
+use crate::link::mavlink::status;
 use crate::physics::QuadState;
 use mavlink::dialects::common::*;
 
@@ -22,16 +22,16 @@ pub const BATTERY_MV: u16 = 16_200;
 /// no parameter encoding (GCS_MAVLINK::capabilities: PARAM_FLOAT, not BYTEWISE or C_CAST; it
 /// sends the number as a float), so the ArduPilot profile does not claim BYTEWISE.
 #[allow(deprecated)]
-pub fn capabilities(kind: crate::link::mavlink_map::AutopilotKind) -> MavProtocolCapability {
+pub fn capabilities(kind: crate::link::mavlink::modes::AutopilotKind) -> MavProtocolCapability {
     let common = MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
         | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
         | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
         | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2;
     match kind {
-        crate::link::mavlink_map::AutopilotKind::Px4 => {
+        crate::link::mavlink::modes::AutopilotKind::Px4 => {
             common | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
         }
-        crate::link::mavlink_map::AutopilotKind::Ardupilot => common,
+        crate::link::mavlink::modes::AutopilotKind::Ardupilot => common,
     }
 }
 
@@ -52,7 +52,7 @@ pub fn sw_version() -> u32 {
 /// board (stable per system id).
 pub fn autopilot_version(
     system_id: u8,
-    kind: crate::link::mavlink_map::AutopilotKind,
+    kind: crate::link::mavlink::modes::AutopilotKind,
 ) -> MavMessage {
     let v = sw_version();
     MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
@@ -78,14 +78,14 @@ pub fn time_ns(t: f64) -> i64 {
 
 /// PX4's own TIMESYNC request (10 Hz): tc1 = 0, ts1 = its time, ns, to everyone.
 pub fn timesync_request(t: f64) -> MavMessage {
-    mavlink_map::timesync(0, time_ns(t), 0, 0)
+    status::timesync(0, time_ns(t), 0, 0)
 }
 
 /// The answer to a client's TIMESYNC request (tc1 = 0): tc1 = the emulator's time, ns, ts1
 /// echoed, addressed to the requester. `None` for a message that is not a request (an answer
 /// to the emulator's own requests: nothing to synchronise here).
 pub fn timesync_answer(req: &TIMESYNC_DATA, t: f64, sys: u8, comp: u8) -> Option<MavMessage> {
-    (req.tc1 == 0).then(|| mavlink_map::timesync(time_ns(t), req.ts1, sys, comp))
+    (req.tc1 == 0).then(|| status::timesync(time_ns(t), req.ts1, sys, comp))
 }
 
 /// MESSAGE_INTERVAL (answer to MAV_CMD_GET_MESSAGE_INTERVAL): -1 = off, 0 = no such stream.
@@ -169,7 +169,7 @@ mod tests {
     fn every_builder_survives_the_wire() {
         let s = QuadState::at_rest(nalgebra::Vector3::new(1.0, 2.0, 3.0));
         for m in [
-            autopilot_version(1, crate::link::mavlink_map::AutopilotKind::Px4),
+            autopilot_version(1, crate::link::mavlink::modes::AutopilotKind::Px4),
             timesync_request(1.5),
             message_interval(331, 10_000),
             battery_status(),
@@ -184,11 +184,11 @@ mod tests {
     fn capabilities_are_a_subset_of_what_the_recorded_px4_claims() {
         // The recording's AUTOPILOT_VERSION.capabilities.
         let px4 = 59647u64;
-        let ours = capabilities(crate::link::mavlink_map::AutopilotKind::Px4).bits();
+        let ours = capabilities(crate::link::mavlink::modes::AutopilotKind::Px4).bits();
         assert_eq!(ours & !px4, 0, "{ours:#x} claims a bit PX4 does not");
         assert!(ours & 16 != 0, "PARAM_ENCODE_BYTEWISE");
         assert!(ours & 8192 != 0, "MAVLINK2");
-        let ap = capabilities(crate::link::mavlink_map::AutopilotKind::Ardupilot).bits();
+        let ap = capabilities(crate::link::mavlink::modes::AutopilotKind::Ardupilot).bits();
         assert_eq!(
             ap & 16,
             0,

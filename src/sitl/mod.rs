@@ -64,7 +64,7 @@ pub use settings::{
 };
 
 use crate::config::{Checker, ProgramFile, Validate};
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use crate::physics::QuadrotorFile;
 use anyhow::Context;
 use std::io::Write;

@@ -27,7 +27,7 @@
 //! PARAM_ERROR, a development-dialect message), ArduPilot with nothing.
 
 use super::settings::{ArduPilotParams, LossAction, Px4Params};
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use mavlink::dialects::common::{MavMessage, MavParamType, PARAM_VALUE_DATA};
 
 /// PX4's COM_OBL_RC_ACT values the emulator flies (PX4: 0 Position, 1 Altitude, 2 Manual,

@@ -4,7 +4,7 @@
 
 use crate::config::{join_key, Checker, Validate};
 use crate::frames::MocapWorld;
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -11,7 +11,7 @@
 //!   (an unsigned one is refused like any unsigned frame). An all-zero key and timestamp turns
 //!   signing off. The key lives as long as the emulator (PX4 writes it to its SD card).
 
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use crate::link::signing::{key_id, LinkKey, Signer, SigningStats};
 use mavlink::dialects::common::{MavSeverity, SETUP_SIGNING_DATA};
 use std::sync::Arc;

@@ -20,7 +20,7 @@
 //! set before). It has no ODOMETRY. `[sitl.rates]` are PX4's defaults and do not apply.
 
 use super::settings::RatesConfig;
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use mavlink::dialects::common::*;
 use mavlink::MessageData;
 

@@ -6,7 +6,7 @@
 //! (PX4 SITL has no MAV_n_CONFIG, older ArduPilot no MAV_GCS_SYSID): reported, never fatal.
 
 use crate::fly::config::MocapForward;
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use serde::Serialize;
 use std::collections::BTreeMap;
 

@@ -17,7 +17,9 @@ use super::commander::{Commander, Outcome};
 use super::profile::{NotOurs, Profile};
 use super::Loaded;
 use crate::link::connection::{Endpoint, MavConnection};
-use crate::link::mavlink_map::{self, statustext_str, AutopilotKind};
+use crate::link::mavlink::modes;
+use crate::link::mavlink::modes::AutopilotKind;
+use crate::link::mavlink::status::statustext_str;
 use crate::link::params::{name_of, request_read, ParamValue};
 use crate::link::streams::{self, Readiness, StreamMonitor};
 use judge::{Context, Finding, Severity, Values};
@@ -214,7 +216,7 @@ async fn check_async(l: &Loaded) -> crate::Result<Report> {
             }
             _ = heartbeat.tick() => {
                 // Our HEARTBEAT: ArduPilot sends STATUSTEXT only to links it has heard from.
-                let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
+                let _ = conn.send(&modes::onboard_heartbeat()).await;
             }
             _ = poll.tick() => {}
         }

@@ -8,7 +8,7 @@
 
 use crate::config::{join_key, Checker, ConfigError, ProgramFile, Validate};
 use crate::fly::command::Command;
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use crate::sitl::ClockMode;
 use crate::tasks::TaskKind;
 use serde::Deserialize;

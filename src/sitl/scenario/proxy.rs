@@ -12,7 +12,7 @@
 //! time, and a test can cut the link mid-climb.
 
 use crate::link::codec::{decode_one, Step};
-use crate::link::mavlink_map::parse_heartbeat;
+use crate::link::mavlink::modes::parse_heartbeat;
 use mavlink::dialects::common::MavMessage;
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
@@ -50,13 +50,14 @@ pub const SPOOF_SYSTEM: u8 = 42;
 
 /// Frames in the autopilot's name (or another system's, by `enc`'s ids): what a spoofer sends.
 /// `mode` is the autopilot's flight mode (the disarmed HEARTBEAT claims it); the armed ones
-/// claim PX4 POSCTL. Heartbeats are encoded by the one mapping, `mavlink_map::heartbeat`.
+/// claim PX4 POSCTL. Heartbeats are encoded by the one mapping,
+/// `link::mavlink::modes::heartbeat`.
 pub fn spoofed_frames(
     enc: &mut crate::link::codec::Encoder,
-    mode: crate::link::mavlink_map::FlightMode,
+    mode: crate::link::mavlink::modes::FlightMode,
     out: &mut Vec<u8>,
 ) {
-    use crate::link::mavlink_map::{heartbeat, FlightMode, Px4Mode};
+    use crate::link::mavlink::modes::{heartbeat, FlightMode, Px4Mode};
     use mavlink::dialects::common::*;
     enc.encode_into(&heartbeat(mode, false, MavState::MAV_STATE_STANDBY), out);
     let posctl = heartbeat(

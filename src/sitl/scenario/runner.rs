@@ -227,7 +227,7 @@ fn write_run_key(dir: &Path) -> crate::Result<PathBuf> {
 
 /// The autopilot's ids from a port that is not the autopilot's (see [`FaultKind::Spoof`]).
 fn spoof_from_another_port(daemon: SocketAddr) -> crate::Result<()> {
-    use crate::link::mavlink_map::{FlightMode, Px4Mode};
+    use crate::link::mavlink::modes::{FlightMode, Px4Mode};
     let mut out = Vec::new();
     super::proxy::spoofed_frames(
         &mut crate::link::codec::Encoder::new(1, 1),
