@@ -406,65 +406,9 @@ impl MavConnection {
                 return Ok(f);
             }
             match &mut self.transport {
-                Transport::Udp {
-                    socket,
-                    peer,
-                    learn_peer,
-                    locked,
-                } => {
+                Transport::Udp { socket, .. } => {
                     let (n, from) = socket.recv_from(&mut self.rx_buf).await?;
-                    let stats = &mut self.stats;
-                    let pending = &mut self.pending;
-                    let mut from_strangers = 0u64;
-                    let autopilot = self.autopilot;
-                    let endpoint = &self.endpoint;
-                    let unlocked = locked.is_none();
-                    let clock_behind = &mut self.clock_behind;
-                    decode_datagram_signed(
-                        &self.rx_buf[..n],
-                        self.signer.as_deref(),
-                        |f| {
-                            let ids = (f.header.system_id as u8, f.header.component_id);
-                            let from_autopilot = autopilot.is_none_or(|a| a == ids);
-                            match *locked {
-                                Some(addr) if addr != from => {
-                                    from_strangers += 1;
-                                    pending.push_back((f, Some(from)));
-                                    return;
-                                }
-                                Some(_) => {}
-                                None if *learn_peer && from_autopilot => {
-                                    *peer = Some(from);
-                                    if autopilot.is_some()
-                                        && matches!(f.msg, MavMessage::HEARTBEAT(_))
-                                    {
-                                        *locked = Some(from);
-                                        tracing::info!(
-                                            "{endpoint}: locked onto the autopilot (system {}, component {}) at {from}",
-                                            ids.0, ids.1
-                                        );
-                                    }
-                                }
-                                None => {}
-                            }
-                            pending.push_back((f, None));
-                        },
-                        |e| {
-                            if unlocked
-                                && matches!(
-                                    e,
-                                    DecodeError::Refused {
-                                        verdict: crate::link::signing::Verdict::Replayed,
-                                        ..
-                                    }
-                                )
-                            {
-                                *clock_behind = Some(from);
-                            }
-                            stats.bad(&e)
-                        },
-                    );
-                    stats.stranger_frames += from_strangers;
+                    self.take_datagram(n, from);
                 }
                 Transport::TcpIn { listener, stream } => {
                     let s = match stream {
@@ -512,6 +456,71 @@ impl MavConnection {
                 },
             }
         }
+    }
+
+    /// One datagram of `n` bytes from `from` (in `rx_buf`): its frames queued, each marked as a
+    /// stranger's when the link is locked onto another address; on udpin the peer learned from
+    /// the autopilot's frames and locked on its HEARTBEAT; bad frames counted.
+    fn take_datagram(&mut self, n: usize, from: SocketAddr) {
+        let Transport::Udp {
+            peer,
+            learn_peer,
+            locked,
+            ..
+        } = &mut self.transport
+        else {
+            return;
+        };
+        let stats = &mut self.stats;
+        let pending = &mut self.pending;
+        let mut from_strangers = 0u64;
+        let autopilot = self.autopilot;
+        let endpoint = &self.endpoint;
+        let unlocked = locked.is_none();
+        let clock_behind = &mut self.clock_behind;
+        decode_datagram_signed(
+            &self.rx_buf[..n],
+            self.signer.as_deref(),
+            |f| {
+                let ids = (f.header.system_id as u8, f.header.component_id);
+                let from_autopilot = autopilot.is_none_or(|a| a == ids);
+                match *locked {
+                    Some(addr) if addr != from => {
+                        from_strangers += 1;
+                        pending.push_back((f, Some(from)));
+                        return;
+                    }
+                    Some(_) => {}
+                    None if *learn_peer && from_autopilot => {
+                        *peer = Some(from);
+                        if autopilot.is_some() && matches!(f.msg, MavMessage::HEARTBEAT(_)) {
+                            *locked = Some(from);
+                            tracing::info!(
+                                "{endpoint}: locked onto the autopilot (system {}, component {}) at {from}",
+                                ids.0, ids.1
+                            );
+                        }
+                    }
+                    None => {}
+                }
+                pending.push_back((f, None));
+            },
+            |e| {
+                if unlocked
+                    && matches!(
+                        e,
+                        DecodeError::Refused {
+                            verdict: crate::link::signing::Verdict::Replayed,
+                            ..
+                        }
+                    )
+                {
+                    *clock_behind = Some(from);
+                }
+                stats.bad(&e)
+            },
+        );
+        stats.stranger_frames += from_strangers;
     }
 
     fn drain_decoder(&mut self) {
