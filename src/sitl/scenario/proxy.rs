@@ -11,9 +11,11 @@
 //! lockstep flight that runs 30 times faster than the wall clock still gets its faults on
 //! time, and a test can cut the link mid-climb.
 
+use crate::frames;
 use crate::link::codec::{decode_one, Step};
 use crate::link::mavlink::modes::parse_heartbeat;
 use mavlink::dialects::common::MavMessage;
+use nalgebra::Vector3;
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender};
@@ -77,11 +79,12 @@ pub fn spoofed_frames(
         out,
     );
     enc.encode_into(
-        &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            result: MavResult::MAV_RESULT_IN_PROGRESS,
-            ..Default::default()
-        }),
+        &crate::link::mavlink::command::command_ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_IN_PROGRESS,
+            0,
+            0,
+        ),
         out,
     );
 }
@@ -162,7 +165,7 @@ fn observe(o: &mut Observed, m: &MavMessage) {
         }
         MavMessage::SYSTEM_TIME(s) => Some(s.time_boot_ms),
         MavMessage::LOCAL_POSITION_NED(p) => {
-            o.z = -(p.z as f64);
+            o.z = frames::ned_to_enu(&Vector3::new(p.x as f64, p.y as f64, p.z as f64)).z;
             Some(p.time_boot_ms)
         }
         MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),

@@ -255,13 +255,13 @@ fn gcs_flood(daemon: SocketAddr) -> std::thread::JoinHandle<()> {
             system_status: MavState::MAV_STATE_ACTIVE,
             mavlink_version: 3,
         });
-        let cmd = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-            target_system: 1,
-            target_component: 191,
-            command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
-            param1: 0.0,
-            ..Default::default()
-        });
+        let cmd = crate::link::mavlink::command::command_long(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [0.0; 7],
+            1,
+            191,
+            0,
+        );
         let end = Instant::now() + Duration::from_secs(1);
         let mut out = Vec::with_capacity(512);
         while Instant::now() < end {
