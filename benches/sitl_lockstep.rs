@@ -13,6 +13,7 @@ use quadpilot::link::mavlink::{command, setpoint};
 use quadpilot::physics::{Command, QuadrotorFile};
 use quadpilot::sitl::core::SitlCore;
 use quadpilot::sitl::server::Server;
+use quadpilot::sitl::signing::EmulatorSigning;
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 
@@ -80,6 +81,7 @@ fn lockstep(c: &mut Criterion) {
     let mut cfg = program.sitl;
     cfg.vicon.rate_hz = 0.0;
     cfg.lockstep_idle_timeout_s = 60.0;
+    let signing = EmulatorSigning::new(cfg.profile, None);
     let core = SitlCore::new(cfg, &vehicle);
     let hover = core.hover_throttle;
     let (tx, rx) = std::sync::mpsc::channel();
@@ -89,9 +91,16 @@ fn lockstep(c: &mut Criterion) {
             .build()
             .expect("runtime");
         rt.block_on(async move {
-            let server = Server::bind(core, "127.0.0.1:0".parse().unwrap(), vec![], None, None)
-                .await
-                .expect("bind");
+            let server = Server::bind(
+                core,
+                "127.0.0.1:0".parse().unwrap(),
+                vec![],
+                None,
+                None,
+                signing,
+            )
+            .await
+            .expect("bind");
             tx.send(server.local_addr().unwrap()).unwrap();
             let _ = server.run().await;
         });
