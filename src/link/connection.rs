@@ -406,65 +406,9 @@ impl MavConnection {
                 return Ok(f);
             }
             match &mut self.transport {
-                Transport::Udp {
-                    socket,
-                    peer,
-                    learn_peer,
-                    locked,
-                } => {
+                Transport::Udp { socket, .. } => {
                     let (n, from) = socket.recv_from(&mut self.rx_buf).await?;
-                    let stats = &mut self.stats;
-                    let pending = &mut self.pending;
-                    let mut from_strangers = 0u64;
-                    let autopilot = self.autopilot;
-                    let endpoint = &self.endpoint;
-                    let unlocked = locked.is_none();
-                    let clock_behind = &mut self.clock_behind;
-                    decode_datagram_signed(
-                        &self.rx_buf[..n],
-                        self.signer.as_deref(),
-                        |f| {
-                            let ids = (f.header.system_id as u8, f.header.component_id);
-                            let from_autopilot = autopilot.is_none_or(|a| a == ids);
-                            match *locked {
-                                Some(addr) if addr != from => {
-                                    from_strangers += 1;
-                                    pending.push_back((f, Some(from)));
-                                    return;
-                                }
-                                Some(_) => {}
-                                None if *learn_peer && from_autopilot => {
-                                    *peer = Some(from);
-                                    if autopilot.is_some()
-                                        && matches!(f.msg, MavMessage::HEARTBEAT(_))
-                                    {
-                                        *locked = Some(from);
-                                        tracing::info!(
-                                            "{endpoint}: locked onto the autopilot (system {}, component {}) at {from}",
-                                            ids.0, ids.1
-                                        );
-                                    }
-                                }
-                                None => {}
-                            }
-                            pending.push_back((f, None));
-                        },
-                        |e| {
-                            if unlocked
-                                && matches!(
-                                    e,
-                                    DecodeError::Refused {
-                                        verdict: crate::link::signing::Verdict::Replayed,
-                                        ..
-                                    }
-                                )
-                            {
-                                *clock_behind = Some(from);
-                            }
-                            stats.bad(&e)
-                        },
-                    );
-                    stats.stranger_frames += from_strangers;
+                    self.take_datagram(n, from);
                 }
                 Transport::TcpIn { listener, stream } => {
                     let s = match stream {
@@ -512,6 +456,71 @@ impl MavConnection {
                 },
             }
         }
+    }
+
+    /// One datagram of `n` bytes from `from` (in `rx_buf`): its frames queued, each marked as a
+    /// stranger's when the link is locked onto another address; on udpin the peer learned from
+    /// the autopilot's frames and locked on its HEARTBEAT; bad frames counted.
+    fn take_datagram(&mut self, n: usize, from: SocketAddr) {
+        let Transport::Udp {
+            peer,
+            learn_peer,
+            locked,
+            ..
+        } = &mut self.transport
+        else {
+            return;
+        };
+        let stats = &mut self.stats;
+        let pending = &mut self.pending;
+        let mut from_strangers = 0u64;
+        let autopilot = self.autopilot;
+        let endpoint = &self.endpoint;
+        let unlocked = locked.is_none();
+        let clock_behind = &mut self.clock_behind;
+        decode_datagram_signed(
+            &self.rx_buf[..n],
+            self.signer.as_deref(),
+            |f| {
+                let ids = (f.header.system_id as u8, f.header.component_id);
+                let from_autopilot = autopilot.is_none_or(|a| a == ids);
+                match *locked {
+                    Some(addr) if addr != from => {
+                        from_strangers += 1;
+                        pending.push_back((f, Some(from)));
+                        return;
+                    }
+                    Some(_) => {}
+                    None if *learn_peer && from_autopilot => {
+                        *peer = Some(from);
+                        if autopilot.is_some() && matches!(f.msg, MavMessage::HEARTBEAT(_)) {
+                            *locked = Some(from);
+                            tracing::info!(
+                                "{endpoint}: locked onto the autopilot (system {}, component {}) at {from}",
+                                ids.0, ids.1
+                            );
+                        }
+                    }
+                    None => {}
+                }
+                pending.push_back((f, None));
+            },
+            |e| {
+                if unlocked
+                    && matches!(
+                        e,
+                        DecodeError::Refused {
+                            verdict: crate::link::signing::Verdict::Replayed,
+                            ..
+                        }
+                    )
+                {
+                    *clock_behind = Some(from);
+                }
+                stats.bad(&e)
+            },
+        );
+        stats.stranger_frames += from_strangers;
     }
 
     fn drain_decoder(&mut self) {
@@ -655,7 +664,7 @@ impl MavConnection {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::mavlink_map;
+    use crate::link::mavlink::modes;
     use std::time::Duration;
 
     fn hp(h: &str, p: u16) -> HostPort {
@@ -724,10 +733,7 @@ mod tests {
             .await
             .unwrap();
         let port = server.local_addr().unwrap().port();
-        assert!(!server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(!server.send(&modes::onboard_heartbeat()).await.unwrap());
         let mut client =
             MavConnection::open(&format!("udpout:127.0.0.1:{port}").parse().unwrap(), 2, 191)
                 .await
@@ -739,20 +745,14 @@ mod tests {
                 .await
                 .unwrap();
         }
-        client
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap();
+        client.send(&modes::onboard_heartbeat()).await.unwrap();
         let f = tokio::time::timeout(Duration::from_secs(5), server.recv())
             .await
             .unwrap()
             .unwrap();
         assert_eq!(f.header.system_id, 2);
         assert_eq!(server.stats().bad_frames, 1);
-        assert!(server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(server.send(&modes::onboard_heartbeat()).await.unwrap());
         let back = tokio::time::timeout(Duration::from_secs(5), client.recv())
             .await
             .unwrap()
@@ -779,16 +779,13 @@ mod tests {
             .unwrap();
         let port_of = |c: &MavConnection| c.local_addr().unwrap().port();
         // A ground station before the autopilot: taken in, but no peer learnt from it.
-        gcs.send(&mavlink_map::onboard_heartbeat()).await.unwrap();
+        gcs.send(&modes::onboard_heartbeat()).await.unwrap();
         recv_within_5s(&mut daemon).await;
         assert_eq!(daemon.last_stranger(), None);
-        assert!(!daemon
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(!daemon.send(&modes::onboard_heartbeat()).await.unwrap());
         // The autopilot's HEARTBEAT locks the link onto its address.
-        let hb = mavlink_map::heartbeat(
-            mavlink_map::FlightMode::Px4(mavlink_map::Px4Mode::AutoLoiter),
+        let hb = modes::heartbeat(
+            modes::FlightMode::Px4(modes::Px4Mode::AutoLoiter),
             false,
             mavlink::dialects::common::MavState::MAV_STATE_STANDBY,
         );
@@ -804,10 +801,7 @@ mod tests {
             assert_eq!(from, Some(port_of(&spoofer)));
         }
         assert_eq!(daemon.stats().stranger_frames, 2);
-        assert!(daemon
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(daemon.send(&modes::onboard_heartbeat()).await.unwrap());
         let back = recv_within_5s(&mut autopilot).await;
         assert_eq!(
             back.header.component_id, 191,
@@ -819,7 +813,7 @@ mod tests {
         let gcs_addr: std::net::SocketAddr =
             format!("127.0.0.1:{}", port_of(&gcs)).parse().unwrap();
         daemon
-            .send_to(&mavlink_map::onboard_heartbeat(), gcs_addr)
+            .send_to(&modes::onboard_heartbeat(), gcs_addr)
             .await
             .unwrap();
         assert_eq!(recv_within_5s(&mut gcs).await.header.system_id, 1);
@@ -843,10 +837,7 @@ mod tests {
                 .await
                 .unwrap();
         for _ in 0..3 {
-            client
-                .send(&mavlink_map::onboard_heartbeat())
-                .await
-                .unwrap();
+            client.send(&modes::onboard_heartbeat()).await.unwrap();
         }
         for _ in 0..3 {
             let f = tokio::time::timeout(Duration::from_secs(5), server.recv())
@@ -855,10 +846,7 @@ mod tests {
                 .unwrap();
             assert_eq!(f.header.component_id, 191);
         }
-        assert!(server
-            .send(&mavlink_map::onboard_heartbeat())
-            .await
-            .unwrap());
+        assert!(server.send(&modes::onboard_heartbeat()).await.unwrap());
         let f = tokio::time::timeout(Duration::from_secs(5), client.recv())
             .await
             .unwrap()
@@ -875,7 +863,7 @@ mod tests {
         };
         let mut a = MavConnection::from_serial_port(Box::new(a), 1, 1).unwrap();
         let mut b = MavConnection::from_serial_port(Box::new(b), 2, 191).unwrap();
-        a.send(&mavlink_map::onboard_heartbeat()).await.unwrap();
+        a.send(&modes::onboard_heartbeat()).await.unwrap();
         let f = tokio::time::timeout(Duration::from_secs(5), b.recv())
             .await
             .unwrap()

@@ -7,7 +7,7 @@
 //! the scenario file, the dotted key and what is allowed. sitl/README.md documents each key.
 
 use crate::config::{join_key, Checker, ConfigError, Validate};
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use crate::operator::command::Command;
 use crate::program::ProgramFile;
 use crate::sitl::ClockMode;

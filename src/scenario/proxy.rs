@@ -11,9 +11,11 @@
 //! lockstep flight that runs 30 times faster than the wall clock still gets its faults on
 //! time, and a test can cut the link mid-climb.
 
+use crate::frames;
 use crate::link::codec::{decode_one, Frame, Step};
-use crate::link::mavlink_map::parse_heartbeat;
+use crate::link::mavlink::modes::parse_heartbeat;
 use mavlink::dialects::common::MavMessage;
+use nalgebra::Vector3;
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender};
@@ -50,13 +52,14 @@ pub const SPOOF_SYSTEM: u8 = 42;
 
 /// Frames in the autopilot's name (or another system's, by `enc`'s ids): what a spoofer sends.
 /// `mode` is the autopilot's flight mode (the disarmed HEARTBEAT claims it); the armed ones
-/// claim PX4 POSCTL. Heartbeats are encoded by the one mapping, `mavlink_map::heartbeat`.
+/// claim PX4 POSCTL. Heartbeats are encoded by the one mapping,
+/// `link::mavlink::modes::heartbeat`.
 pub fn spoofed_frames(
     enc: &mut crate::link::codec::Encoder,
-    mode: crate::link::mavlink_map::FlightMode,
+    mode: crate::link::mavlink::modes::FlightMode,
     out: &mut Vec<u8>,
 ) {
-    use crate::link::mavlink_map::{heartbeat, FlightMode, Px4Mode};
+    use crate::link::mavlink::modes::{heartbeat, FlightMode, Px4Mode};
     use mavlink::dialects::common::*;
     enc.encode_into(&heartbeat(mode, false, MavState::MAV_STATE_STANDBY), out);
     let posctl = heartbeat(
@@ -76,11 +79,12 @@ pub fn spoofed_frames(
         out,
     );
     enc.encode_into(
-        &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            result: MavResult::MAV_RESULT_IN_PROGRESS,
-            ..Default::default()
-        }),
+        &crate::link::mavlink::command::command_ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_IN_PROGRESS,
+            0,
+            0,
+        ),
         out,
     );
 }
@@ -161,7 +165,7 @@ fn observe(o: &mut Observed, m: &MavMessage) {
         }
         MavMessage::SYSTEM_TIME(s) => Some(s.time_boot_ms),
         MavMessage::LOCAL_POSITION_NED(p) => {
-            o.z = -(p.z as f64);
+            o.z = frames::ned_to_enu(&Vector3::new(p.x as f64, p.y as f64, p.z as f64)).z;
             Some(p.time_boot_ms)
         }
         MavMessage::ATTITUDE(a) => Some(a.time_boot_ms),

@@ -63,7 +63,7 @@ pub use settings::{
 };
 
 use crate::config::{Checker, Validate};
-use crate::link::mavlink_map::AutopilotKind;
+use crate::link::mavlink::modes::AutopilotKind;
 use crate::physics::QuadrotorFile;
 use anyhow::Context;
 use std::io::Write;
