@@ -20,6 +20,7 @@ pub mod policy;
 pub mod sim;
 pub mod sitl;
 pub mod tasks;
+pub mod trace;
 #[cfg(feature = "train")]
 pub mod train;
 

@@ -2,16 +2,16 @@
 //!
 //! - [`protocol`]: the episodes and the metrics (one code path with training: `TaskEnv`).
 //! - [`report`]: the table and the JSON lines.
-//! - [`trace`]: a flight as CSV, for `quadpilot plot flight`.
+//!
+//! A recorded episode is a [`crate::trace::FlightTrace`] (re-exported here).
 
 pub mod protocol;
 pub mod report;
-pub mod trace;
 
+pub use crate::trace::FlightTrace;
 pub use protocol::{
     evaluate_hover, evaluate_land, evaluate_learned, EvalSetup, EvalTask, TaskMetrics,
 };
-pub use trace::FlightTrace;
 
 use crate::control::{ClassicalConfig, ClassicalController, Controller};
 use crate::physics::QuadrotorFile;

@@ -16,7 +16,7 @@
 //! - hover: the largest position error over the hold; success = within the tolerance.
 //! - land: vertical speed at touchdown (first step at z ≤ ground); success = below the limit.
 
-use super::trace::{FlightTrace, TraceRow};
+use crate::trace::{FlightTrace, TraceRow};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::physics::sensors::SensorModel;
 use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile};

@@ -3,8 +3,8 @@
 //! hover and land as position error / height and vertical speed over time.
 
 use super::{drawing, ensure_parent, PlotStyle, FONT};
-use crate::eval::FlightTrace;
 use crate::tasks::Track;
+use crate::trace::FlightTrace;
 use anyhow::bail;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -186,7 +186,7 @@ fn track(trace: &FlightTrace, root: &Area<'_>, style: &PlotStyle) -> crate::Resu
 
 fn hover(trace: &FlightTrace, root: &Area<'_>, style: &PlotStyle) -> crate::Result<()> {
     let r = &trace.rows;
-    let err = |x: &crate::eval::trace::TraceRow| {
+    let err = |x: &crate::trace::TraceRow| {
         (0..3)
             .map(|k| (x.p[k] - x.reference[k]).powi(2))
             .sum::<f64>()
@@ -340,7 +340,7 @@ pub fn plot_trace(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::trace::TraceRow;
+    use crate::trace::TraceRow;
 
     fn trace(task: &str) -> FlightTrace {
         let mut t = FlightTrace::new(task, None);

@@ -12,8 +12,8 @@ pub mod flight;
 pub mod flightlog;
 pub mod training;
 
-use crate::eval::FlightTrace;
 use crate::tasks::Track;
+use crate::trace::FlightTrace;
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

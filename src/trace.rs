@@ -1,6 +1,8 @@
 //! A simulated flight as a table: one row per control step (true state, action, reward, the
 //! task's reference), written to and read from CSV so `quadpilot plot flight` can draw what
 //! `quadpilot eval --csv` recorded.
+//! Its own top-level module (layer 5): `eval` records it and `plot` draws it, and `plot` never
+//! uses `eval`.
 //!
 //! CSV: one `# quadpilot flight trace; task=T[; track=PATH]` line, a header line, then rows.
 //! `ref_x, ref_y, ref_z` hold the task's reference: racing the next gate's centre, stabilize
