@@ -1,24 +1,20 @@
 //! The deployed multi-task actor as plain data: what training produces, what the ONNX exporter
 //! writes, and a reference forward pass the exported graph is checked against.
 //!
-//! Input row (the policy input, [`INPUT_WIDTH`] wide): `[shared obs (19) | task obs, zero
-//! padded to MAX_TASK_OBS (24) | task one-hot (N_TASKS)]`. The one-hot both identifies the task
+//! Input row (the policy input, [`INPUT_WIDTH`] wide): `[shared obs | task obs, zero padded to
+//! MAX_TASK_OBS | task one-hot (N_TASKS)]`, laid out by `tasks::observation_layout` (the one
+//! owner of those widths; re-exported here for the network's users). The one-hot both identifies the task
 //! (SPEC 3) and routes: every task-specific branch is evaluated and the branch outputs are summed
 //! weighted by the one-hot, which selects exactly the active task's branch.
 //!
 //! Normalisation: the shared part has one normaliser (statistics over all tasks), each task's
 //! part its own; `x_norm = clamp((x - mean) * inv_std, -clip, clip)`.
 
+pub use crate::tasks::observation_layout::{
+    pack_input, INPUT_WIDTH, MAX_TASK_OBS, N_TASKS, SHARED_OBS,
+};
 use crate::tasks::TaskKind;
 
-/// Width of the shared observation (SPEC 3).
-pub const SHARED_OBS: usize = 19;
-/// Longest task observation (racing, 24).
-pub const MAX_TASK_OBS: usize = 24;
-/// Number of learned tasks (racing, stabilize, track).
-pub const N_TASKS: usize = 3;
-/// Width of one policy input row.
-pub const INPUT_WIDTH: usize = SHARED_OBS + MAX_TASK_OBS + N_TASKS;
 /// Action width: collective thrust + three body rates, each in [-1, 1].
 pub const ACTION_DIM: usize = 4;
 
@@ -201,15 +197,6 @@ impl ActorNetwork {
         };
         [out[0], out[1], out[2], out[3]]
     }
-}
-
-/// Pack an observation (`[shared (19) | task obs]`, as [`crate::tasks::observe`] writes it)
-/// into a policy input row for task slot `task_index`.
-pub fn pack_input(task_index: usize, obs: &[f32], row: &mut [f32; INPUT_WIDTH]) {
-    row.fill(0.0);
-    let n = obs.len().min(SHARED_OBS + MAX_TASK_OBS);
-    row[..n].copy_from_slice(&obs[..n]);
-    row[SHARED_OBS + MAX_TASK_OBS + task_index] = 1.0;
 }
 
 /// The architecture names of SPEC 5, as `--arch` and the policy file spell them.

@@ -10,11 +10,14 @@
 //! - [`track`]: race tracks as data and gate geometry; [`reference`]: velocity references;
 //!   [`curriculum`]: the schedules; [`channel`]: the training link's delay and loss;
 //!   [`reward`]: the reward terms; [`config`]: `tasks.toml`.
+//! - [`observation_layout`]: the widths of the observation and the policy input row made of
+//!   it ([`pack_input`]); the one owner of those numbers.
 
 pub mod channel;
 pub mod config;
 pub mod curriculum;
 pub mod episode;
+pub mod observation_layout;
 pub mod reference;
 pub mod reward;
 pub mod track;
@@ -22,11 +25,13 @@ pub mod vec_env;
 
 pub use config::{TasksConfig, TasksFile};
 pub use episode::{Crash, Protocol, StepInfo, TaskEnv};
+pub use observation_layout::{
+    pack_input, INPUT_WIDTH, MAX_OBS_LEN, MAX_TASK_OBS, N_TASKS, SHARED_OBS,
+};
 pub use track::{Crossing, Gate, Track};
 pub use vec_env::{FinishedEpisode, StepOut, VecEnv};
 
 use crate::physics::QuadState;
-use crate::policy::network::SHARED_OBS;
 use nalgebra::Vector3;
 use std::fmt;
 use std::str::FromStr;
@@ -43,14 +48,15 @@ pub enum TaskKind {
 
 impl TaskKind {
     /// All learned tasks, in one-hot order.
-    pub const LEARNED: [TaskKind; 3] = [TaskKind::Racing, TaskKind::Stabilize, TaskKind::Track];
+    pub const LEARNED: [TaskKind; N_TASKS] =
+        [TaskKind::Racing, TaskKind::Stabilize, TaskKind::Track];
 
     /// Width of the task-specific observation (SPEC 3).
     pub const fn obs_dim(self) -> usize {
         match self {
-            TaskKind::Racing => 24,
-            TaskKind::Stabilize => 4,
-            TaskKind::Track => 6,
+            TaskKind::Racing => observation_layout::RACING_OBS,
+            TaskKind::Stabilize => observation_layout::STABILIZE_OBS,
+            TaskKind::Track => observation_layout::TRACK_OBS,
         }
     }
 
@@ -88,13 +94,10 @@ impl FromStr for TaskKind {
     }
 }
 
-/// Length of the observation [`observe`] writes for `kind`: shared 19 + the task's own.
+/// Length of the observation [`observe`] writes for `kind`: the shared part + the task's own.
 pub const fn obs_len(kind: TaskKind) -> usize {
     SHARED_OBS + kind.obs_dim()
 }
-
-/// The longest observation (racing): a stack buffer of this size fits every task.
-pub const MAX_OBS_LEN: usize = SHARED_OBS + 24;
 
 /// Where a racing vehicle is on its track.
 #[derive(Debug, Clone, PartialEq)]
@@ -182,7 +185,7 @@ pub fn observe(ctx: &TaskContext, state: &QuadState, a_prev: &[f32; 4], out: &mu
     }
     put3(out, 9, &state.v);
     put3(out, 12, &state.omega);
-    out[15..19].copy_from_slice(a_prev);
+    out[15..SHARED_OBS].copy_from_slice(a_prev);
     let t = &mut out[SHARED_OBS..];
     match ctx {
         TaskContext::Racing(rc) => {

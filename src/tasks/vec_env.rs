@@ -11,10 +11,9 @@
 use super::channel::CommandChannel;
 use super::config::TasksConfig;
 use super::episode::{initial_body, Crash, Protocol, TaskEnv};
-use super::{derive_seed, TaskKind, MAX_OBS_LEN};
+use super::{derive_seed, pack_input, TaskKind, INPUT_WIDTH, MAX_OBS_LEN, N_TASKS};
 use crate::physics::batch::BatchSim;
 use crate::physics::{substeps_per, ActionMap, QuadState, QuadrotorFile};
-use crate::policy::network::{pack_input, INPUT_WIDTH, N_TASKS};
 use std::sync::Arc;
 
 /// An episode that ended during a step (for logging).
