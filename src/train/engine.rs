@@ -19,9 +19,10 @@ use super::adam::{clip_global_norm, Adam};
 use super::checkpoint::Checkpoint;
 use super::gaussian;
 use super::init::Rng;
+use super::loss::{sample_loss, LossCoefs, LossSums, Sample};
 use super::net::{ActorCritic, Arch, Heads, Segments, Workspace, OBS_WIDTH};
 use super::normalize::{task_of_row, ObsNormalizer, RewardScaler};
-use super::ppo::{sample_loss, LossCoefs, LossSums, PpoConfig, Sample};
+use super::ppo_config::PpoConfig;
 use crate::policy::network::{ActorNetwork, ACTION_DIM, INPUT_WIDTH, N_TASKS};
 use std::sync::Mutex;
 

@@ -1,8 +1,9 @@
 //! PPO training of the multi-task actor: `quadpilot train`.
 //!
 //! Map of this module:
-//! - [`ppo`]: the algorithm in one place — hyperparameters (`config/train.toml`), rollout
-//!   storage, GAE, the clipped objective, one full update and its diagnostics.
+//! - [`ppo`]: the algorithm — rollout storage, GAE, one full update and its diagnostics;
+//!   [`ppo_config`]: its hyperparameters (`config/train.toml`); [`loss`]: the clipped
+//!   objective of one sample with its gradient (used by [`ppo`] and [`engine`] alike).
 //! - [`engine`]: the CPU engine that runs the networks for the rollout and computes minibatch
 //!   gradients on a fixed number of threads ([`engine::Learner`]).
 //! - [`net`]: the four architectures of SPEC 5 as trainable modules, and their export to the
@@ -12,6 +13,7 @@
 //! - [`gaussian`]: the policy's action distribution. [`normalize`]: observation and reward
 //!   normalisation. [`adam`]: Adam with global-norm clipping. [`init`]: seeded initialisation.
 //! - [`checkpoint`]: lossless save/load of everything a resumed run needs.
+//! - [`run`]: `quadpilot train` and `quadpilot export`.
 
 pub mod activation;
 pub mod adam;
@@ -20,10 +22,12 @@ pub mod dense;
 pub mod engine;
 pub mod gaussian;
 pub mod init;
+pub mod loss;
 pub mod matmul;
 pub mod net;
 pub mod normalize;
 pub mod ppo;
+pub mod ppo_config;
 
 pub mod run;
 

@@ -1,0 +1,196 @@
+//! PPO's hyperparameters: `config/train.toml` (every key documented there), checked when
+//! loaded, and what they derive (rollout size, the learning rate of an update, the loss
+//! coefficients). Read by the training engine (`engine::Learner::new`), the PPO update and the
+//! training run.
+
+use super::loss::LossCoefs;
+use crate::config::{Checker, Validate};
+use crate::tasks::{TaskKind, N_TASKS};
+use serde::{Deserialize, Serialize};
+
+/// How the learning rate changes over the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// `learning_rate` throughout.
+    Constant,
+    /// From `learning_rate` down to 0 at the end of the run (CleanRL's `anneal_lr`).
+    Linear,
+}
+
+/// PPO hyperparameters: `config/train.toml` (every key documented there).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Seed of initialisation, minibatch shuffling and exploration noise.
+    pub seed: u64,
+    /// Threads of the training engine (results are bit-identical for a seed at any thread
+    /// count up to 8; above 8, for the same thread count).
+    pub threads: usize,
+    /// Environments stepped in parallel.
+    pub n_envs: usize,
+    /// Steps per environment per rollout; a rollout holds `n_envs * rollout_steps` samples.
+    pub rollout_steps: usize,
+    /// Passes over the rollout per update.
+    pub epochs: usize,
+    /// Samples per minibatch; must divide the rollout size.
+    pub minibatch_size: usize,
+    /// Adam learning rate (at the start of the run for the linear schedule).
+    pub learning_rate: f64,
+    /// Learning-rate schedule.
+    pub lr_schedule: LrSchedule,
+    /// Discount factor.
+    pub gamma: f64,
+    /// GAE lambda.
+    pub gae_lambda: f64,
+    /// PPO ratio clip (also the value clip when `clip_value_loss`).
+    pub clip_coef: f64,
+    /// Clip the value loss around the rollout's values (CleanRL's `clip_vloss`).
+    pub clip_value_loss: bool,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f64,
+    /// Value loss coefficient.
+    pub vf_coef: f64,
+    /// Global gradient-norm clip over all parameters.
+    pub max_grad_norm: f64,
+    /// Stop the epochs early when an epoch's mean approximate KL exceeds this; 0 disables.
+    pub target_kl: f64,
+    /// Normalise advantages per task within each minibatch.
+    pub norm_adv: bool,
+    /// Normalise observations by running statistics (shared part and each task's part).
+    pub norm_obs: bool,
+    /// Scale rewards per task by the running std of the discounted return.
+    pub norm_returns: bool,
+    /// Normalised observations are clipped to +- this.
+    pub obs_clip: f64,
+    /// Initial log standard deviation of the Gaussian policy (every task and action).
+    pub init_log_std: f64,
+    /// Floor of each task's learned log standard deviation, held after every Adam step and
+    /// on a resumed checkpoint; -20 = no floor.
+    pub log_std_min: PerTask,
+    /// Adam epsilon.
+    pub adam_eps: f64,
+    /// Write a checkpoint every this many updates; 0 writes one only at the end.
+    pub checkpoint_interval: u64,
+    /// Every this many updates, fly the deterministic policy (the mean action, as deployed)
+    /// on fresh episodes of each task and log its return and crash rate; 0 never.
+    pub eval_interval: u64,
+}
+
+impl Validate for PpoConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range_u(p, "threads", self.threads as u64, 1, 256);
+        c.range_u(p, "n_envs", self.n_envs as u64, 1, 1 << 20);
+        c.range_u(p, "rollout_steps", self.rollout_steps as u64, 1, 1 << 20);
+        c.range_u(p, "epochs", self.epochs as u64, 1, 1000);
+        let samples = (self.n_envs * self.rollout_steps) as u64;
+        c.range_u(
+            p,
+            "minibatch_size",
+            self.minibatch_size as u64,
+            1,
+            samples.max(1),
+        );
+        if self.minibatch_size > 0 && !samples.is_multiple_of(self.minibatch_size as u64) {
+            c.fail(
+                p,
+                "minibatch_size",
+                format!(
+                    "{} does not divide the rollout size n_envs * rollout_steps = {samples}",
+                    self.minibatch_size
+                ),
+            );
+        }
+        c.range(p, "learning_rate", self.learning_rate, 1e-9, 1.0);
+        c.range(p, "gamma", self.gamma, 0.0, 1.0);
+        c.range(p, "gae_lambda", self.gae_lambda, 0.0, 1.0);
+        c.range(p, "clip_coef", self.clip_coef, 1e-6, 10.0);
+        c.range(p, "ent_coef", self.ent_coef, 0.0, 1.0);
+        c.range(p, "vf_coef", self.vf_coef, 0.0, 100.0);
+        c.range(p, "max_grad_norm", self.max_grad_norm, 1e-6, 1e6);
+        c.range(p, "target_kl", self.target_kl, 0.0, 10.0);
+        c.range(p, "obs_clip", self.obs_clip, 1e-3, 1e6);
+        c.range(p, "init_log_std", self.init_log_std, -5.0, 2.0);
+        for task in TaskKind::LEARNED {
+            let key = format!("log_std_min.{}", task.name());
+            c.range(p, &key, self.log_std_min.get(task), -20.0, 2.0);
+        }
+        c.range(p, "adam_eps", self.adam_eps, 1e-12, 1e-2);
+        c.range_u(
+            p,
+            "checkpoint_interval",
+            self.checkpoint_interval,
+            0,
+            1 << 40,
+        );
+        c.range_u(p, "eval_interval", self.eval_interval, 0, 1 << 40);
+    }
+}
+
+/// One value per learned task (a `[table]` with keys racing, stabilize, track).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerTask {
+    pub racing: f64,
+    pub stabilize: f64,
+    pub track: f64,
+}
+
+impl PerTask {
+    pub fn get(&self, task: TaskKind) -> f64 {
+        match task {
+            TaskKind::Racing => self.racing,
+            TaskKind::Stabilize => self.stabilize,
+            TaskKind::Track => self.track,
+        }
+    }
+
+    /// The values in one-hot order, as f32.
+    pub fn by_index(&self) -> [f32; N_TASKS] {
+        TaskKind::LEARNED.map(|t| self.get(t) as f32)
+    }
+}
+
+impl PpoConfig {
+    /// Samples per rollout.
+    pub fn rollout_size(&self) -> usize {
+        self.n_envs * self.rollout_steps
+    }
+
+    /// Learning rate for the update that starts after `progress` (0 at the first update, the
+    /// fraction of the run's updates already done).
+    pub fn learning_rate_at(&self, progress: f64) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.learning_rate,
+            LrSchedule::Linear => self.learning_rate * (1.0 - progress.clamp(0.0, 1.0)),
+        }
+    }
+
+    /// The loss coefficients of the update.
+    pub fn loss_coefs(&self) -> LossCoefs {
+        LossCoefs {
+            clip_coef: self.clip_coef,
+            clip_value_loss: self.clip_value_loss,
+            ent_coef: self.ent_coef,
+            vf_coef: self.vf_coef,
+            adv_norm: [(0.0, 1.0); N_TASKS],
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_schedule_anneals_to_zero() {
+        let text = std::fs::read_to_string(crate::config::default_config_dir().join("train.toml"))
+            .unwrap();
+        let mut cfg: PpoConfig =
+            crate::config::parse(std::path::Path::new("train.toml"), &text).unwrap();
+        cfg.lr_schedule = LrSchedule::Linear;
+        assert_eq!(cfg.learning_rate_at(0.0), cfg.learning_rate);
+        assert!((cfg.learning_rate_at(0.75) - 0.25 * cfg.learning_rate).abs() < 1e-15);
+        assert_eq!(cfg.learning_rate_at(1.0), 0.0);
+    }
+}
