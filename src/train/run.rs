@@ -17,8 +17,8 @@ use crate::policy::network::{ACTION_DIM, INPUT_WIDTH};
 use crate::policy::{export, PolicyMetadata, Provenance};
 use crate::tasks::config::TasksConfig;
 use crate::tasks::episode::Crash;
-use crate::tasks::vec_env::{StepOut, VecEnv};
-use crate::tasks::TaskKind;
+use crate::tasks::vec_env::{FinishedEpisode, StepOut, VecEnv};
+use crate::tasks::{TaskKind, N_TASKS};
 use anyhow::{bail, Context};
 use serde_json::json;
 use std::io::Write;
@@ -122,6 +122,19 @@ struct TaskStats {
     crashes: u64,
     /// Crashes by cause: ground, arena, upset (body rate), gate frame, non-finite state.
     causes: [u64; 5],
+}
+
+impl TaskStats {
+    /// Count one finished episode.
+    fn count(&mut self, f: &FinishedEpisode) {
+        self.episodes += 1;
+        self.return_sum += f.ret;
+        self.crashes += f.crashed as u64;
+        self.length_sum += f.length as u64;
+        if let Some(c) = f.crash {
+            self.causes[cause_index(c)] += 1;
+        }
+    }
 }
 
 fn cause_index(c: Crash) -> usize {
@@ -252,6 +265,96 @@ pub struct Outcome {
     pub learner: Learner,
 }
 
+/// Where a run stands: the learner and everything else a checkpoint restores.
+struct RunState {
+    learner: Learner,
+    /// Minibatch shuffling and exploration noise.
+    rng: Rng,
+    scaler: RewardScaler,
+    /// Samples collected so far (a resumed run counts its earlier ones).
+    samples: u64,
+    /// PPO updates done so far.
+    iteration: u64,
+}
+
+impl RunState {
+    /// A fresh run, or with `--resume` the one `checkpoint` holds.
+    fn start(args: &Args, setup: &Setup, checkpoint: &Path) -> crate::Result<Self> {
+        let cfg = &setup.ppo;
+        if !args.resume {
+            return Ok(Self {
+                learner: new_learner(args.arch, setup)?,
+                // shuffling and exploration noise get their own stream, apart from initialisation
+                rng: Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
+                scaler: RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs),
+                samples: 0,
+                iteration: 0,
+            });
+        }
+        let ck = Checkpoint::load(checkpoint)
+            .with_context(|| format!("--resume: {}", checkpoint.display()))?;
+        let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
+        tracing::info!(log_std = ?learner.log_std(), "resumed checkpoint's log-std per task");
+        let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
+        let scaler = ck
+            .reward_scaler
+            .clone()
+            .unwrap_or_else(|| RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs));
+        Ok(Self {
+            learner,
+            rng,
+            scaler,
+            samples: ck.extra["samples"].as_u64().unwrap_or(0),
+            iteration: ck.extra["iteration"].as_u64().unwrap_or(0),
+        })
+    }
+
+    fn save_checkpoint(&self, seed: u64, command_line: &str, path: &Path) -> crate::Result<()> {
+        save_checkpoint(
+            &self.learner,
+            &self.scaler,
+            &self.rng,
+            self.samples,
+            self.iteration,
+            seed,
+            command_line,
+            path,
+        )
+    }
+}
+
+/// The buffers one rollout step works in, allocated once per run.
+struct StepBuffers {
+    /// Policy input rows of the environments' current observations.
+    rows: Vec<f32>,
+    actions: Vec<f32>,
+    logprobs: Vec<f32>,
+    values: Vec<f32>,
+    env_actions: Vec<[f32; ACTION_DIM]>,
+    out: StepOut,
+    /// Final rows of the episodes truncated this step, and their values.
+    trunc_rows: Vec<f32>,
+    trunc_values: Vec<f32>,
+    /// Values of the observations after the rollout's last step (GAE's bootstrap).
+    last_values: Vec<f32>,
+}
+
+impl StepBuffers {
+    fn new(n: usize) -> Self {
+        Self {
+            rows: vec![0.0; n * INPUT_WIDTH],
+            actions: vec![0.0; n * ACTION_DIM],
+            logprobs: vec![0.0; n],
+            values: vec![0.0; n],
+            env_actions: vec![[0.0; ACTION_DIM]; n],
+            out: StepOut::new(n),
+            trunc_rows: Vec::with_capacity(n * INPUT_WIDTH),
+            trunc_values: Vec::with_capacity(n),
+            last_values: vec![0.0; n],
+        }
+    }
+}
+
 /// The loop. Public so tests can run real (small) trainings in-process.
 pub fn train(
     args: &Args,
@@ -263,42 +366,18 @@ pub fn train(
         .with_context(|| format!("cannot create --out {}", args.out.display()))?;
     let cfg = &setup.ppo;
     let n = cfg.n_envs;
-    let steps = cfg.rollout_steps;
     std::fs::write(args.out.join("command.txt"), format!("{command_line}\n"))?;
     let ckpt_path = args.out.join("checkpoint.bin");
-    let (mut learner, mut rng, mut scaler, mut samples, mut iteration) = if args.resume {
-        let ck = Checkpoint::load(&ckpt_path)
-            .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
-        let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
-        tracing::info!(log_std = ?learner.log_std(), "resumed checkpoint's log-std per task");
-        let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
-        let scaler = ck
-            .reward_scaler
-            .clone()
-            .unwrap_or_else(|| RewardScaler::new(cfg.norm_returns, cfg.gamma, n));
-        let samples = ck.extra["samples"].as_u64().unwrap_or(0);
-        let iteration = ck.extra["iteration"].as_u64().unwrap_or(0);
-        (learner, rng, scaler, samples, iteration)
-    } else {
-        let learner = new_learner(args.arch, setup)?;
-        (
-            learner,
-            // shuffling and exploration noise get their own stream, apart from initialisation
-            Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
-            RewardScaler::new(cfg.norm_returns, cfg.gamma, n),
-            0,
-            0,
-        )
-    };
+    let mut run = RunState::start(args, setup, &ckpt_path)?;
     // The floor holds from the first rollout: a resumed checkpoint (or an init_log_std) below
     // it is raised now; ppo_update keeps it after every step.
-    learner.floor_log_std(&cfg.log_std_min.by_index());
+    run.learner.floor_log_std(&cfg.log_std_min.by_index());
     let mut env = VecEnv::new(
         &setup.tasks_cfg,
         &setup.vehicle,
         tasks,
         n,
-        cfg.seed.wrapping_add(iteration),
+        cfg.seed.wrapping_add(run.iteration),
         cfg.threads,
     );
     let mut log = std::fs::OpenOptions::new()
@@ -307,180 +386,235 @@ pub fn train(
         .write(true)
         .truncate(!args.resume)
         .open(args.out.join("train.jsonl"))?;
-
-    let mut buf = RolloutBuffer::new(n, steps);
-    let mut rows = vec![0.0f32; n * INPUT_WIDTH];
-    let mut actions = vec![0.0f32; n * ACTION_DIM];
-    let mut logprobs = vec![0.0f32; n];
-    let mut values = vec![0.0f32; n];
-    let mut env_actions = vec![[0.0f32; 4]; n];
-    let mut out = StepOut::new(n);
-    let mut trunc_rows: Vec<f32> = Vec::with_capacity(n * INPUT_WIDTH);
-    let mut trunc_values: Vec<f32> = Vec::with_capacity(n);
-    let mut last_values = vec![0.0f32; n];
-
-    let progress = if args.quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        let pb = indicatif::ProgressBar::new(args.samples);
-        pb.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} samples, ETA {eta} | {msg}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
-        pb.set_position(samples);
-        pb
-    };
+    let mut buf = RolloutBuffer::new(n, cfg.rollout_steps);
+    let mut step = StepBuffers::new(n);
+    let progress = progress_bar(args, run.samples);
     let start = Instant::now();
-    let start_samples = samples;
-    env.observe(&mut rows);
-    while samples < args.samples {
+    let start_samples = run.samples;
+    env.observe(&mut step.rows);
+    while run.samples < args.samples {
         let t_iter = Instant::now();
-        env.set_total_samples(samples);
-        let mut stats = [TaskStats::default(); 3];
-        for t in 0..steps {
-            learner.obs_norm.observe(&rows);
-            learner.sample_actions(&rows, &mut rng, &mut actions, &mut logprobs, &mut values);
-            let base = t * n;
-            buf.obs[base * INPUT_WIDTH..(base + n) * INPUT_WIDTH].copy_from_slice(&rows);
-            buf.actions[base * ACTION_DIM..(base + n) * ACTION_DIM].copy_from_slice(&actions);
-            buf.logprobs[base..base + n].copy_from_slice(&logprobs);
-            buf.values[base..base + n].copy_from_slice(&values);
-            for (i, a) in env_actions.iter_mut().enumerate() {
-                a.copy_from_slice(&actions[i * ACTION_DIM..(i + 1) * ACTION_DIM]);
-            }
-            env.step(&env_actions, &mut out);
-            trunc_rows.clear();
-            for i in 0..n {
-                let k = env.task_of(i).index();
-                let done = out.terminated[i] || out.truncated[i];
-                buf.rewards[base + i] = scaler.scale(i, k, out.rewards[i], done);
-                buf.terminated[base + i] = out.terminated[i];
-                buf.truncated[base + i] = out.truncated[i] && !out.terminated[i];
-                if buf.truncated[base + i] {
-                    trunc_rows
-                        .extend_from_slice(&out.final_rows[i * INPUT_WIDTH..(i + 1) * INPUT_WIDTH]);
-                }
-            }
-            if !trunc_rows.is_empty() {
-                trunc_values.resize(trunc_rows.len() / INPUT_WIDTH, 0.0);
-                learner.values(&trunc_rows, &mut trunc_values);
-                let mut j = 0;
-                for i in 0..n {
-                    if buf.truncated[base + i] {
-                        buf.final_values[base + i] = trunc_values[j];
-                        j += 1;
-                    }
-                }
-            }
-            for f in &out.finished {
-                let s = &mut stats[f.task.index()];
-                s.episodes += 1;
-                s.return_sum += f.ret;
-                s.crashes += f.crashed as u64;
-                s.length_sum += f.length as u64;
-                if let Some(c) = f.crash {
-                    s.causes[cause_index(c)] += 1;
-                }
-            }
-            env.observe(&mut rows);
-            samples += n as u64;
-        }
+        env.set_total_samples(run.samples);
+        let stats = collect_rollout(&mut run, &mut env, &mut buf, &mut step, cfg.rollout_steps);
         let rollout_s = t_iter.elapsed().as_secs_f64();
-        learner.values(&rows, &mut last_values);
-        buf.compute_gae(&last_values, cfg.gamma, cfg.gae_lambda);
-        let lr = cfg.learning_rate_at((samples as f64 / args.samples as f64).min(1.0));
+        run.learner.values(&step.rows, &mut step.last_values);
+        buf.compute_gae(&step.last_values, cfg.gamma, cfg.gae_lambda);
+        let lr = cfg.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
         let t_update = Instant::now();
-        let diag = ppo_update(&mut learner, &buf, cfg, lr, &mut rng);
-        learner.obs_norm.freeze();
+        let diag = ppo_update(&mut run.learner, &buf, cfg, lr, &mut run.rng);
+        run.learner.obs_norm.freeze();
         let update_s = t_update.elapsed().as_secs_f64();
-        iteration += 1;
-        let sps = (samples - start_samples) as f64 / start.elapsed().as_secs_f64().max(1e-9);
+        run.iteration += 1;
+        let sps = (run.samples - start_samples) as f64 / start.elapsed().as_secs_f64().max(1e-9);
         let mut line = log_line(
-            iteration, samples, sps, rollout_s, update_s, tasks, &stats, &env, &diag,
+            run.iteration,
+            run.samples,
+            sps,
+            rollout_s,
+            update_s,
+            tasks,
+            &stats,
+            &env,
+            &diag,
         );
-        let log_std = learner.log_std();
-        for &t in tasks {
-            line["tasks"][t.name()]["log_std"] = json!(log_std[t.index()]);
-        }
-        if cfg.eval_interval > 0 && iteration % cfg.eval_interval == 0 {
-            for &t in tasks {
-                let episode_steps = (setup.tasks_cfg.episode_s(t) / env.dt()).round() as usize;
-                let e = evaluate_deterministic(
-                    &mut learner,
-                    setup,
-                    t,
-                    EVAL_ENVS,
-                    episode_steps,
-                    cfg.seed ^ 0xE7A1,
-                    samples,
-                );
-                let entry = &mut line["tasks"][t.name()];
-                entry["eval_return"] = json!(finite(e.mean_return));
-                entry["eval_crash_rate"] = json!(finite(e.crash_rate));
-            }
-        }
+        add_log_std_and_evaluation(&mut line, &mut run, setup, tasks, env.dt());
         writeln!(log, "{line}")?;
-        progress.set_position(samples.min(args.samples));
+        progress.set_position(run.samples.min(args.samples));
         progress.set_message(progress_message(sps, tasks, &stats, &env, &diag));
-        if cfg.checkpoint_interval > 0 && iteration % cfg.checkpoint_interval as u64 == 0 {
-            save_checkpoint(
-                &learner,
-                &scaler,
-                &rng,
-                samples,
-                iteration,
-                cfg.seed,
-                command_line,
-                &ckpt_path,
-            )?;
-        }
-        if let Some(every) = args.snapshot_every.filter(|&e| e > 0) {
-            let rollout = (n * steps) as u64;
-            if samples / every > (samples - rollout) / every && samples < args.samples {
-                let path = args.out.join(format!("policy-at-{samples}.onnx"));
-                write_policy(
-                    &learner,
-                    setup,
-                    args.arch,
-                    samples,
-                    cfg.seed,
-                    command_line,
-                    &path,
-                )?;
-            }
-        }
+        save_on_schedule(&run, args, setup, command_line, &ckpt_path)?;
     }
     progress.finish();
-    save_checkpoint(
-        &learner,
-        &scaler,
-        &rng,
-        samples,
-        iteration,
-        cfg.seed,
-        command_line,
-        &ckpt_path,
-    )?;
+    run.save_checkpoint(cfg.seed, command_line, &ckpt_path)?;
     let policy = args.out.join("policy.onnx");
     write_policy(
-        &learner,
+        &run.learner,
         setup,
         args.arch,
-        samples,
+        run.samples,
         cfg.seed,
         command_line,
         &policy,
     )?;
     Ok(Outcome {
-        samples,
-        samples_this_run: samples - start_samples,
+        samples: run.samples,
+        samples_this_run: run.samples - start_samples,
         wall_s: start.elapsed().as_secs_f64(),
         policy,
-        learner,
+        learner: run.learner,
     })
+}
+
+/// The progress bar on stderr (hidden with `--quiet`), starting at `samples`.
+fn progress_bar(args: &Args, samples: u64) -> indicatif::ProgressBar {
+    if args.quiet {
+        return indicatif::ProgressBar::hidden();
+    }
+    let pb = indicatif::ProgressBar::new(args.samples);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} samples, ETA {eta} | {msg}",
+    ) {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_position(samples);
+    pb
+}
+
+/// One rollout of `steps` steps of every environment into `buf` (observations, actions,
+/// log-probs, values, scaled rewards, episode ends, truncated episodes' bootstrap values),
+/// counting the samples in `run`; returns what the finished episodes did, per task.
+fn collect_rollout(
+    run: &mut RunState,
+    env: &mut VecEnv,
+    buf: &mut RolloutBuffer,
+    step: &mut StepBuffers,
+    steps: usize,
+) -> [TaskStats; N_TASKS] {
+    let n = step.values.len();
+    let mut stats = [TaskStats::default(); N_TASKS];
+    for t in 0..steps {
+        let base = t * n;
+        run.learner.obs_norm.observe(&step.rows);
+        run.learner.sample_actions(
+            &step.rows,
+            &mut run.rng,
+            &mut step.actions,
+            &mut step.logprobs,
+            &mut step.values,
+        );
+        buf.obs[base * INPUT_WIDTH..(base + n) * INPUT_WIDTH].copy_from_slice(&step.rows);
+        buf.actions[base * ACTION_DIM..(base + n) * ACTION_DIM].copy_from_slice(&step.actions);
+        buf.logprobs[base..base + n].copy_from_slice(&step.logprobs);
+        buf.values[base..base + n].copy_from_slice(&step.values);
+        for (a, from) in step
+            .env_actions
+            .iter_mut()
+            .zip(step.actions.chunks_exact(ACTION_DIM))
+        {
+            a.copy_from_slice(from);
+        }
+        env.step(&step.env_actions, &mut step.out);
+        record_rewards_and_ends(run, env, buf, step, base);
+        bootstrap_truncated(&mut run.learner, buf, step, base);
+        for f in &step.out.finished {
+            stats[f.task.index()].count(f);
+        }
+        env.observe(&mut step.rows);
+        run.samples += n as u64;
+    }
+    stats
+}
+
+/// Scaled rewards and episode ends of the step at `base` into `buf`; the final rows of the
+/// episodes it truncated (not terminated) into `step.trunc_rows`.
+fn record_rewards_and_ends(
+    run: &mut RunState,
+    env: &VecEnv,
+    buf: &mut RolloutBuffer,
+    step: &mut StepBuffers,
+    base: usize,
+) {
+    let out = &step.out;
+    step.trunc_rows.clear();
+    for i in 0..step.values.len() {
+        let k = env.task_of(i).index();
+        let done = out.terminated[i] || out.truncated[i];
+        buf.rewards[base + i] = run.scaler.scale(i, k, out.rewards[i], done);
+        buf.terminated[base + i] = out.terminated[i];
+        buf.truncated[base + i] = out.truncated[i] && !out.terminated[i];
+        if buf.truncated[base + i] {
+            step.trunc_rows
+                .extend_from_slice(&out.final_rows[i * INPUT_WIDTH..(i + 1) * INPUT_WIDTH]);
+        }
+    }
+}
+
+/// The critic's values of the truncated episodes' final observations, in `buf.final_values`
+/// (a time limit is bootstrapped from the true last state).
+fn bootstrap_truncated(
+    learner: &mut Learner,
+    buf: &mut RolloutBuffer,
+    step: &mut StepBuffers,
+    base: usize,
+) {
+    if step.trunc_rows.is_empty() {
+        return;
+    }
+    step.trunc_values
+        .resize(step.trunc_rows.len() / INPUT_WIDTH, 0.0);
+    learner.values(&step.trunc_rows, &mut step.trunc_values);
+    let mut j = 0;
+    for i in 0..step.values.len() {
+        if buf.truncated[base + i] {
+            buf.final_values[base + i] = step.trunc_values[j];
+            j += 1;
+        }
+    }
+}
+
+/// Each task's log-std into the update's log line, and every `eval_interval` updates the
+/// deterministic policy's return and crash rate.
+fn add_log_std_and_evaluation(
+    line: &mut serde_json::Value,
+    run: &mut RunState,
+    setup: &Setup,
+    tasks: &[TaskKind],
+    dt: f64,
+) {
+    let cfg = &setup.ppo;
+    let log_std = run.learner.log_std();
+    for &t in tasks {
+        line["tasks"][t.name()]["log_std"] = json!(log_std[t.index()]);
+    }
+    if cfg.eval_interval == 0 || run.iteration % cfg.eval_interval != 0 {
+        return;
+    }
+    for &t in tasks {
+        let episode_steps = (setup.tasks_cfg.episode_s(t) / dt).round() as usize;
+        let e = evaluate_deterministic(
+            &mut run.learner,
+            setup,
+            t,
+            EVAL_ENVS,
+            episode_steps,
+            cfg.seed ^ 0xE7A1,
+            run.samples,
+        );
+        let entry = &mut line["tasks"][t.name()];
+        entry["eval_return"] = json!(finite(e.mean_return));
+        entry["eval_crash_rate"] = json!(finite(e.crash_rate));
+    }
+}
+
+/// The checkpoint every `checkpoint_interval` updates, and with `--snapshot-every` a policy
+/// file each time the sample count passes a multiple of it (but the last: the run's end writes
+/// `policy.onnx`).
+fn save_on_schedule(
+    run: &RunState,
+    args: &Args,
+    setup: &Setup,
+    command_line: &str,
+    checkpoint: &Path,
+) -> crate::Result<()> {
+    let cfg = &setup.ppo;
+    if cfg.checkpoint_interval > 0 && run.iteration % cfg.checkpoint_interval as u64 == 0 {
+        run.save_checkpoint(cfg.seed, command_line, checkpoint)?;
+    }
+    if let Some(every) = args.snapshot_every.filter(|&e| e > 0) {
+        let (samples, rollout) = (run.samples, cfg.rollout_size() as u64);
+        if samples / every > (samples - rollout) / every && samples < args.samples {
+            let path = args.out.join(format!("policy-at-{samples}.onnx"));
+            write_policy(
+                &run.learner,
+                setup,
+                args.arch,
+                samples,
+                cfg.seed,
+                command_line,
+                &path,
+            )?;
+        }
+    }
+    Ok(())
 }
 
 /// A freshly initialised learner whose untrained policy commands hover thrust and zero rates
@@ -548,7 +682,7 @@ fn log_line(
     rollout_s: f64,
     update_s: f64,
     tasks: &[TaskKind],
-    stats: &[TaskStats; 3],
+    stats: &[TaskStats; N_TASKS],
     env: &VecEnv,
     d: &Diagnostics,
 ) -> serde_json::Value {
@@ -594,7 +728,7 @@ fn finite(x: f64) -> Option<f64> {
 fn progress_message(
     sps: f64,
     tasks: &[TaskKind],
-    stats: &[TaskStats; 3],
+    stats: &[TaskStats; N_TASKS],
     env: &VecEnv,
     d: &Diagnostics,
 ) -> String {
