@@ -172,71 +172,12 @@ impl Checkpoint {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> crate::Result<Self> {
-        ensure!(
-            bytes.len() >= 16 && &bytes[..8] == MAGIC,
-            "not a quadpilot checkpoint (expected the magic bytes \"QPCKPT01\")"
-        );
-        let hlen = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
-        ensure!(
-            hlen <= MAX_HEADER && 16 + hlen <= bytes.len() as u64,
-            "header length {hlen} does not fit the file of {} bytes",
-            bytes.len()
-        );
-        let header: Header = serde_json::from_slice(&bytes[16..16 + hlen as usize])
-            .context("checkpoint header is not valid JSON of the expected shape")?;
-        ensure!(
-            header.format == FORMAT,
-            "checkpoint format {} is not supported (this build reads format {FORMAT})",
-            header.format
-        );
-        let mut tensors: BTreeMap<String, Data> = BTreeMap::new();
-        let mut pos = 16 + hlen as usize;
-        for t in &header.tensors {
-            let width = match t.dtype.as_str() {
-                "f32" => 4,
-                "f64" => 8,
-                other => bail!(
-                    "tensor {:?}: unknown dtype {other:?}; allowed: f32, f64",
-                    t.name
-                ),
-            };
-            let n = usize::try_from(t.len)
-                .ok()
-                .filter(|n| n.checked_mul(width).is_some());
-            let Some(n) = n else {
-                bail!("tensor {:?}: length {} is too large", t.name, t.len)
-            };
-            let end = pos
-                .checked_add(n * width)
-                .filter(|&e| e <= bytes.len())
-                .with_context(|| format!("tensor {:?} runs past the end of the file", t.name))?;
-            let raw = &bytes[pos..end];
-            let data = if width == 4 {
-                Data::F32(
-                    raw.chunks_exact(4)
-                        .map(|c| f32::from_le_bytes(c.try_into().expect("4")))
-                        .collect(),
-                )
-            } else {
-                Data::F64(
-                    raw.chunks_exact(8)
-                        .map(|c| f64::from_le_bytes(c.try_into().expect("8")))
-                        .collect(),
-                )
-            };
-            tensors.insert(t.name.clone(), data);
-            pos = end;
-        }
-        ensure!(
-            pos == bytes.len(),
-            "{} bytes after the last tensor",
-            bytes.len() - pos
-        );
-        let r = Reader {
+        let (header, data) = read_header(bytes)?;
+        let mut tensors = read_tensors(&header.tensors, data)?;
+        let mut r = Reader {
             scalars: &header.scalars,
             tensors: &mut tensors,
         };
-        let mut r = r;
         let layout = Layout::new(header.arch);
         let n = layout.len;
         let net = ActorCritic {
@@ -244,75 +185,10 @@ impl Checkpoint {
             layout,
             params: r.f32s("params", Some(n))?,
         };
-        let adam = Adam {
-            beta1: f32::from_bits(r.scalar("adam.beta1")? as u32),
-            beta2: f32::from_bits(r.scalar("adam.beta2")? as u32),
-            eps: f32::from_bits(r.scalar("adam.eps")? as u32),
-            m: r.f32s("adam.m", Some(n))?,
-            v: r.f32s("adam.v", Some(n))?,
-            step: r.scalar("adam.step")?,
-        };
-        let fresh = ObsNormalizer::new(true, 1.0);
-        let rms = |r: &mut Reader<'_>, name: &str, len: usize| -> crate::Result<RunningMeanStd> {
-            Ok(RunningMeanStd {
-                count: f64::from_bits(r.scalar(&format!("{name}.count"))?),
-                mean: r.f64s(&format!("{name}.mean"), Some(len))?,
-                var: r.f64s(&format!("{name}.var"), Some(len))?,
-            })
-        };
-        let shared = rms(&mut r, "obs.shared", fresh.shared.len())?;
-        let mut tasks = Vec::new();
-        for k in 0..N_TASKS {
-            tasks.push(rms(&mut r, &format!("obs.task{k}"), fresh.tasks[k].len())?);
-        }
-        let frozen = |r: &mut Reader<'_>, name: &str, len: usize| -> crate::Result<Normalizer> {
-            Ok(Normalizer {
-                clip: f32::from_bits(r.scalar(&format!("{name}.clip"))? as u32),
-                mean: r.f32s(&format!("{name}.mean"), Some(len))?,
-                inv_std: r.f32s(&format!("{name}.inv_std"), Some(len))?,
-            })
-        };
-        let frozen_shared = frozen(&mut r, "obs.frozen_shared", fresh.shared.len())?;
-        let mut frozen_tasks = Vec::new();
-        for k in 0..N_TASKS {
-            frozen_tasks.push(frozen(
-                &mut r,
-                &format!("obs.frozen_task{k}"),
-                fresh.tasks[k].len(),
-            )?);
-        }
-        let obs_norm = ObsNormalizer {
-            enabled: r.scalar("obs.enabled")? != 0,
-            clip: f32::from_bits(r.scalar("obs.clip")? as u32),
-            shared,
-            tasks,
-            frozen_shared,
-            frozen_tasks,
-        };
-        let reward_scaler = if r.scalars.contains_key("reward.enabled") {
-            let mut stats = Vec::new();
-            for k in 0..N_TASKS {
-                stats.push(rms(&mut r, &format!("reward.task{k}"), 1)?);
-            }
-            Some(RewardScaler {
-                enabled: r.scalar("reward.enabled")? != 0,
-                gamma: f64::from_bits(r.scalar("reward.gamma")?),
-                returns: r.f64s("reward.returns", None)?,
-                stats,
-            })
-        } else {
-            None
-        };
-        let rng = if r.scalars.contains_key("rng.0") {
-            Some([
-                r.scalar("rng.0")?,
-                r.scalar("rng.1")?,
-                r.scalar("rng.2")?,
-                r.scalar("rng.3")?,
-            ])
-        } else {
-            None
-        };
+        let adam = r.adam(n)?;
+        let obs_norm = r.obs_normalizer()?;
+        let reward_scaler = r.reward_scaler()?;
+        let rng = r.rng()?;
         if let Some(name) = r.tensors.keys().next() {
             bail!("unexpected tensor {name:?} in the checkpoint");
         }
@@ -325,6 +201,93 @@ impl Checkpoint {
             extra: header.extra,
         })
     }
+}
+
+/// The magic bytes, the header's length and the header; returns the header and the bytes
+/// after it (the tensors).
+fn read_header(bytes: &[u8]) -> crate::Result<(Header, &[u8])> {
+    let framed = bytes
+        .split_first_chunk::<8>()
+        .filter(|(magic, _)| *magic == MAGIC)
+        .and_then(|(_, rest)| rest.split_first_chunk::<8>());
+    let Some((hlen, rest)) = framed else {
+        bail!("not a quadpilot checkpoint (expected the magic bytes \"QPCKPT01\")")
+    };
+    let hlen = u64::from_le_bytes(*hlen);
+    let header_and_data = usize::try_from(hlen)
+        .ok()
+        .filter(|_| hlen <= MAX_HEADER)
+        .and_then(|h| rest.split_at_checked(h));
+    let Some((json, data)) = header_and_data else {
+        bail!(
+            "header length {hlen} does not fit the file of {} bytes",
+            bytes.len()
+        )
+    };
+    let header: Header = serde_json::from_slice(json)
+        .context("checkpoint header is not valid JSON of the expected shape")?;
+    ensure!(
+        header.format == FORMAT,
+        "checkpoint format {} is not supported (this build reads format {FORMAT})",
+        header.format
+    );
+    Ok((header, data))
+}
+
+/// The tensors the header lists, in its order, out of `data`, which they must fill exactly.
+fn read_tensors(infos: &[TensorInfo], data: &[u8]) -> crate::Result<BTreeMap<String, Data>> {
+    let mut tensors = BTreeMap::new();
+    let mut rest = data;
+    for t in infos {
+        let (tensor, after) = read_tensor(t, rest)?;
+        tensors.insert(t.name.clone(), tensor);
+        rest = after;
+    }
+    ensure!(
+        rest.is_empty(),
+        "{} bytes after the last tensor",
+        rest.len()
+    );
+    Ok(tensors)
+}
+
+/// One tensor from the front of `bytes`; returns it and the bytes after it.
+fn read_tensor<'a>(t: &TensorInfo, bytes: &'a [u8]) -> crate::Result<(Data, &'a [u8])> {
+    let width = match t.dtype.as_str() {
+        "f32" => 4,
+        "f64" => 8,
+        other => bail!(
+            "tensor {:?}: unknown dtype {other:?}; allowed: f32, f64",
+            t.name
+        ),
+    };
+    let Some(size) = usize::try_from(t.len)
+        .ok()
+        .and_then(|n| n.checked_mul(width))
+    else {
+        bail!("tensor {:?}: length {} is too large", t.name, t.len)
+    };
+    let (raw, rest) = bytes
+        .split_at_checked(size)
+        .with_context(|| format!("tensor {:?} runs past the end of the file", t.name))?;
+    let data = if width == 4 {
+        Data::F32(
+            raw.as_chunks::<4>()
+                .0
+                .iter()
+                .map(|c| f32::from_le_bytes(*c))
+                .collect(),
+        )
+    } else {
+        Data::F64(
+            raw.as_chunks::<8>()
+                .0
+                .iter()
+                .map(|c| f64::from_le_bytes(*c))
+                .collect(),
+        )
+    };
+    Ok((data, rest))
 }
 
 /// Takes named values out of a parsed checkpoint, naming whatever is missing or mis-sized.
@@ -355,6 +318,91 @@ impl Reader<'_> {
             Some(Data::F32(_)) => bail!("tensor {name:?} must be f64"),
             None => bail!("missing tensor {name:?}"),
         }
+    }
+}
+
+impl Reader<'_> {
+    fn adam(&mut self, n: usize) -> crate::Result<Adam> {
+        Ok(Adam {
+            beta1: f32::from_bits(self.scalar("adam.beta1")? as u32),
+            beta2: f32::from_bits(self.scalar("adam.beta2")? as u32),
+            eps: f32::from_bits(self.scalar("adam.eps")? as u32),
+            m: self.f32s("adam.m", Some(n))?,
+            v: self.f32s("adam.v", Some(n))?,
+            step: self.scalar("adam.step")?,
+        })
+    }
+
+    /// The running statistics `name.{count,mean,var}` of `len` values.
+    fn running_mean_std(&mut self, name: &str, len: usize) -> crate::Result<RunningMeanStd> {
+        Ok(RunningMeanStd {
+            count: f64::from_bits(self.scalar(&format!("{name}.count"))?),
+            mean: self.f64s(&format!("{name}.mean"), Some(len))?,
+            var: self.f64s(&format!("{name}.var"), Some(len))?,
+        })
+    }
+
+    /// The frozen normaliser `name.{clip,mean,inv_std}` of `len` values.
+    fn frozen_normalizer(&mut self, name: &str, len: usize) -> crate::Result<Normalizer> {
+        Ok(Normalizer {
+            clip: f32::from_bits(self.scalar(&format!("{name}.clip"))? as u32),
+            mean: self.f32s(&format!("{name}.mean"), Some(len))?,
+            inv_std: self.f32s(&format!("{name}.inv_std"), Some(len))?,
+        })
+    }
+
+    /// The observation normaliser: running statistics and frozen normalisers, shared and per
+    /// task, each as wide as this build's observation layout.
+    fn obs_normalizer(&mut self) -> crate::Result<ObsNormalizer> {
+        let fresh = ObsNormalizer::new(true, 1.0);
+        let shared = self.running_mean_std("obs.shared", fresh.shared.len())?;
+        let mut tasks = Vec::new();
+        for (k, t) in fresh.tasks.iter().enumerate().take(N_TASKS) {
+            tasks.push(self.running_mean_std(&format!("obs.task{k}"), t.len())?);
+        }
+        let frozen_shared = self.frozen_normalizer("obs.frozen_shared", fresh.shared.len())?;
+        let mut frozen_tasks = Vec::new();
+        for (k, t) in fresh.tasks.iter().enumerate().take(N_TASKS) {
+            frozen_tasks.push(self.frozen_normalizer(&format!("obs.frozen_task{k}"), t.len())?);
+        }
+        Ok(ObsNormalizer {
+            enabled: self.scalar("obs.enabled")? != 0,
+            clip: f32::from_bits(self.scalar("obs.clip")? as u32),
+            shared,
+            tasks,
+            frozen_shared,
+            frozen_tasks,
+        })
+    }
+
+    /// The reward scaler, when the checkpoint has one.
+    fn reward_scaler(&mut self) -> crate::Result<Option<RewardScaler>> {
+        if !self.scalars.contains_key("reward.enabled") {
+            return Ok(None);
+        }
+        let mut stats = Vec::new();
+        for k in 0..N_TASKS {
+            stats.push(self.running_mean_std(&format!("reward.task{k}"), 1)?);
+        }
+        Ok(Some(RewardScaler {
+            enabled: self.scalar("reward.enabled")? != 0,
+            gamma: f64::from_bits(self.scalar("reward.gamma")?),
+            returns: self.f64s("reward.returns", None)?,
+            stats,
+        }))
+    }
+
+    /// The run generator's state, when the checkpoint has one.
+    fn rng(&self) -> crate::Result<Option<[u64; 4]>> {
+        if !self.scalars.contains_key("rng.0") {
+            return Ok(None);
+        }
+        Ok(Some([
+            self.scalar("rng.0")?,
+            self.scalar("rng.1")?,
+            self.scalar("rng.2")?,
+            self.scalar("rng.3")?,
+        ]))
     }
 }
 
