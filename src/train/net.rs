@@ -35,6 +35,11 @@ use std::str::FromStr;
 
 /// Width of a normalised input row in the workspace: `[shared | task obs padded]`.
 pub const OBS_WIDTH: usize = SHARED_OBS + MAX_TASK_OBS;
+
+/// Columns `c0..c0 + cols` of the normalised inputs `x` (`[row][OBS_WIDTH]`) over rows `s`.
+fn obs_view<'a>(x: &'a [f32], s: &Range<usize>, c0: usize, cols: usize) -> View<'a> {
+    View::strided(&x[s.start * OBS_WIDTH + c0..], s.len(), cols, OBS_WIDTH)
+}
 /// Shared and task embedding width (paper: 32 each, 64 together).
 pub const EMBED: usize = 32;
 /// Hidden width of the encoders.
@@ -372,140 +377,165 @@ impl ActorCritic {
     /// `ws.value_grad_mut(..)`; adds the parameter gradients (except the log-std's, which the
     /// loss adds itself) into `grad`.
     pub fn backward(&self, ws: &mut Workspace, rows: usize, seg: &Segments, grad: &mut [f32]) {
-        let p = &self.params;
-        let l = &self.layout;
-        let x = &ws.x;
-        let xin = |s: &Range<usize>, c0: usize, cols: usize| {
-            View::strided(&x[s.start * OBS_WIDTH + c0..], s.len(), cols, OBS_WIDTH)
-        };
+        self.backward_critics(ws, seg, grad);
+        match self.arch {
+            Arch::Mtrl | Arch::Separate => self.backward_embedded_actor(ws, rows, seg, grad),
+            Arch::Actor => self.backward_task_encoders_actor(ws, rows, seg, grad),
+            Arch::Single => self.backward_single(ws, seg, grad),
+        }
+    }
+
+    /// Each task's critic, on `[shared obs | task obs k]`, over its own rows.
+    fn backward_critics(&self, ws: &mut Workspace, seg: &Segments, grad: &mut [f32]) {
+        let (p, l, x) = (&self.params, &self.layout, &ws.x);
         for (k, s) in seg.iter().enumerate() {
             if !s.is_empty() {
                 let d = task_obs_dim(k);
                 l.critic[k].backward(
                     p,
                     grad,
-                    xin(s, 0, SHARED_OBS + d),
+                    obs_view(x, s, 0, SHARED_OBS + d),
                     &mut ws.critic,
                     s.start,
                     None,
                 );
             }
         }
-        match self.arch {
-            Arch::Mtrl | Arch::Separate => {
-                // Actor: its input gradient splits into the shared and the task embeddings'.
-                let ain = View::new(&ws.ain[..rows * 2 * EMBED], rows, 2 * EMBED);
-                let d_te = ViewMut::new(ws.task.output_grad_mut(0, rows), rows, EMBED);
-                l.actor[0].backward(
-                    p,
-                    grad,
-                    ain,
-                    &mut ws.actor,
-                    0,
-                    Some(InputGrad {
-                        dst: d_te,
-                        c0: EMBED,
-                        accumulate: false,
-                    }),
-                );
-                // The shared embedding's gradient from the actor (columns 0..EMBED).
-                let d_se = ViewMut::new(ws.shared.output_grad_mut(0, rows), rows, EMBED);
-                let w = &l.actor[0].layers[0];
-                super::matmul::input_grad(
-                    d_se,
-                    View::new(ws.actor.first_grad(0, rows), rows, w.outputs),
-                    w.weight(p),
-                    w.inputs,
-                    0,
-                    false,
-                );
-                for (k, s) in seg.iter().enumerate() {
-                    if s.is_empty() {
-                        continue;
-                    }
-                    let d = task_obs_dim(k);
-                    if self.arch == Arch::Mtrl {
-                        // ... plus, through task encoder k, from its `[shared emb | obs]` input.
-                        let tin =
-                            View::strided(&ws.tin[s.start * TIN_LD..], s.len(), EMBED + d, TIN_LD);
-                        let d_se =
-                            ViewMut::new(ws.shared.output_grad_mut(s.start, s.end), s.len(), EMBED);
-                        l.task[k].backward(
-                            p,
-                            grad,
-                            tin,
-                            &mut ws.task,
-                            s.start,
-                            Some(InputGrad {
-                                dst: d_se,
-                                c0: 0,
-                                accumulate: true,
-                            }),
-                        );
-                    } else {
-                        l.task[k].backward(
-                            p,
-                            grad,
-                            xin(s, SHARED_OBS, d),
-                            &mut ws.task,
-                            s.start,
-                            None,
-                        );
-                    }
-                }
-                if let Some(shared) = &l.shared {
-                    shared.backward(
-                        p,
-                        grad,
-                        xin(&(0..rows), 0, SHARED_OBS),
-                        &mut ws.shared,
-                        0,
-                        None,
-                    );
-                }
+    }
+
+    /// MTRL and MTRL-Separate: the actor on `[shared emb | task emb]`, then the task encoders
+    /// (MTRL's on `[shared emb | task obs k]`, Separate's on task obs k alone), then the shared
+    /// encoder with the gradient both sent its embedding.
+    fn backward_embedded_actor(
+        &self,
+        ws: &mut Workspace,
+        rows: usize,
+        seg: &Segments,
+        grad: &mut [f32],
+    ) {
+        let (p, l, x) = (&self.params, &self.layout, &ws.x);
+        // Actor: its input gradient splits into the shared and the task embeddings'.
+        let ain = View::new(&ws.ain[..rows * 2 * EMBED], rows, 2 * EMBED);
+        let d_te = ViewMut::new(ws.task.output_grad_mut(0, rows), rows, EMBED);
+        l.actor[0].backward(
+            p,
+            grad,
+            ain,
+            &mut ws.actor,
+            0,
+            Some(InputGrad {
+                dst: d_te,
+                c0: EMBED,
+                accumulate: false,
+            }),
+        );
+        // The shared embedding's gradient from the actor (columns 0..EMBED).
+        let d_se = ViewMut::new(ws.shared.output_grad_mut(0, rows), rows, EMBED);
+        let w = &l.actor[0].layers[0];
+        super::matmul::input_grad(
+            d_se,
+            View::new(ws.actor.first_grad(0, rows), rows, w.outputs),
+            w.weight(p),
+            w.inputs,
+            0,
+            false,
+        );
+        for (k, s) in seg.iter().enumerate() {
+            if s.is_empty() {
+                continue;
             }
-            Arch::Actor => {
-                let (e, d_e) = ws.task.output_and_grad_mut(0, rows);
-                l.actor[0].backward(
+            let d = task_obs_dim(k);
+            if self.arch == Arch::Mtrl {
+                // ... plus, through task encoder k, from its `[shared emb | obs]` input.
+                let tin = View::strided(&ws.tin[s.start * TIN_LD..], s.len(), EMBED + d, TIN_LD);
+                let d_se = ViewMut::new(ws.shared.output_grad_mut(s.start, s.end), s.len(), EMBED);
+                l.task[k].backward(
                     p,
                     grad,
-                    View::new(e, rows, 2 * EMBED),
-                    &mut ws.actor,
-                    0,
+                    tin,
+                    &mut ws.task,
+                    s.start,
                     Some(InputGrad {
-                        dst: ViewMut::new(d_e, rows, 2 * EMBED),
+                        dst: d_se,
                         c0: 0,
-                        accumulate: false,
+                        accumulate: true,
                     }),
                 );
-                for (k, s) in seg.iter().enumerate() {
-                    if !s.is_empty() {
-                        let d = task_obs_dim(k);
-                        l.task[k].backward(
-                            p,
-                            grad,
-                            xin(s, 0, SHARED_OBS + d),
-                            &mut ws.task,
-                            s.start,
-                            None,
-                        );
-                    }
-                }
+            } else {
+                l.task[k].backward(
+                    p,
+                    grad,
+                    obs_view(x, s, SHARED_OBS, d),
+                    &mut ws.task,
+                    s.start,
+                    None,
+                );
             }
-            Arch::Single => {
-                for (k, s) in seg.iter().enumerate() {
-                    if !s.is_empty() {
-                        let d = task_obs_dim(k);
-                        l.actor[k].backward(
-                            p,
-                            grad,
-                            xin(s, 0, SHARED_OBS + d),
-                            &mut ws.actor,
-                            s.start,
-                            None,
-                        );
-                    }
-                }
+        }
+        if let Some(shared) = &l.shared {
+            shared.backward(
+                p,
+                grad,
+                obs_view(x, &(0..rows), 0, SHARED_OBS),
+                &mut ws.shared,
+                0,
+                None,
+            );
+        }
+    }
+
+    /// MTRL-Actor: the shared actor on the task embedding, then task encoder k on
+    /// `[shared obs | task obs k]` over its own rows.
+    fn backward_task_encoders_actor(
+        &self,
+        ws: &mut Workspace,
+        rows: usize,
+        seg: &Segments,
+        grad: &mut [f32],
+    ) {
+        let (p, l, x) = (&self.params, &self.layout, &ws.x);
+        let (e, d_e) = ws.task.output_and_grad_mut(0, rows);
+        l.actor[0].backward(
+            p,
+            grad,
+            View::new(e, rows, 2 * EMBED),
+            &mut ws.actor,
+            0,
+            Some(InputGrad {
+                dst: ViewMut::new(d_e, rows, 2 * EMBED),
+                c0: 0,
+                accumulate: false,
+            }),
+        );
+        for (k, s) in seg.iter().enumerate() {
+            if !s.is_empty() {
+                let d = task_obs_dim(k);
+                l.task[k].backward(
+                    p,
+                    grad,
+                    obs_view(x, s, 0, SHARED_OBS + d),
+                    &mut ws.task,
+                    s.start,
+                    None,
+                );
+            }
+        }
+    }
+
+    /// Single-task policies: actor k on `[shared obs | task obs k]` over its own rows.
+    fn backward_single(&self, ws: &mut Workspace, seg: &Segments, grad: &mut [f32]) {
+        let (p, l, x) = (&self.params, &self.layout, &ws.x);
+        for (k, s) in seg.iter().enumerate() {
+            if !s.is_empty() {
+                let d = task_obs_dim(k);
+                l.actor[k].backward(
+                    p,
+                    grad,
+                    obs_view(x, s, 0, SHARED_OBS + d),
+                    &mut ws.actor,
+                    s.start,
+                    None,
+                );
             }
         }
     }
