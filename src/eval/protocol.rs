@@ -16,14 +16,14 @@
 //! - hover: the largest position error over the hold; success = within the tolerance.
 //! - land: vertical speed at touchdown (first step at z ≤ ground); success = below the limit.
 
-use crate::trace::{FlightTrace, TraceRow};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::physics::sensors::SensorModel;
 use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile};
 use crate::tasks::channel::CommandChannel;
 use crate::tasks::config::TrainingLinkConfig;
 use crate::tasks::episode::initial_body;
-use crate::tasks::{derive_seed, Protocol, TaskContext, TaskEnv, TaskKind, TasksConfig};
+use crate::tasks::{derive_seed, Protocol, StepInfo, TaskContext, TaskEnv, TaskKind, TasksConfig};
+use crate::trace::{FlightTrace, TraceRow};
 use nalgebra::Vector3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -237,138 +237,209 @@ pub fn evaluate_learned(
         TaskKind::Stabilize => EvalTask::Stabilize,
         TaskKind::Track => EvalTask::Track,
     };
-    let mut m = TaskMetrics::empty(task, controller.name(), seed, episodes);
-    let hover_speed = setup.tasks.file.stabilize.hover_speed_mps;
-    let (mut successes, mut crashes) = (0usize, 0usize);
-    let mut gate_errors = Vec::new();
-    let mut lap_times = Vec::new();
-    let mut gates_passed = Vec::new();
-    let mut t_halves = Vec::new();
-    let mut t_fulls = Vec::new();
-    let mut e_vs = Vec::new();
+    let m = TaskMetrics::empty(task, controller.name(), seed, episodes);
+    let mut tally = LearnedTally::default();
     let task_seed = derive_seed(seed, task.stream());
     for ep in 0..episodes {
         let ep_seed = derive_seed(task_seed, ep as u64);
-        let mut env = TaskEnv::new(
-            setup.tasks.clone(),
-            kind,
-            &setup.vehicle,
-            ep_seed,
-            Protocol::Evaluation,
-        );
-        let s0 = env.reset();
-        let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
-        let mut link = CommandChannel::new(&setup.link, kind, derive_seed(ep_seed, 2));
-        link.reset(env.a_prev());
-        controller.reset();
-        let record = records(&trace, ep);
-        if record {
-            if let Some(tr) = trace.as_deref_mut() {
-                let (r, g) = reference_of(env.context());
-                tr.rows.push(row(&s, env.a_prev(), 0.0, r, g));
-            }
-        }
-        let v0 = s.v.norm();
-        let mut t_half = (v0 <= 0.0).then_some(0.0);
-        let mut slow_since = (v0 < hover_speed).then_some(0.0);
-        let mut e_v_sum = 0.0;
-        let mut passes = 0u32;
-        let info = loop {
-            let seen = sim.seen(&s);
-            let a = controller.act(&ControlInput {
-                state: &seen,
-                task: env.context(),
-                a_prev: *env.a_prev(),
-            });
-            let next = sim.step(&link.transmit(&a));
-            let info = env.step(&s, &next, &a);
-            let t = next.t;
-            let speed = next.v.norm();
-            if t_half.is_none() && speed <= 0.5 * v0 {
-                t_half = Some(t);
-            }
-            if speed < hover_speed {
-                slow_since.get_or_insert(t);
-            } else {
-                slow_since = None;
-            }
-            if let TaskContext::Track { v_d } = env.context() {
-                e_v_sum += (next.v - v_d).norm();
-            }
-            if let Some(p) = info.pass {
-                gate_errors.push(p.error);
-                passes += 1;
-            }
-            if record {
-                if let Some(tr) = trace.as_deref_mut() {
-                    let (r, g) = reference_of(env.context());
-                    tr.rows.push(row(&next, &a, info.reward, r, g));
-                }
-            }
-            s = next;
-            if info.done() {
-                break info;
-            }
+        let ep_trace = if records(&trace, ep) {
+            trace.as_deref_mut()
+        } else {
+            None
         };
-        if info.crash.is_some() {
-            crashes += 1;
-        }
+        let end = fly_learned_episode(
+            setup,
+            controller,
+            kind,
+            ep_seed,
+            ep_trace,
+            &mut tally.gate_errors,
+        );
         tracing::debug!(
             task = task.name(),
             episode = ep,
-            start_speed_mps = v0,
-            start_height_m = s0.p.z,
-            end_t_s = env.time(),
-            crash = ?info.crash,
-            hovering = info.hovering,
-            t_half_s = ?t_half,
-            t_full_s = ?slow_since,
-            gates = passes,
+            start_speed_mps = end.start_speed,
+            start_height_m = end.start_height,
+            end_t_s = end.time,
+            crash = ?end.info.crash,
+            hovering = end.info.hovering,
+            t_half_s = ?end.t_half,
+            t_full_s = ?end.slow_since,
+            gates = end.passes,
             "evaluation episode"
         );
+        tally.add(kind, &end);
+    }
+    tally.metrics(m, kind, episodes)
+}
+
+/// How one episode of a learned task ended, and what its metrics need.
+#[derive(Debug, Clone, Copy)]
+struct LearnedEpisode {
+    /// The last step's outcome (crash, lap, hovering).
+    info: StepInfo,
+    start_speed: f64,
+    start_height: f64,
+    /// Episode time at the end, s.
+    time: f64,
+    /// First time the speed was at most half the start speed.
+    t_half: Option<f64>,
+    /// Since when the speed has stayed below `hover_speed_mps` (to the end).
+    slow_since: Option<f64>,
+    /// Track: mean of |v - v_d| over the episode's steps.
+    velocity_error: f64,
+    /// Racing: gates passed.
+    passes: u32,
+}
+
+/// One episode of learned task `kind` from the start seeded by `ep_seed`: the controller sees
+/// the sensor model's state through the training link's channel, the metrics are taken on the
+/// true state. Each gate pass's error goes to `gate_errors`; `trace`, when given, records the
+/// episode.
+fn fly_learned_episode(
+    setup: &EvalSetup,
+    controller: &mut dyn Controller,
+    kind: TaskKind,
+    ep_seed: u64,
+    mut trace: Option<&mut FlightTrace>,
+    gate_errors: &mut Vec<f64>,
+) -> LearnedEpisode {
+    let hover_speed = setup.tasks.file.stabilize.hover_speed_mps;
+    let mut env = TaskEnv::new(
+        setup.tasks.clone(),
+        kind,
+        &setup.vehicle,
+        ep_seed,
+        Protocol::Evaluation,
+    );
+    let s0 = env.reset();
+    let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
+    let mut link = CommandChannel::new(&setup.link, kind, derive_seed(ep_seed, 2));
+    link.reset(env.a_prev());
+    controller.reset();
+    if let Some(tr) = trace.as_deref_mut() {
+        let (r, g) = reference_of(env.context());
+        tr.rows.push(row(&s, env.a_prev(), 0.0, r, g));
+    }
+    let v0 = s.v.norm();
+    let mut t_half = (v0 <= 0.0).then_some(0.0);
+    let mut slow_since = (v0 < hover_speed).then_some(0.0);
+    let mut e_v_sum = 0.0;
+    let mut passes = 0u32;
+    let info = loop {
+        let seen = sim.seen(&s);
+        let a = controller.act(&ControlInput {
+            state: &seen,
+            task: env.context(),
+            a_prev: *env.a_prev(),
+        });
+        let next = sim.step(&link.transmit(&a));
+        let info = env.step(&s, &next, &a);
+        let t = next.t;
+        let speed = next.v.norm();
+        if t_half.is_none() && speed <= 0.5 * v0 {
+            t_half = Some(t);
+        }
+        if speed < hover_speed {
+            slow_since.get_or_insert(t);
+        } else {
+            slow_since = None;
+        }
+        if let TaskContext::Track { v_d } = env.context() {
+            e_v_sum += (next.v - v_d).norm();
+        }
+        if let Some(p) = info.pass {
+            gate_errors.push(p.error);
+            passes += 1;
+        }
+        if let Some(tr) = trace.as_deref_mut() {
+            let (r, g) = reference_of(env.context());
+            tr.rows.push(row(&next, &a, info.reward, r, g));
+        }
+        s = next;
+        if info.done() {
+            break info;
+        }
+    };
+    LearnedEpisode {
+        info,
+        start_speed: v0,
+        start_height: s0.p.z,
+        time: env.time(),
+        t_half,
+        slow_since,
+        velocity_error: e_v_sum / env.steps().max(1) as f64,
+        passes,
+    }
+}
+
+/// The learned-task metrics summed over episodes, in episode order.
+#[derive(Debug, Default)]
+struct LearnedTally {
+    successes: usize,
+    crashes: usize,
+    gate_errors: Vec<f64>,
+    lap_times: Vec<f64>,
+    gates_passed: Vec<f64>,
+    t_halves: Vec<f64>,
+    t_fulls: Vec<f64>,
+    e_vs: Vec<f64>,
+}
+
+impl LearnedTally {
+    /// Count one episode of `kind` (its gate errors are already in `gate_errors`).
+    fn add(&mut self, kind: TaskKind, e: &LearnedEpisode) {
+        let crashed = e.info.crash.is_some();
+        if crashed {
+            self.crashes += 1;
+        }
         match kind {
             TaskKind::Racing => {
-                gates_passed.push(passes as f64);
-                if info.lap_completed && info.crash.is_none() {
-                    successes += 1;
-                    lap_times.push(env.time());
+                self.gates_passed.push(e.passes as f64);
+                if e.info.lap_completed && !crashed {
+                    self.successes += 1;
+                    self.lap_times.push(e.time);
                 }
             }
             TaskKind::Stabilize => {
-                if let Some(t) = t_half {
-                    t_halves.push(t);
+                if let Some(t) = e.t_half {
+                    self.t_halves.push(t);
                 }
-                if info.crash.is_none() && info.hovering {
-                    successes += 1;
-                    if let Some(t) = slow_since {
-                        t_fulls.push(t);
+                if !crashed && e.info.hovering {
+                    self.successes += 1;
+                    if let Some(t) = e.slow_since {
+                        self.t_fulls.push(t);
                     }
                 }
             }
             TaskKind::Track => {
-                if info.crash.is_none() {
-                    successes += 1;
+                if !crashed {
+                    self.successes += 1;
                 }
-                e_vs.push(e_v_sum / env.steps().max(1) as f64);
+                self.e_vs.push(e.velocity_error);
             }
         }
     }
-    let n = episodes.max(1) as f64;
-    m.success_rate = successes as f64 / n;
-    m.crash_rate = crashes as f64 / n;
-    match kind {
-        TaskKind::Racing => {
-            m.mean_gate_error_m = mean(&gate_errors);
-            m.lap_time_s = mean(&lap_times);
-            m.gates_passed = mean(&gates_passed);
+
+    /// The metrics of `episodes` episodes of `kind` into `m`.
+    fn metrics(&self, mut m: TaskMetrics, kind: TaskKind, episodes: usize) -> TaskMetrics {
+        let n = episodes.max(1) as f64;
+        m.success_rate = self.successes as f64 / n;
+        m.crash_rate = self.crashes as f64 / n;
+        match kind {
+            TaskKind::Racing => {
+                m.mean_gate_error_m = mean(&self.gate_errors);
+                m.lap_time_s = mean(&self.lap_times);
+                m.gates_passed = mean(&self.gates_passed);
+            }
+            TaskKind::Stabilize => {
+                m.t_half_s = mean(&self.t_halves);
+                m.t_full_s = mean(&self.t_fulls);
+            }
+            TaskKind::Track => m.velocity_error_mps = mean(&self.e_vs),
         }
-        TaskKind::Stabilize => {
-            m.t_half_s = mean(&t_halves);
-            m.t_full_s = mean(&t_fulls);
-        }
-        TaskKind::Track => m.velocity_error_mps = mean(&e_vs),
+        m
     }
-    m
 }
 
 fn scenario_start(rng: &mut StdRng, xy: f64, z: [f64; 2]) -> Vector3<f64> {
@@ -505,4 +576,58 @@ pub fn evaluate_land(
     m.touchdown_speed_mps = mean(&speeds);
     m.max_touchdown_speed_mps = speeds.iter().copied().reduce(f64::max);
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tasks::Crash;
+
+    fn episode(crash: Option<Crash>, lap: bool, hovering: bool) -> LearnedEpisode {
+        LearnedEpisode {
+            info: StepInfo {
+                reward: 0.0,
+                terminated: crash.is_some(),
+                truncated: crash.is_none(),
+                crash,
+                pass: None,
+                lap_completed: lap,
+                hovering,
+            },
+            start_speed: 4.0,
+            start_height: 2.0,
+            time: 3.0,
+            t_half: Some(0.5),
+            slow_since: Some(1.5),
+            velocity_error: 0.25,
+            passes: 2,
+        }
+    }
+
+    #[test]
+    fn racing_success_needs_a_lap_without_a_crash() {
+        let mut t = LearnedTally::default();
+        t.add(TaskKind::Racing, &episode(None, true, false));
+        t.add(TaskKind::Racing, &episode(Some(Crash::Ground), true, false));
+        t.add(TaskKind::Racing, &episode(None, false, false));
+        let m = TaskMetrics::empty(EvalTask::Racing, "c".into(), 1, 3);
+        let m = t.metrics(m, TaskKind::Racing, 3);
+        assert!((m.success_rate - 1.0 / 3.0).abs() < 1e-12);
+        assert!((m.crash_rate - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(m.lap_time_s, Some(3.0));
+        assert_eq!(m.gates_passed, Some(2.0));
+    }
+
+    #[test]
+    fn stabilize_counts_t_full_only_for_hovering_successes() {
+        let mut t = LearnedTally::default();
+        t.add(TaskKind::Stabilize, &episode(None, false, true));
+        t.add(TaskKind::Stabilize, &episode(None, false, false));
+        let m = TaskMetrics::empty(EvalTask::Stabilize, "c".into(), 1, 2);
+        let m = t.metrics(m, TaskKind::Stabilize, 2);
+        assert_eq!(m.success_rate, 0.5);
+        assert_eq!(t.t_halves.len(), 2);
+        assert_eq!(t.t_fulls.len(), 1);
+        assert_eq!(m.t_full_s, Some(1.5));
+    }
 }
