@@ -43,6 +43,17 @@ pub fn encode(model: &pb::ModelProto) -> Vec<u8> {
 /// metadata that disagrees with the network (architecture, task list, format).
 pub fn model_proto(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<pb::ModelProto> {
     check_network(net)?;
+    check_metadata_fits(net, meta)?;
+    let mut g = GraphBuilder::default();
+    let inputs = GraphInputs::new(&mut g, net);
+    let out = actor_graph(&mut g, net, &inputs);
+    g.node("Identity", &[&out], OUTPUT_NAME, vec![], Some(OUTPUT_NAME));
+    Ok(model_of(g, net, meta))
+}
+
+/// The metadata describes this network: its architecture, its task slots, the policy input and
+/// output widths.
+fn check_metadata_fits(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<()> {
     ensure!(
         meta.provenance.architecture == net.arch.name(),
         "metadata names architecture {:?} but the network is {:?}",
@@ -62,34 +73,60 @@ pub fn model_proto(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<p
         meta.input_width(),
         meta.output_width()
     );
+    Ok(())
+}
 
-    let mut g = GraphBuilder::default();
-    let obs = INPUT_NAME.to_string();
-    let shared_raw = g.slice(&obs, 0, SHARED_OBS, "shared_obs");
-    let shared = g.normalize(&shared_raw, &net.shared_norm, "norm.shared");
-    let task_obs: Vec<String> = net
-        .tasks
-        .iter()
-        .enumerate()
-        .map(|(k, t)| {
-            let raw = g.slice(
-                &obs,
-                SHARED_OBS,
-                SHARED_OBS + t.obs_dim(),
-                &format!("task_obs.{t}"),
-            );
-            g.normalize(&raw, &net.task_norm[k], &format!("norm.{t}"))
-        })
-        .collect();
-    let onehot: Vec<String> = (0..N_TASKS)
-        .map(|k| {
-            let at = SHARED_OBS + MAX_TASK_OBS + k;
-            g.slice(&obs, at, at + 1, &format!("onehot.{}", net.tasks[k]))
-        })
-        .collect();
+/// The graph's view of `obs`: the normalised shared part, each task's normalised part (its own
+/// width) and the one-hot columns, by task slot.
+struct GraphInputs {
+    shared: String,
+    task_obs: Vec<String>,
+    onehot: Vec<String>,
+}
+
+impl GraphInputs {
+    fn new(g: &mut GraphBuilder, net: &ActorNetwork) -> Self {
+        let obs = INPUT_NAME.to_string();
+        let shared_raw = g.slice(&obs, 0, SHARED_OBS, "shared_obs");
+        let shared = g.normalize(&shared_raw, &net.shared_norm, "norm.shared");
+        let task_obs: Vec<String> = net
+            .tasks
+            .iter()
+            .enumerate()
+            .map(|(k, t)| {
+                let raw = g.slice(
+                    &obs,
+                    SHARED_OBS,
+                    SHARED_OBS + t.obs_dim(),
+                    &format!("task_obs.{t}"),
+                );
+                g.normalize(&raw, &net.task_norm[k], &format!("norm.{t}"))
+            })
+            .collect();
+        let onehot: Vec<String> = (0..N_TASKS)
+            .map(|k| {
+                let at = SHARED_OBS + MAX_TASK_OBS + k;
+                g.slice(&obs, at, at + 1, &format!("onehot.{}", net.tasks[k]))
+            })
+            .collect();
+        Self {
+            shared,
+            task_obs,
+            onehot,
+        }
+    }
+}
+
+/// The architecture's nodes from the inputs to the action; returns the action's value name.
+fn actor_graph(g: &mut GraphBuilder, net: &ActorNetwork, inputs: &GraphInputs) -> String {
+    let GraphInputs {
+        shared,
+        task_obs,
+        onehot,
+    } = inputs;
     let name = |k: usize, part: &str| format!("{part}.{}", net.tasks[k]);
 
-    let out = match &net.arch {
+    match &net.arch {
         ActorArch::Mtrl {
             shared: s,
             task,
@@ -138,9 +175,12 @@ pub fn model_proto(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<p
                 .collect();
             g.route(&branches, &onehot, "action_routed")
         }
-    };
-    g.node("Identity", &[&out], OUTPUT_NAME, vec![], Some(OUTPUT_NAME));
+    }
+}
 
+/// The model around the finished graph: IR version, opset, producer, and `meta` as
+/// `metadata_props`.
+fn model_of(g: GraphBuilder, net: &ActorNetwork, meta: &PolicyMetadata) -> pb::ModelProto {
     let graph = pb::GraphProto {
         name: format!("quadpilot_{}_actor", net.arch.name()),
         node: g.nodes,
@@ -149,7 +189,7 @@ pub fn model_proto(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<p
         output: vec![value_info(OUTPUT_NAME, ACTION_DIM)],
         ..Default::default()
     };
-    Ok(pb::ModelProto {
+    pb::ModelProto {
         ir_version: IR_VERSION,
         opset_import: vec![pb::OperatorSetIdProto {
             domain: String::new(),
@@ -169,7 +209,7 @@ pub fn model_proto(net: &ActorNetwork, meta: &PolicyMetadata) -> crate::Result<p
             .map(|(key, value)| pb::StringStringEntryProto { key, value })
             .collect(),
         ..Default::default()
-    })
+    }
 }
 
 /// A float tensor `[batch, width]` with a symbolic batch.
