@@ -370,24 +370,8 @@ impl PolicyMetadata {
     pub fn from_props<'a>(
         props: impl IntoIterator<Item = (&'a str, &'a str)>,
     ) -> Result<Self, Problem> {
-        let mut map = BTreeMap::new();
-        for (k, v) in props {
-            let Some(key) = k.strip_prefix(PREFIX) else {
-                continue;
-            };
-            if map.insert(key, v).is_some() {
-                return Err(Problem::BadValue {
-                    key: k.to_string(),
-                    value: v.to_string(),
-                    reason: "the key appears more than once".into(),
-                });
-            }
-        }
-        if map.is_empty() {
-            return Err(Problem::NotQuadpilot);
-        }
         let r = Reader {
-            map,
+            map: quadpilot_props(props)?,
             used: Default::default(),
         };
         let version = r.str("format_version")?;
@@ -401,20 +385,7 @@ impl PolicyMetadata {
         r.width_matches("input.width", &input_layout)?;
         let output_layout = r.fields("output.layout")?;
         r.width_matches("output.width", &output_layout)?;
-        let task_names = r.str("tasks")?;
-        let mut tasks = Vec::new();
-        for name in task_names.split(',') {
-            let task: TaskKind = name.trim().parse().map_err(|e| Problem::BadValue {
-                key: key("tasks"),
-                value: task_names.to_string(),
-                reason: e,
-            })?;
-            if tasks.iter().any(|t: &TaskLayout| t.task == task) {
-                return Err(r.bad("tasks", format!("task {task} is listed twice")));
-            }
-            let fields = r.fields(&format!("obs.task.{task}"))?;
-            tasks.push(TaskLayout { task, fields });
-        }
+        let tasks = r.tasks()?;
         let meta = Self {
             format_version: FORMAT_VERSION,
             input_name: r.str("input.name")?.to_string(),
@@ -424,84 +395,43 @@ impl PolicyMetadata {
             output_layout,
             shared_obs: r.fields("obs.shared")?,
             tasks,
-            action: ActionMapping {
-                mapping: r.str("action.mapping")?.to_string(),
-                thrust_max_n: r.f64("action.thrust_max_n")?,
-                body_rate_max_radps: r.f64x3("action.body_rate_max_radps")?,
-            },
+            action: r.action_mapping()?,
             control_rate_hz: r.f64("action.control_rate_hz")?,
-            vehicle: VehicleConfig {
-                name: r.str("vehicle.name")?.to_string(),
-                mass_kg: r.f64("vehicle.mass_kg")?,
-                inertia_kg_m2: r.f64x3("vehicle.inertia_kg_m2")?,
-                arm_length_m: r.f64("vehicle.arm_length_m")?,
-                motor_thrust_max_n: r.f64("vehicle.motor_thrust_max_n")?,
-                motor_time_constant_s: r.f64("vehicle.motor_time_constant_s")?,
-                yaw_torque_per_thrust_m: r.f64("vehicle.yaw_torque_per_thrust_m")?,
-                gravity_mps2: r.f64("vehicle.gravity_mps2")?,
-                drag_coefficients_n_per_mps: r.f64x3("vehicle.drag_coefficients_n_per_mps")?,
-            },
-            model: ModelConfig {
-                motor_lag: r.bool("model.motor_lag")?,
-                drag: r.bool("model.drag")?,
-                rate_controller: r.bool("model.rate_controller")?,
-                substep_s: r.f64("model.substep_s")?,
-            },
-            rate_controller: RateControllerConfig {
-                kp_per_s: r.f64x3("rate_controller.kp_per_s")?,
-                ki_per_s2: r.f64x3("rate_controller.ki_per_s2")?,
-                integral_limit_rad: r.f64("rate_controller.integral_limit_rad")?,
-            },
-            provenance: Provenance {
-                architecture: r.str("provenance.architecture")?.to_string(),
-                samples: r.u64("provenance.samples")?,
-                seed: r.u64("provenance.seed")?,
-                code_revision: r.str("provenance.code_revision")?.to_string(),
-                command_line: r.str("provenance.command_line")?.to_string(),
-                created_utc: r.str("provenance.created_utc")?.to_string(),
-            },
+            vehicle: r.vehicle()?,
+            model: r.model()?,
+            rate_controller: r.rate_controller()?,
+            provenance: r.provenance()?,
         };
-        if !ARCH_NAMES.contains(&meta.provenance.architecture.as_str()) {
-            return Err(r.bad(
-                "provenance.architecture",
-                format!("allowed: {}", ARCH_NAMES.join(", ")),
-            ));
-        }
         r.no_unknown_keys()?;
         Ok(meta)
     }
 
     /// Compare with this build's layouts and with `exp`; the first disagreement is the error.
     pub fn check(&self, exp: &Expectations) -> Result<(), Problem> {
-        let layout = |k: &str, file: String, code: String| {
-            if file == code {
-                Ok(())
-            } else {
-                Err(Problem::Layout {
-                    key: key(k),
-                    file,
-                    code,
-                })
-            }
-        };
-        layout("input.name", self.input_name.clone(), INPUT_NAME.into())?;
-        layout(
+        self.check_layouts()?;
+        self.check_numbers(exp)
+    }
+
+    /// The names, layouts, task list and action mapping are this build's.
+    fn check_layouts(&self) -> Result<(), Problem> {
+        same_layout("input.name", self.input_name.clone(), INPUT_NAME.into())?;
+        same_layout(
             "input.layout",
             fields_str(&self.input_layout),
             fields_str(&input_layout()),
         )?;
-        layout(
+        same_layout(
             "input.normalization",
             self.normalization.clone(),
             NORMALIZATION_IN_GRAPH.into(),
         )?;
-        layout("output.name", self.output_name.clone(), OUTPUT_NAME.into())?;
-        layout(
+        same_layout("output.name", self.output_name.clone(), OUTPUT_NAME.into())?;
+        same_layout(
             "output.layout",
             fields_str(&self.output_layout),
             fields_str(&output_layout()),
         )?;
-        layout(
+        same_layout(
             "obs.shared",
             fields_str(&self.shared_obs),
             fields_str(&shared_layout()),
@@ -509,56 +439,46 @@ impl PolicyMetadata {
         let names = |ts: &mut dyn Iterator<Item = TaskKind>| {
             ts.map(|t| t.name()).collect::<Vec<_>>().join(",")
         };
-        layout(
+        same_layout(
             "tasks",
             names(&mut self.tasks.iter().map(|t| t.task)),
             names(&mut TaskKind::LEARNED.iter().copied()),
         )?;
         for t in &self.tasks {
-            layout(
+            same_layout(
                 &format!("obs.task.{}", t.task),
                 fields_str(&t.fields),
                 fields_str(&task_layout(t.task).fields),
             )?;
         }
-        layout(
+        same_layout(
             "action.mapping",
             self.action.mapping.clone(),
             ACTION_MAPPING.into(),
-        )?;
+        )
+    }
+
+    /// The action mapping, control rate and vehicle numbers are `exp`'s, within its relative
+    /// tolerance.
+    fn check_numbers(&self, exp: &Expectations) -> Result<(), Problem> {
         let tol = exp.rel_tolerance;
-        let num = |k: &str, config_key: &str, file: &[f64], config: &[f64]| {
-            let far = file.iter().zip(config).any(|(a, b)| {
-                let scale = a.abs().max(b.abs());
-                // NaN never gets here (the parser refuses it), but a NaN must not pass either.
-                a.is_nan() || b.is_nan() || (a - b).abs() > tol * scale
-            });
-            if far || file.len() != config.len() {
-                Err(Problem::Vehicle {
-                    key: key(k),
-                    config_key: config_key.to_string(),
-                    file: floats_str(file),
-                    config: floats_str(config),
-                    tolerance: tol,
-                })
-            } else {
-                Ok(())
-            }
-        };
         let (a, e) = (&self.action, &exp.action);
-        num(
+        within(
+            tol,
             "action.thrust_max_n",
             "4 x vehicle.motor_thrust_max_n",
             &[a.thrust_max_n],
             &[e.thrust_max_n],
         )?;
-        num(
+        within(
+            tol,
             "action.body_rate_max_radps",
             "action.body_rate_max_radps",
             &a.body_rate_max_radps,
             &e.body_rate_max_radps,
         )?;
-        num(
+        within(
+            tol,
             "action.control_rate_hz",
             "action.control_rate_hz",
             &[self.control_rate_hz],
@@ -593,7 +513,7 @@ impl PolicyMetadata {
         ];
         for (field, file, config) in pairs {
             let k = format!("vehicle.{field}");
-            num(&k, &k, file, config)?;
+            within(tol, &k, &k, file, config)?;
         }
         Ok(())
     }
@@ -611,6 +531,68 @@ impl PolicyMetadata {
 
 fn key(k: &str) -> String {
     format!("{PREFIX}{k}")
+}
+
+/// The `quadpilot.*` props without their prefix; refuses a key given twice and a file with none.
+fn quadpilot_props<'a>(
+    props: impl IntoIterator<Item = (&'a str, &'a str)>,
+) -> Result<BTreeMap<&'a str, &'a str>, Problem> {
+    let mut map = BTreeMap::new();
+    for (k, v) in props {
+        let Some(key) = k.strip_prefix(PREFIX) else {
+            continue;
+        };
+        if map.insert(key, v).is_some() {
+            return Err(Problem::BadValue {
+                key: k.to_string(),
+                value: v.to_string(),
+                reason: "the key appears more than once".into(),
+            });
+        }
+    }
+    if map.is_empty() {
+        return Err(Problem::NotQuadpilot);
+    }
+    Ok(map)
+}
+
+/// The file's value of layout key `k` is this build's.
+fn same_layout(k: &str, file: String, code: String) -> Result<(), Problem> {
+    if file == code {
+        Ok(())
+    } else {
+        Err(Problem::Layout {
+            key: key(k),
+            file,
+            code,
+        })
+    }
+}
+
+/// The file's numbers under key `k` are the config's (`config_key`) within relative `tol`.
+fn within(
+    tol: f64,
+    k: &str,
+    config_key: &str,
+    file: &[f64],
+    config: &[f64],
+) -> Result<(), Problem> {
+    let far = file.iter().zip(config).any(|(a, b)| {
+        let scale = a.abs().max(b.abs());
+        // NaN never gets here (the parser refuses it), but a NaN must not pass either.
+        a.is_nan() || b.is_nan() || (a - b).abs() > tol * scale
+    });
+    if far || file.len() != config.len() {
+        Err(Problem::Vehicle {
+            key: key(k),
+            config_key: config_key.to_string(),
+            file: floats_str(file),
+            config: floats_str(config),
+            tolerance: tol,
+        })
+    } else {
+        Ok(())
+    }
 }
 
 fn width(fields: &[ObsField]) -> usize {
@@ -686,6 +668,83 @@ impl<'a> Reader<'a> {
             [a, b, c] if xs.iter().all(|x| x.is_finite()) => Ok([a, b, c]),
             _ => Err(self.bad(k, "expected three comma-separated finite numbers")),
         }
+    }
+
+    /// `tasks` and each listed task's `obs.task.<task>` layout.
+    fn tasks(&self) -> Result<Vec<TaskLayout>, Problem> {
+        let task_names = self.str("tasks")?;
+        let mut tasks = Vec::new();
+        for name in task_names.split(',') {
+            let task: TaskKind = name.trim().parse().map_err(|e| Problem::BadValue {
+                key: key("tasks"),
+                value: task_names.to_string(),
+                reason: e,
+            })?;
+            if tasks.iter().any(|t: &TaskLayout| t.task == task) {
+                return Err(self.bad("tasks", format!("task {task} is listed twice")));
+            }
+            let fields = self.fields(&format!("obs.task.{task}"))?;
+            tasks.push(TaskLayout { task, fields });
+        }
+        Ok(tasks)
+    }
+
+    fn action_mapping(&self) -> Result<ActionMapping, Problem> {
+        Ok(ActionMapping {
+            mapping: self.str("action.mapping")?.to_string(),
+            thrust_max_n: self.f64("action.thrust_max_n")?,
+            body_rate_max_radps: self.f64x3("action.body_rate_max_radps")?,
+        })
+    }
+
+    fn vehicle(&self) -> Result<VehicleConfig, Problem> {
+        Ok(VehicleConfig {
+            name: self.str("vehicle.name")?.to_string(),
+            mass_kg: self.f64("vehicle.mass_kg")?,
+            inertia_kg_m2: self.f64x3("vehicle.inertia_kg_m2")?,
+            arm_length_m: self.f64("vehicle.arm_length_m")?,
+            motor_thrust_max_n: self.f64("vehicle.motor_thrust_max_n")?,
+            motor_time_constant_s: self.f64("vehicle.motor_time_constant_s")?,
+            yaw_torque_per_thrust_m: self.f64("vehicle.yaw_torque_per_thrust_m")?,
+            gravity_mps2: self.f64("vehicle.gravity_mps2")?,
+            drag_coefficients_n_per_mps: self.f64x3("vehicle.drag_coefficients_n_per_mps")?,
+        })
+    }
+
+    fn model(&self) -> Result<ModelConfig, Problem> {
+        Ok(ModelConfig {
+            motor_lag: self.bool("model.motor_lag")?,
+            drag: self.bool("model.drag")?,
+            rate_controller: self.bool("model.rate_controller")?,
+            substep_s: self.f64("model.substep_s")?,
+        })
+    }
+
+    fn rate_controller(&self) -> Result<RateControllerConfig, Problem> {
+        Ok(RateControllerConfig {
+            kp_per_s: self.f64x3("rate_controller.kp_per_s")?,
+            ki_per_s2: self.f64x3("rate_controller.ki_per_s2")?,
+            integral_limit_rad: self.f64("rate_controller.integral_limit_rad")?,
+        })
+    }
+
+    /// The provenance, its architecture one of [`ARCH_NAMES`].
+    fn provenance(&self) -> Result<Provenance, Problem> {
+        let provenance = Provenance {
+            architecture: self.str("provenance.architecture")?.to_string(),
+            samples: self.u64("provenance.samples")?,
+            seed: self.u64("provenance.seed")?,
+            code_revision: self.str("provenance.code_revision")?.to_string(),
+            command_line: self.str("provenance.command_line")?.to_string(),
+            created_utc: self.str("provenance.created_utc")?.to_string(),
+        };
+        if !ARCH_NAMES.contains(&provenance.architecture.as_str()) {
+            return Err(self.bad(
+                "provenance.architecture",
+                format!("allowed: {}", ARCH_NAMES.join(", ")),
+            ));
+        }
+        Ok(provenance)
     }
 
     fn u64(&self, k: &str) -> Result<u64, Problem> {
