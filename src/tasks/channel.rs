@@ -1,5 +1,6 @@
 //! The setpoint channel between a policy and the vehicle in training: a delay of whole control
-//! steps and lost setpoints, drawn per episode (`tasks.toml` `[training_link]`).
+//! steps and lost setpoints, drawn per episode (`tasks.toml` `[training_link]`, whose
+//! [`TrainingLinkConfig`] lives here with its checks).
 //!
 //! In flight the loop's latency (state telemetry to the companion computer, inference, the
 //! setpoint back to the autopilot) and the radio's losses are real; a policy trained on a
@@ -11,13 +12,52 @@
 //! The policy's own output stays what the task sees: its a_prev and the action-change reward
 //! are the commanded action, as in `fly`, which only knows what it sent.
 
-use super::config::TrainingLinkConfig;
+use super::TaskKind;
+use crate::config::{Checker, Validate};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
 
 /// Most control steps of delay a channel can hold.
 pub const MAX_DELAY_STEPS: u32 = 8;
 const RING: usize = MAX_DELAY_STEPS as usize + 1;
+
+/// Training only: the setpoint channel between policy and vehicle (this module's [`CommandChannel`]). A
+/// `share` of the training episodes of `tasks` (drawn per episode) flies over a degraded link:
+/// the action reaches the vehicle `delay_steps` control steps late (uniform in the range) and
+/// each step's setpoint is lost with `hold_probability` (the vehicle keeps the last one).
+/// Evaluation always flies a perfect link (the paper's protocol).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingLinkConfig {
+    /// The tasks whose episodes may fly a degraded link (the others always fly a perfect one).
+    pub tasks: Vec<TaskKind>,
+    pub share: f64,
+    pub delay_steps: [u32; 2],
+    pub hold_probability: f64,
+}
+
+/// The training link's delay and lost setpoints.
+impl Validate for TrainingLinkConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "share", self.share, 0.0, 1.0);
+        let max = MAX_DELAY_STEPS as u64;
+        for (i, d) in self.delay_steps.iter().enumerate() {
+            c.range_u(p, &format!("delay_steps[{i}]"), *d as u64, 0, max);
+        }
+        if self.delay_steps[0] > self.delay_steps[1] {
+            c.fail(
+                p,
+                "delay_steps",
+                format!(
+                    "{:?} is not [low, high]; allowed: low <= high",
+                    self.delay_steps
+                ),
+            );
+        }
+        c.range(p, "hold_probability", self.hold_probability, 0.0, 0.9);
+    }
+}
 
 /// One environment's channel: the actions sent, the one the vehicle flies, this episode's draw.
 #[derive(Debug, Clone)]
@@ -37,7 +77,7 @@ pub struct CommandChannel {
 impl CommandChannel {
     /// The channel of an environment of `task`, perfect until the first [`Self::reset`]; its
     /// episodes are degraded as `cfg` says when `cfg.tasks` names `task`, never otherwise.
-    pub fn new(cfg: &TrainingLinkConfig, task: super::TaskKind, seed: u64) -> Self {
+    pub fn new(cfg: &TrainingLinkConfig, task: TaskKind, seed: u64) -> Self {
         Self {
             share: if cfg.tasks.contains(&task) {
                 cfg.share

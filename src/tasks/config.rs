@@ -3,6 +3,7 @@
 //! scenarios of the classical controller (hover, land). Parsed and range-checked here; the
 //! race track file it names is loaded next to it into a [`TasksConfig`].
 
+pub use super::channel::TrainingLinkConfig;
 use super::track::Track;
 use super::TaskKind;
 use crate::config::{self, join_key, Checker, ConfigError, Validate};
@@ -21,21 +22,6 @@ pub struct TasksFile {
     pub hover: HoverScenarioConfig,
     pub land: LandScenarioConfig,
     pub training_link: TrainingLinkConfig,
-}
-
-/// Training only: the setpoint channel between policy and vehicle ([`super::channel`]). A
-/// `share` of the training episodes of `tasks` (drawn per episode) flies over a degraded link:
-/// the action reaches the vehicle `delay_steps` control steps late (uniform in the range) and
-/// each step's setpoint is lost with `hold_probability` (the vehicle keeps the last one).
-/// Evaluation always flies a perfect link (the paper's protocol).
-#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct TrainingLinkConfig {
-    /// The tasks whose episodes may fly a degraded link (the others always fly a perfect one).
-    pub tasks: Vec<TaskKind>,
-    pub share: f64,
-    pub delay_steps: [u32; 2],
-    pub hold_probability: f64,
 }
 
 /// Terminations shared by every task (each task has its own crash penalty).
@@ -213,218 +199,238 @@ fn check_box(c: &mut Checker, p: &str, min: [f64; 3], max: [f64; 3]) {
 
 impl Validate for TasksFile {
     fn validate(&self, c: &mut Checker, prefix: &str) {
-        let p = join_key(prefix, "termination");
-        c.range(&p, "ground_z_m", self.termination.ground_z_m, -100.0, 100.0);
+        self.termination
+            .validate(c, &join_key(prefix, "termination"));
+        self.racing.validate(c, &join_key(prefix, "racing"));
+        self.stabilize.validate(c, &join_key(prefix, "stabilize"));
+        self.track.validate(c, &join_key(prefix, "track"));
+        self.hover.validate(c, &join_key(prefix, "hover"));
+        self.land.validate(c, &join_key(prefix, "land"));
+        self.training_link
+            .validate(c, &join_key(prefix, "training_link"));
+    }
+}
+
+/// The terminations every task shares.
+impl Validate for TerminationConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "ground_z_m", self.ground_z_m, -100.0, 100.0);
         c.range(
-            &p,
+            p,
             "max_body_rate_radps",
-            self.termination.max_body_rate_radps,
+            self.max_body_rate_radps,
             1.0,
             100.0,
         );
+    }
+}
 
-        let p = join_key(prefix, "racing");
-        let r = &self.racing;
-        if r.track_file.trim().is_empty() {
-            c.fail(&p, "track_file", "must name a track file");
+/// Racing: the track files, start distributions, gate sizes and reward terms.
+impl Validate for RacingConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        if self.track_file.trim().is_empty() {
+            c.fail(p, "track_file", "must name a track file");
         }
-        c.range(&p, "episode_s", r.episode_s, 0.1, 600.0);
-        c.range(&p, "gate_opening_m", r.gate_opening_m, 0.1, 20.0);
-        c.range(&p, "gate_outer_m", r.gate_outer_m, 0.1, 30.0);
-        c.range(&p, "track_start_share", r.track_start_share, 0.0, 1.0);
-        for (i, t) in r.training_tracks.iter().enumerate() {
+        c.range(p, "episode_s", self.episode_s, 0.1, 600.0);
+        c.range(p, "gate_opening_m", self.gate_opening_m, 0.1, 20.0);
+        c.range(p, "gate_outer_m", self.gate_outer_m, 0.1, 30.0);
+        c.range(p, "track_start_share", self.track_start_share, 0.0, 1.0);
+        for (i, t) in self.training_tracks.iter().enumerate() {
             if t.trim().is_empty() {
                 c.fail(
-                    &p,
+                    p,
                     &format!("training_tracks[{i}]"),
                     "must name a track file",
                 );
             }
         }
-        for (i, d) in r.track_start_distance_m.iter().enumerate() {
-            c.range(&p, &format!("track_start_distance_m[{i}]"), *d, 0.0, 100.0);
+        for (i, d) in self.track_start_distance_m.iter().enumerate() {
+            c.range(p, &format!("track_start_distance_m[{i}]"), *d, 0.0, 100.0);
         }
-        if r.track_start_distance_m[0] > r.track_start_distance_m[1] {
+        if self.track_start_distance_m[0] > self.track_start_distance_m[1] {
             c.fail(
-                &p,
+                p,
                 "track_start_distance_m",
                 format!(
                     "{:?} is not [low, high]; allowed: low <= high",
-                    r.track_start_distance_m
+                    self.track_start_distance_m
                 ),
             );
         }
         c.range(
-            &p,
+            p,
             "track_start_speed_mps",
-            r.track_start_speed_mps,
+            self.track_start_speed_mps,
             0.0,
             50.0,
         );
-        if r.gate_outer_m < r.gate_opening_m {
+        if self.gate_outer_m < self.gate_opening_m {
             c.fail(
-                &p,
+                p,
                 "gate_outer_m",
                 format!(
                     "{} m is smaller than the opening {} m; allowed: >= gate_opening_m",
-                    r.gate_outer_m, r.gate_opening_m
+                    self.gate_outer_m, self.gate_opening_m
                 ),
             );
         }
         for (k, v) in [
-            ("progress", r.progress),
-            ("perception", r.perception),
-            ("perception_exp", r.perception_exp),
-            ("action_change", r.action_change),
-            ("body_rate", r.body_rate),
-            ("gate_pass", r.gate_pass),
-            ("gate_centre", r.gate_centre),
-            ("crash", r.crash),
+            ("progress", self.progress),
+            ("perception", self.perception),
+            ("perception_exp", self.perception_exp),
+            ("action_change", self.action_change),
+            ("body_rate", self.body_rate),
+            ("gate_pass", self.gate_pass),
+            ("gate_centre", self.gate_centre),
+            ("crash", self.crash),
         ] {
-            c.range(&p, k, v, -1e4, 1e4);
+            c.range(p, k, v, -1e4, 1e4);
         }
+    }
+}
 
-        let p = join_key(prefix, "stabilize");
-        let s = &self.stabilize;
-        c.range(&p, "episode_s", s.episode_s, 0.1, 600.0);
+/// Stabilize: reward terms, hover judgement, start distribution, arena and curriculum.
+impl Validate for StabilizeConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "episode_s", self.episode_s, 0.1, 600.0);
         for (k, v) in [
-            ("height", s.height),
-            ("attitude", s.attitude),
-            ("velocity", s.velocity),
-            ("body_rate", s.body_rate),
-            ("action_change", s.action_change),
-            ("success", s.success),
-            ("crash", s.crash),
-            ("ground_approach", s.ground_approach),
-            ("stopped", s.stopped),
-            ("yaw_rate", s.yaw_rate),
+            ("height", self.height),
+            ("attitude", self.attitude),
+            ("velocity", self.velocity),
+            ("body_rate", self.body_rate),
+            ("action_change", self.action_change),
+            ("success", self.success),
+            ("crash", self.crash),
+            ("ground_approach", self.ground_approach),
+            ("stopped", self.stopped),
+            ("yaw_rate", self.yaw_rate),
         ] {
-            c.range(&p, k, v, -1e4, 1e4);
+            c.range(p, k, v, -1e4, 1e4);
         }
         c.range(
-            &p,
+            p,
             "ground_approach_height_m",
-            s.ground_approach_height_m,
+            self.ground_approach_height_m,
             0.01,
             100.0,
         );
         c.range(
-            &p,
+            p,
             "train_hover_truncate_s",
-            s.train_hover_truncate_s,
+            self.train_hover_truncate_s,
             0.0,
-            s.episode_s,
+            self.episode_s,
         );
-        c.range(&p, "hover_speed_mps", s.hover_speed_mps, 0.01, 10.0);
-        c.range(&p, "hover_height_tol_m", s.hover_height_tol_m, 0.01, 10.0);
-        check_interval(c, &p, "z_d_range_m", s.z_d_range_m, 0.1, 1000.0);
+        c.range(p, "hover_speed_mps", self.hover_speed_mps, 0.01, 10.0);
+        c.range(p, "hover_height_tol_m", self.hover_height_tol_m, 0.01, 10.0);
+        check_interval(c, p, "z_d_range_m", self.z_d_range_m, 0.1, 1000.0);
         c.range(
-            &p,
+            p,
             "start_height_spread_m",
-            s.start_height_spread_m,
+            self.start_height_spread_m,
             0.0,
             100.0,
         );
-        c.range(&p, "start_xy_m", s.start_xy_m, 0.0, 1000.0);
-        c.range(&p, "start_tilt_max_deg", s.start_tilt_max_deg, 0.0, 90.0);
+        c.range(p, "start_xy_m", self.start_xy_m, 0.0, 1000.0);
+        c.range(p, "start_tilt_max_deg", self.start_tilt_max_deg, 0.0, 90.0);
         c.range(
-            &p,
+            p,
             "start_rate_max_radps",
-            s.start_rate_max_radps,
+            self.start_rate_max_radps,
             0.0,
             20.0,
         );
-        c.range(&p, "fall_horizon_s", s.fall_horizon_s, 0.0, 10.0);
-        c.range(&p, "fall_margin_m", s.fall_margin_m, 0.0, 100.0);
-        check_box(c, &p, s.arena_min_m, s.arena_max_m);
-        let q = join_key(&p, "curriculum");
-        let g = &s.curriculum;
-        // A growth curriculum starting at zero would stay at zero.
-        c.range(&q, "start_xy_mps", g.start_xy_mps, 0.01, 100.0);
-        c.range(&q, "start_z_mps", g.start_z_mps, 0.01, 100.0);
-        c.range(&q, "growth", g.growth, 0.0, 10.0);
-        c.range_u(&q, "every_samples", g.every_samples, 1, u64::MAX);
-        c.range(&q, "max_xy_mps", g.max_xy_mps, g.start_xy_mps, 100.0);
-        c.range(&q, "max_z_mps", g.max_z_mps, g.start_z_mps, 100.0);
+        c.range(p, "fall_horizon_s", self.fall_horizon_s, 0.0, 10.0);
+        c.range(p, "fall_margin_m", self.fall_margin_m, 0.0, 100.0);
+        check_box(c, p, self.arena_min_m, self.arena_max_m);
+        self.curriculum.validate(c, &join_key(p, "curriculum"));
+    }
+}
 
-        let p = join_key(prefix, "track");
-        let t = &self.track;
-        c.range(&p, "episode_s", t.episode_s, 0.1, 600.0);
+/// Stabilize's curriculum.
+impl Validate for GrowthCurriculum {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        // A growth curriculum starting at zero would stay at zero.
+        c.range(p, "start_xy_mps", self.start_xy_mps, 0.01, 100.0);
+        c.range(p, "start_z_mps", self.start_z_mps, 0.01, 100.0);
+        c.range(p, "growth", self.growth, 0.0, 10.0);
+        c.range_u(p, "every_samples", self.every_samples, 1, u64::MAX);
+        c.range(p, "max_xy_mps", self.max_xy_mps, self.start_xy_mps, 100.0);
+        c.range(p, "max_z_mps", self.max_z_mps, self.start_z_mps, 100.0);
+    }
+}
+
+/// Track: reward terms, start and reference distributions, arena and curriculum.
+impl Validate for TrackTaskConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "episode_s", self.episode_s, 0.1, 600.0);
         for (k, v) in [
-            ("velocity", t.velocity),
-            ("body_rate", t.body_rate),
-            ("action_change", t.action_change),
-            ("crash", t.crash),
+            ("velocity", self.velocity),
+            ("body_rate", self.body_rate),
+            ("action_change", self.action_change),
+            ("crash", self.crash),
         ] {
-            c.range(&p, k, v, -1e4, 1e4);
+            c.range(p, k, v, -1e4, 1e4);
         }
-        c.range(&p, "start_xy_m", t.start_xy_m, 0.0, 1000.0);
-        check_interval(c, &p, "start_z_range_m", t.start_z_range_m, 0.1, 1000.0);
+        c.range(p, "start_xy_m", self.start_xy_m, 0.0, 1000.0);
+        check_interval(c, p, "start_z_range_m", self.start_z_range_m, 0.1, 1000.0);
         c.range(
-            &p,
+            p,
             "accel_walk_mps2_per_sqrt_s",
-            t.accel_walk_mps2_per_sqrt_s,
+            self.accel_walk_mps2_per_sqrt_s,
             0.0,
             100.0,
         );
-        c.range(&p, "accel_max_xy_mps2", t.accel_max_xy_mps2, 0.01, 100.0);
-        c.range(&p, "accel_max_z_mps2", t.accel_max_z_mps2, 0.01, 100.0);
+        c.range(p, "accel_max_xy_mps2", self.accel_max_xy_mps2, 0.01, 100.0);
+        c.range(p, "accel_max_z_mps2", self.accel_max_z_mps2, 0.01, 100.0);
         check_interval(
             c,
-            &p,
+            p,
             "reference_z_range_m",
-            t.reference_z_range_m,
+            self.reference_z_range_m,
             0.1,
             1000.0,
         );
-        check_box(c, &p, t.arena_min_m, t.arena_max_m);
-        let q = join_key(&p, "curriculum");
-        let g = &t.curriculum;
-        c.range(&q, "start_xy_mps", g.start_xy_mps, 0.0, 100.0);
-        c.range(&q, "start_z_mps", g.start_z_mps, 0.0, 100.0);
-        c.range(&q, "step_mps", g.step_mps, 0.0, 100.0);
-        c.range_u(&q, "every_samples", g.every_samples, 1, u64::MAX);
-        c.range(&q, "max_xy_mps", g.max_xy_mps, g.start_xy_mps, 100.0);
-        c.range(&q, "max_z_mps", g.max_z_mps, g.start_z_mps, 100.0);
+        check_box(c, p, self.arena_min_m, self.arena_max_m);
+        self.curriculum.validate(c, &join_key(p, "curriculum"));
+    }
+}
 
-        let p = join_key(prefix, "hover");
-        let h = &self.hover;
-        c.range(&p, "duration_s", h.duration_s, 0.1, 3600.0);
-        c.range(&p, "tolerance_m", h.tolerance_m, 0.001, 100.0);
-        c.range(&p, "start_xy_m", h.start_xy_m, 0.0, 1000.0);
-        check_interval(c, &p, "start_z_range_m", h.start_z_range_m, 0.1, 1000.0);
+/// Track's curriculum.
+impl Validate for StepCurriculum {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "start_xy_mps", self.start_xy_mps, 0.0, 100.0);
+        c.range(p, "start_z_mps", self.start_z_mps, 0.0, 100.0);
+        c.range(p, "step_mps", self.step_mps, 0.0, 100.0);
+        c.range_u(p, "every_samples", self.every_samples, 1, u64::MAX);
+        c.range(p, "max_xy_mps", self.max_xy_mps, self.start_xy_mps, 100.0);
+        c.range(p, "max_z_mps", self.max_z_mps, self.start_z_mps, 100.0);
+    }
+}
 
-        let p = join_key(prefix, "land");
-        let l = &self.land;
-        c.range(&p, "timeout_s", l.timeout_s, 0.1, 3600.0);
+/// The classical controller's hover scenario.
+impl Validate for HoverScenarioConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "duration_s", self.duration_s, 0.1, 3600.0);
+        c.range(p, "tolerance_m", self.tolerance_m, 0.001, 100.0);
+        c.range(p, "start_xy_m", self.start_xy_m, 0.0, 1000.0);
+        check_interval(c, p, "start_z_range_m", self.start_z_range_m, 0.1, 1000.0);
+    }
+}
+
+/// The classical controller's land scenario.
+impl Validate for LandScenarioConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "timeout_s", self.timeout_s, 0.1, 3600.0);
         c.range(
-            &p,
+            p,
             "max_touchdown_speed_mps",
-            l.max_touchdown_speed_mps,
+            self.max_touchdown_speed_mps,
             0.01,
             10.0,
         );
-        c.range(&p, "start_xy_m", l.start_xy_m, 0.0, 1000.0);
-        check_interval(c, &p, "start_z_range_m", l.start_z_range_m, 0.1, 1000.0);
-
-        let p = join_key(prefix, "training_link");
-        let k = &self.training_link;
-        c.range(&p, "share", k.share, 0.0, 1.0);
-        let max = super::channel::MAX_DELAY_STEPS as u64;
-        for (i, d) in k.delay_steps.iter().enumerate() {
-            c.range_u(&p, &format!("delay_steps[{i}]"), *d as u64, 0, max);
-        }
-        if k.delay_steps[0] > k.delay_steps[1] {
-            c.fail(
-                &p,
-                "delay_steps",
-                format!(
-                    "{:?} is not [low, high]; allowed: low <= high",
-                    k.delay_steps
-                ),
-            );
-        }
-        c.range(&p, "hold_probability", k.hold_probability, 0.0, 0.9);
+        c.range(p, "start_xy_m", self.start_xy_m, 0.0, 1000.0);
+        check_interval(c, p, "start_z_range_m", self.start_z_range_m, 0.1, 1000.0);
     }
 }
 
@@ -493,5 +499,57 @@ impl TasksConfig {
             track,
             track_path: track_path.to_path_buf(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> TasksFile {
+        let path = config::default_config_dir().join("tasks.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        config::parse(&path, &text).unwrap()
+    }
+
+    /// The first problem's dotted key, as `config::load` reports it.
+    fn first_error(f: &TasksFile) -> Option<String> {
+        let mut c = Checker::new();
+        f.validate(&mut c, "");
+        c.into_result(Path::new("tasks.toml")).err().map(|e| e.key)
+    }
+
+    #[test]
+    fn each_section_reports_its_own_dotted_key() {
+        assert_eq!(first_error(&shipped()), None);
+        let mut f = shipped();
+        f.stabilize.curriculum.growth = 20.0;
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("stabilize.curriculum.growth")
+        );
+        let mut f = shipped();
+        f.track.curriculum.max_z_mps = f.track.curriculum.start_z_mps - 1.0;
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("track.curriculum.max_z_mps")
+        );
+        let mut f = shipped();
+        f.training_link.delay_steps = [2, 1];
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("training_link.delay_steps")
+        );
+        let mut f = shipped();
+        f.racing.gate_outer_m = f.racing.gate_opening_m - 0.05;
+        assert_eq!(first_error(&f).as_deref(), Some("racing.gate_outer_m"));
+    }
+
+    #[test]
+    fn sections_are_checked_in_file_order() {
+        let mut f = shipped();
+        f.land.timeout_s = 0.0;
+        f.termination.ground_z_m = 1e3;
+        assert_eq!(first_error(&f).as_deref(), Some("termination.ground_z_m"));
     }
 }
