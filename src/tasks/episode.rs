@@ -280,107 +280,134 @@ impl TaskEnv {
         self.episode_return = 0.0;
         self.a_prev = self.a_reset;
         let limits = self.speed_limits();
+        match self.kind {
+            TaskKind::Racing => self.reset_racing(),
+            TaskKind::Stabilize => self.reset_stabilize(limits),
+            TaskKind::Track => self.reset_track(limits),
+        }
+    }
+
+    /// Racing: the episode's track (in training one of the training tracks), then a training
+    /// start in front of a random gate (`track_start_share` of them) or a start in the box.
+    fn reset_racing(&mut self) -> QuadState {
+        let cfg = self.cfg.clone();
+        let rng = &mut self.rng;
+        self.track = match (self.protocol, cfg.training_tracks.len()) {
+            (Protocol::Training, n) if n > 1 => cfg.training_tracks[rng.random_range(0..n)].clone(),
+            _ => cfg.track.clone(),
+        };
+        if self.protocol == Protocol::Training
+            && !self.track.gates.is_empty()
+            && rng.random::<f64>() < cfg.file.racing.track_start_share
+        {
+            self.start_before_gate()
+        } else {
+            self.start_in_box()
+        }
+    }
+
+    /// A racing start on a random gate's centre line, moving through it.
+    fn start_before_gate(&mut self) -> QuadState {
         let cfg = self.cfg.clone();
         let f = &cfg.file;
         let rng = &mut self.rng;
-        if self.kind == TaskKind::Racing {
-            self.track = match (self.protocol, cfg.training_tracks.len()) {
-                (Protocol::Training, n) if n > 1 => {
-                    cfg.training_tracks[rng.random_range(0..n)].clone()
-                }
-                _ => cfg.track.clone(),
-            };
+        let tr = &self.track;
+        let r = &f.racing;
+        let k = rng.random_range(0..tr.gates.len());
+        let [near, far] = r.track_start_distance_m;
+        let (p, yaw) = tr.centre_line_start(k, uniform(rng, near, far));
+        let normal = tr.gates[k].normal;
+        let speed = uniform(rng, 0.0, r.track_start_speed_mps);
+        // laps count from this gate on (`passed` starts at 0)
+        self.ctx = TaskContext::Racing(RacingContext {
+            track: tr.clone(),
+            next: k,
+            passed: 0,
+        });
+        let mut s = QuadState::at_rest(p);
+        s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+        s.v = normal * speed;
+        s
+    }
+
+    /// A racing start in the track's start box: level, at rest, facing the first gate.
+    fn start_in_box(&mut self) -> QuadState {
+        let rng = &mut self.rng;
+        let tr = &self.track;
+        let mut p = tr.start_centre;
+        for k in 0..3 {
+            let h = tr.start_half_extent[k];
+            p[k] += uniform(rng, -h, h);
         }
-        match self.kind {
-            TaskKind::Racing
-                if self.protocol == Protocol::Training
-                    && !self.track.gates.is_empty()
-                    && rng.random::<f64>() < f.racing.track_start_share =>
-            {
-                let tr = &self.track;
-                let r = &f.racing;
-                let k = rng.random_range(0..tr.gates.len());
-                let [near, far] = r.track_start_distance_m;
-                let (p, yaw) = tr.centre_line_start(k, uniform(rng, near, far));
-                let normal = tr.gates[k].normal;
-                let speed = uniform(rng, 0.0, r.track_start_speed_mps);
-                // laps count from this gate on (`passed` starts at 0)
-                self.ctx = TaskContext::Racing(RacingContext {
-                    track: tr.clone(),
-                    next: k,
-                    passed: 0,
-                });
-                let mut s = QuadState::at_rest(p);
-                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
-                s.v = normal * speed;
-                s
-            }
-            TaskKind::Racing => {
-                let tr = &self.track;
-                let mut p = tr.start_centre;
-                for k in 0..3 {
-                    let h = tr.start_half_extent[k];
-                    p[k] += uniform(rng, -h, h);
-                }
-                // Level, at rest, facing the first gate.
-                let yaw = tr.heading_to_gate(0, &p);
-                self.ctx = TaskContext::racing(tr.clone());
-                let mut s = QuadState::at_rest(p);
-                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
-                s
-            }
-            TaskKind::Stabilize => {
-                let c = &f.stabilize;
-                let z_d = uniform(rng, c.z_d_range_m[0], c.z_d_range_m[1]);
-                let tilt_max = c.start_tilt_max_deg.to_radians();
-                let roll = uniform(rng, -tilt_max, tilt_max);
-                let pitch = uniform(rng, -tilt_max, tilt_max);
-                let yaw = uniform(rng, -PI, PI);
-                let q = UnitQuaternion::from_euler_angles(roll, pitch, yaw);
-                let v = Vector3::new(
-                    uniform(rng, -limits.xy, limits.xy),
-                    uniform(rng, -limits.xy, limits.xy),
-                    uniform(rng, -limits.z, limits.z),
-                );
-                let w = c.start_rate_max_radps;
-                let omega = Vector3::new(
-                    uniform(rng, -w, w),
-                    uniform(rng, -w, w),
-                    uniform(rng, -w, w),
-                );
-                let x = uniform(rng, -c.start_xy_m, c.start_xy_m);
-                let y = uniform(rng, -c.start_xy_m, c.start_xy_m);
-                let spread = c.start_height_spread_m;
-                let z0 = z_d + uniform(rng, -spread, spread);
-                let mut s = QuadState::at_rest(Vector3::new(x, y, z0));
-                s.q = q;
-                s.v = v;
-                s.omega = omega;
-                // Raise the start until, uncontrolled, it stays fall_margin_m above the ground
-                // for fall_horizon_s (paper: "will not crash within one second").
-                let floor = f.termination.ground_z_m + c.fall_margin_m;
-                let lowest = uncontrolled_lowest_height(&self.params, &s, c.fall_horizon_s);
-                s.p.z += (floor - lowest).max(0.0);
-                self.ctx = TaskContext::Stabilize { z_d };
-                s
-            }
-            TaskKind::Track => {
-                let c = &f.track;
-                let p = Vector3::new(
-                    uniform(rng, -c.start_xy_m, c.start_xy_m),
-                    uniform(rng, -c.start_xy_m, c.start_xy_m),
-                    uniform(rng, c.start_z_range_m[0], c.start_z_range_m[1]),
-                );
-                let yaw = uniform(rng, -PI, PI);
-                self.reference = VelocityReference::new(Self::reference_limits(&cfg, limits), p);
-                self.ctx = TaskContext::Track {
-                    v_d: self.reference.v,
-                };
-                let mut s = QuadState::at_rest(p);
-                s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
-                s
-            }
-        }
+        // Level, at rest, facing the first gate.
+        let yaw = tr.heading_to_gate(0, &p);
+        self.ctx = TaskContext::racing(tr.clone());
+        let mut s = QuadState::at_rest(p);
+        s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+        s
+    }
+
+    /// Stabilize: a random attitude, velocity (within the curriculum's `limits`) and body rate
+    /// near a random target height, raised until it does not fall to the ground uncontrolled.
+    fn reset_stabilize(&mut self, limits: SpeedLimits) -> QuadState {
+        let cfg = self.cfg.clone();
+        let f = &cfg.file;
+        let rng = &mut self.rng;
+        let c = &f.stabilize;
+        let z_d = uniform(rng, c.z_d_range_m[0], c.z_d_range_m[1]);
+        let tilt_max = c.start_tilt_max_deg.to_radians();
+        let roll = uniform(rng, -tilt_max, tilt_max);
+        let pitch = uniform(rng, -tilt_max, tilt_max);
+        let yaw = uniform(rng, -PI, PI);
+        let q = UnitQuaternion::from_euler_angles(roll, pitch, yaw);
+        let v = Vector3::new(
+            uniform(rng, -limits.xy, limits.xy),
+            uniform(rng, -limits.xy, limits.xy),
+            uniform(rng, -limits.z, limits.z),
+        );
+        let w = c.start_rate_max_radps;
+        let omega = Vector3::new(
+            uniform(rng, -w, w),
+            uniform(rng, -w, w),
+            uniform(rng, -w, w),
+        );
+        let x = uniform(rng, -c.start_xy_m, c.start_xy_m);
+        let y = uniform(rng, -c.start_xy_m, c.start_xy_m);
+        let spread = c.start_height_spread_m;
+        let z0 = z_d + uniform(rng, -spread, spread);
+        let mut s = QuadState::at_rest(Vector3::new(x, y, z0));
+        s.q = q;
+        s.v = v;
+        s.omega = omega;
+        // Raise the start until, uncontrolled, it stays fall_margin_m above the ground
+        // for fall_horizon_s (paper: "will not crash within one second").
+        let floor = f.termination.ground_z_m + c.fall_margin_m;
+        let lowest = uncontrolled_lowest_height(&self.params, &s, c.fall_horizon_s);
+        s.p.z += (floor - lowest).max(0.0);
+        self.ctx = TaskContext::Stabilize { z_d };
+        s
+    }
+
+    /// Track: level at rest at a random point with a random heading, and a new velocity
+    /// reference within the curriculum's `limits`.
+    fn reset_track(&mut self, limits: SpeedLimits) -> QuadState {
+        let cfg = self.cfg.clone();
+        let f = &cfg.file;
+        let rng = &mut self.rng;
+        let c = &f.track;
+        let p = Vector3::new(
+            uniform(rng, -c.start_xy_m, c.start_xy_m),
+            uniform(rng, -c.start_xy_m, c.start_xy_m),
+            uniform(rng, c.start_z_range_m[0], c.start_z_range_m[1]),
+        );
+        let yaw = uniform(rng, -PI, PI);
+        self.reference = VelocityReference::new(Self::reference_limits(&cfg, limits), p);
+        self.ctx = TaskContext::Track {
+            v_d: self.reference.v,
+        };
+        let mut s = QuadState::at_rest(p);
+        s.q = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+        s
     }
 
     fn crash_of(&self, s: &QuadState) -> Option<Crash> {
