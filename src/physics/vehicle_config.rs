@@ -69,108 +69,119 @@ pub struct SensorConfig {
 
 impl Validate for QuadrotorFile {
     fn validate(&self, c: &mut Checker, prefix: &str) {
-        let p = join_key(prefix, "vehicle");
-        let v = &self.vehicle;
-        if v.name.trim().is_empty() {
-            c.fail(&p, "name", "must not be empty");
+        self.vehicle.validate(c, &join_key(prefix, "vehicle"));
+        self.model.validate(c, &join_key(prefix, "model"));
+        self.rate_controller
+            .validate(c, &join_key(prefix, "rate_controller"));
+        self.action
+            .validate_with_substep(c, &join_key(prefix, "action"), self.model.substep_s);
+        self.sensors.validate(c, &join_key(prefix, "sensors"));
+    }
+}
+
+/// The vehicle's numbers, and that its motors can lift it.
+impl Validate for VehicleConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        if self.name.trim().is_empty() {
+            c.fail(p, "name", "must not be empty");
         }
-        c.range(&p, "mass_kg", v.mass_kg, 0.05, 50.0);
-        c.range_all(&p, "inertia_kg_m2", &v.inertia_kg_m2, 1e-5, 1.0);
-        c.range(&p, "arm_length_m", v.arm_length_m, 0.03, 2.0);
-        c.range(&p, "motor_thrust_max_n", v.motor_thrust_max_n, 0.1, 500.0);
+        c.range(p, "mass_kg", self.mass_kg, 0.05, 50.0);
+        c.range_all(p, "inertia_kg_m2", &self.inertia_kg_m2, 1e-5, 1.0);
+        c.range(p, "arm_length_m", self.arm_length_m, 0.03, 2.0);
+        c.range(p, "motor_thrust_max_n", self.motor_thrust_max_n, 0.1, 500.0);
         c.range(
-            &p,
+            p,
             "motor_time_constant_s",
-            v.motor_time_constant_s,
+            self.motor_time_constant_s,
             0.001,
             0.5,
         );
         c.range(
-            &p,
+            p,
             "yaw_torque_per_thrust_m",
-            v.yaw_torque_per_thrust_m,
+            self.yaw_torque_per_thrust_m,
             1e-4,
             0.2,
         );
-        c.range(&p, "gravity_mps2", v.gravity_mps2, 9.0, 10.0);
+        c.range(p, "gravity_mps2", self.gravity_mps2, 9.0, 10.0);
         c.range_all(
-            &p,
+            p,
             "drag_coefficients_n_per_mps",
-            &v.drag_coefficients_n_per_mps,
+            &self.drag_coefficients_n_per_mps,
             0.0,
             10.0,
         );
-        if 4.0 * v.motor_thrust_max_n <= v.mass_kg * v.gravity_mps2 {
+        if 4.0 * self.motor_thrust_max_n <= self.mass_kg * self.gravity_mps2 {
             c.fail(
-                &p,
+                p,
                 "motor_thrust_max_n",
                 format!(
                     "{} N per motor cannot lift {} kg; allowed: more than {:.3} N",
-                    v.motor_thrust_max_n,
-                    v.mass_kg,
-                    v.mass_kg * v.gravity_mps2 / 4.0
+                    self.motor_thrust_max_n,
+                    self.mass_kg,
+                    self.mass_kg * self.gravity_mps2 / 4.0
                 ),
             );
         }
-        let p = join_key(prefix, "model");
-        c.range(&p, "substep_s", self.model.substep_s, 1e-4, 0.0025);
-        let p = join_key(prefix, "rate_controller");
-        c.range_all(&p, "kp_per_s", &self.rate_controller.kp_per_s, 0.0, 200.0);
+    }
+}
+
+impl Validate for ModelConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "substep_s", self.substep_s, 1e-4, 0.0025);
+    }
+}
+
+impl Validate for RateControllerConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range_all(p, "kp_per_s", &self.kp_per_s, 0.0, 200.0);
+        c.range_all(p, "ki_per_s2", &self.ki_per_s2, 0.0, 1000.0);
+        c.range(p, "integral_limit_rad", self.integral_limit_rad, 0.0, 10.0);
+    }
+}
+
+impl ActionConfig {
+    /// The action's ranges, and that the control period is a whole number of the model's
+    /// `substep_s` sub-steps.
+    fn validate_with_substep(&self, c: &mut Checker, p: &str, substep_s: f64) {
         c.range_all(
-            &p,
-            "ki_per_s2",
-            &self.rate_controller.ki_per_s2,
-            0.0,
-            1000.0,
-        );
-        c.range(
-            &p,
-            "integral_limit_rad",
-            self.rate_controller.integral_limit_rad,
-            0.0,
-            10.0,
-        );
-        let p = join_key(prefix, "action");
-        c.range_all(
-            &p,
+            p,
             "body_rate_max_radps",
-            &self.action.body_rate_max_radps,
+            &self.body_rate_max_radps,
             0.1,
             30.0,
         );
-        c.range(
-            &p,
-            "control_rate_hz",
-            self.action.control_rate_hz,
-            10.0,
-            1000.0,
-        );
-        let steps = 1.0 / (self.action.control_rate_hz * self.model.substep_s);
+        c.range(p, "control_rate_hz", self.control_rate_hz, 10.0, 1000.0);
+        let steps = 1.0 / (self.control_rate_hz * substep_s);
         if (steps - steps.round()).abs() > 1e-6 {
             c.fail(
-                &p,
+                p,
                 "control_rate_hz",
                 format!(
                     "{} Hz is not a whole number of {} s sub-steps; allowed: rates whose period \
                      divides by model.substep_s",
-                    self.action.control_rate_hz, self.model.substep_s
+                    self.control_rate_hz, substep_s
                 ),
             );
         }
-        let p = join_key(prefix, "sensors");
-        let s = &self.sensors;
-        c.range(&p, "position_std_m", s.position_std_m, 0.0, 1.0);
-        c.range(&p, "velocity_std_mps", s.velocity_std_mps, 0.0, 5.0);
-        c.range(&p, "attitude_std_rad", s.attitude_std_rad, 0.0, 0.5);
-        c.range(&p, "rate_std_radps", s.rate_std_radps, 0.0, 5.0);
+    }
+}
+
+/// The simulated sensors' noise and latency.
+impl Validate for SensorConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "position_std_m", self.position_std_m, 0.0, 1.0);
+        c.range(p, "velocity_std_mps", self.velocity_std_mps, 0.0, 5.0);
+        c.range(p, "attitude_std_rad", self.attitude_std_rad, 0.0, 0.5);
+        c.range(p, "rate_std_radps", self.rate_std_radps, 0.0, 5.0);
         c.range(
-            &p,
+            p,
             "acceleration_std_mps2",
-            s.acceleration_std_mps2,
+            self.acceleration_std_mps2,
             0.0,
             20.0,
         );
-        c.range(&p, "latency_s", s.latency_s, 0.0, 0.2);
+        c.range(p, "latency_s", self.latency_s, 0.0, 0.2);
     }
 }
 
@@ -216,5 +227,45 @@ impl QuadrotorFile {
     /// Control period, s.
     pub fn control_dt(&self) -> f64 {
         1.0 / self.action.control_rate_hz
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> QuadrotorFile {
+        QuadrotorFile::load(&config::default_config_dir().join("quadrotor.toml")).unwrap()
+    }
+
+    fn first_error(f: &QuadrotorFile) -> Option<String> {
+        let mut c = Checker::new();
+        f.validate(&mut c, "");
+        c.into_result(Path::new("quadrotor.toml"))
+            .err()
+            .map(|e| e.key)
+    }
+
+    #[test]
+    fn each_section_reports_its_own_dotted_key() {
+        assert_eq!(first_error(&shipped()), None);
+        let mut f = shipped();
+        f.vehicle.motor_thrust_max_n = 0.5;
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("vehicle.motor_thrust_max_n")
+        );
+        let mut f = shipped();
+        f.action.control_rate_hz = 33.0;
+        assert_eq!(first_error(&f).as_deref(), Some("action.control_rate_hz"));
+        let mut f = shipped();
+        f.sensors.latency_s = 1.0;
+        assert_eq!(first_error(&f).as_deref(), Some("sensors.latency_s"));
+        let mut f = shipped();
+        f.rate_controller.ki_per_s2[2] = -1.0;
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("rate_controller.ki_per_s2[2]")
+        );
     }
 }
