@@ -37,15 +37,35 @@ fn authority_level(a: &str) -> f64 {
     }
 }
 
+/// A panel: title, unit of the y axis, its lines.
+type Panel = (&'static str, &'static str, Vec<Line>);
+
 /// Draw `log` to `png`.
 pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
     ensure_parent(png)?;
     let t = log.f64s("t")?;
-    let col = |n: &str| log.f64s(n);
-    let s = |n: &str| -> crate::Result<Vec<(f64, f64)>> { Ok(series(&t, &col(n)?)) };
-    let (qw, qx, qy) = (col("qw")?, col("qx")?, col("qy")?);
-    // Tilt from the quaternion: body z against world z, R[2][2] = 1 - 2 (x^2 + y^2).
-    let tilt: Vec<f64> = qw
+    let tilt = tilt_deg(log)?;
+    let authority: Vec<f64> = log
+        .strs("authority")?
+        .into_iter()
+        .map(authority_level)
+        .collect();
+    let mut panels = state_panels(log, &t, &tilt, &authority)?;
+    panels.extend(command_panels(log, &t)?);
+    let root = BitMapBackend::new(png, (1400, 1500)).into_drawing_area();
+    root.fill(&WHITE).map_err(drawing)?;
+    let areas = root.split_evenly((3, 2));
+    for (area, (title, unit, lines)) in areas.iter().zip(&panels) {
+        panel(area, title, unit, lines, style)?;
+    }
+    root.present().map_err(drawing)?;
+    Ok(())
+}
+
+/// Tilt from the quaternion, degrees: body z against world z, R[2][2] = 1 - 2 (x^2 + y^2).
+fn tilt_deg(log: &Table) -> crate::Result<Vec<f64>> {
+    let (qw, qx, qy) = (log.f64s("qw")?, log.f64s("qx")?, log.f64s("qy")?);
+    Ok(qw
         .iter()
         .zip(qx.iter().zip(&qy))
         .map(|(_, (x, y))| {
@@ -54,13 +74,18 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
                 .acos()
                 .to_degrees()
         })
-        .collect();
-    let authority: Vec<f64> = log
-        .strs("authority")?
-        .into_iter()
-        .map(authority_level)
-        .collect();
-    let panels: Vec<(&str, &str, Vec<Line>)> = vec![
+        .collect())
+}
+
+/// What the vehicle did: position, velocity, tilt with who had authority.
+fn state_panels(
+    log: &Table,
+    t: &[f64],
+    tilt: &[f64],
+    authority: &[f64],
+) -> crate::Result<Vec<Panel>> {
+    let s = |n: &str| -> crate::Result<Vec<(f64, f64)>> { Ok(series(t, &log.f64s(n)?)) };
+    Ok(vec![
         (
             "position (ENU)",
             "m",
@@ -86,11 +111,20 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
                 line(
                     "tilt / 10 deg",
                     ORANGE,
-                    series(&t, &tilt.iter().map(|x| x / 10.0).collect::<Vec<_>>()),
+                    series(t, &tilt.iter().map(|x| x / 10.0).collect::<Vec<_>>()),
                 ),
-                line("authority", BLACK, series(&t, &authority)),
+                line("authority", BLACK, series(t, authority)),
             ],
         ),
+    ])
+}
+
+/// What was commanded and how the loop kept time: the action, the setpoint as sent, the
+/// timings.
+fn command_panels(log: &Table, t: &[f64]) -> crate::Result<Vec<Panel>> {
+    let col = |n: &str| log.f64s(n);
+    let s = |n: &str| -> crate::Result<Vec<(f64, f64)>> { Ok(series(t, &col(n)?)) };
+    Ok(vec![
         (
             "action (policy space)",
             "[-1, 1]",
@@ -109,7 +143,7 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
                     "thrust x 10",
                     BLACK,
                     series(
-                        &t,
+                        t,
                         &col("thrust_norm")?
                             .iter()
                             .map(|x| x * 10.0)
@@ -131,15 +165,7 @@ pub fn plot(log: &Table, png: &Path, style: &PlotStyle) -> crate::Result<()> {
                 line("state to setpoint", BLUE, s("latency_us")?),
             ],
         ),
-    ];
-    let root = BitMapBackend::new(png, (1400, 1500)).into_drawing_area();
-    root.fill(&WHITE).map_err(drawing)?;
-    let areas = root.split_evenly((3, 2));
-    for (area, (title, unit, lines)) in areas.iter().zip(&panels) {
-        panel(area, title, unit, lines, style)?;
-    }
-    root.present().map_err(drawing)?;
-    Ok(())
+    ])
 }
 
 /// Read the flight log at `csv` and draw it to `png`.
