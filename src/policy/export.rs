@@ -132,25 +132,25 @@ fn actor_graph(g: &mut GraphBuilder, net: &ActorNetwork, inputs: &GraphInputs) -
             task,
             actor,
         } => {
-            let se = g.mlp(&shared, s, "shared_encoder");
+            let se = g.mlp(shared, s, "shared_encoder");
             let branches: Vec<String> = (0..N_TASKS)
                 .map(|k| {
                     let x = g.concat(&se, &task_obs[k], &name(k, "task_encoder_in"));
                     g.mlp(&x, &task[k], &name(k, "task_encoder"))
                 })
                 .collect();
-            let te = g.route(&branches, &onehot, "task_embedding");
+            let te = g.route(&branches, onehot, "task_embedding");
             let x = g.concat(&se, &te, "actor_in");
             g.mlp(&x, actor, "actor")
         }
         ActorArch::Actor { encoders, actor } => {
             let branches: Vec<String> = (0..N_TASKS)
                 .map(|k| {
-                    let x = g.concat(&shared, &task_obs[k], &name(k, "encoder_in"));
+                    let x = g.concat(shared, &task_obs[k], &name(k, "encoder_in"));
                     g.mlp(&x, &encoders[k], &name(k, "encoder"))
                 })
                 .collect();
-            let e = g.route(&branches, &onehot, "embedding");
+            let e = g.route(&branches, onehot, "embedding");
             g.mlp(&e, actor, "actor")
         }
         ActorArch::Separate {
@@ -158,22 +158,22 @@ fn actor_graph(g: &mut GraphBuilder, net: &ActorNetwork, inputs: &GraphInputs) -
             task,
             actor,
         } => {
-            let se = g.mlp(&shared, s, "shared_encoder");
+            let se = g.mlp(shared, s, "shared_encoder");
             let branches: Vec<String> = (0..N_TASKS)
                 .map(|k| g.mlp(&task_obs[k], &task[k], &name(k, "task_encoder")))
                 .collect();
-            let te = g.route(&branches, &onehot, "task_embedding");
+            let te = g.route(&branches, onehot, "task_embedding");
             let x = g.concat(&se, &te, "actor_in");
             g.mlp(&x, actor, "actor")
         }
         ActorArch::Single { actors } => {
             let branches: Vec<String> = (0..N_TASKS)
                 .map(|k| {
-                    let x = g.concat(&shared, &task_obs[k], &name(k, "actor_in"));
+                    let x = g.concat(shared, &task_obs[k], &name(k, "actor_in"));
                     g.mlp(&x, &actors[k], &name(k, "actor"))
                 })
                 .collect();
-            g.route(&branches, &onehot, "action_routed")
+            g.route(&branches, onehot, "action_routed")
         }
     }
 }
