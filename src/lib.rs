@@ -22,6 +22,7 @@ pub mod scenario;
 pub mod sim;
 pub mod sitl;
 pub mod tasks;
+pub mod trace;
 #[cfg(feature = "train")]
 pub mod train;
 
