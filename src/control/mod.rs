@@ -29,6 +29,13 @@ pub trait Controller: Send {
     /// Forget everything learned from earlier steps (a new episode or flight).
     fn reset(&mut self) {}
     fn act(&mut self, input: &ControlInput<'_>) -> [f32; 4];
+    /// [`Controller::act`] on `obs`, the observation of `input` the one builder
+    /// (`tasks::observe`) already made, `tasks::obs_len` long: a controller that flies on the
+    /// observation takes it instead of building it again; the others ignore it.
+    fn act_observed(&mut self, input: &ControlInput<'_>, obs: &[f32]) -> [f32; 4] {
+        let _ = obs;
+        self.act(input)
+    }
 }
 
 impl<C: Controller + ?Sized> Controller for Box<C> {
@@ -40,5 +47,8 @@ impl<C: Controller + ?Sized> Controller for Box<C> {
     }
     fn act(&mut self, input: &ControlInput<'_>) -> [f32; 4] {
         (**self).act(input)
+    }
+    fn act_observed(&mut self, input: &ControlInput<'_>, obs: &[f32]) -> [f32; 4] {
+        (**self).act_observed(input, obs)
     }
 }

@@ -12,12 +12,13 @@
 use super::commander::{Commander, Outcome};
 use super::config::MocapForward;
 use super::latest;
-use super::pilot::{CommandReport, Request, Setpoint};
+use super::pilot::{AckOutcome, AutopilotCommand, CommandReport, Request, Setpoint};
 use super::profile::{AutopilotStatus, NotOurs, Profile};
 use super::source::{Input, MocapPose, StateSource};
 use crate::flightlog::LogSender;
 use crate::frames;
-use crate::link::connection::MavConnection;
+use crate::link::codec::Frame;
+use crate::link::connection::{Endpoint, MavConnection};
 use crate::link::mavlink_map::{self, statustext_str};
 use crate::link::streams::{self, Readiness, StreamMonitor};
 use crate::link::vicon;
@@ -92,350 +93,540 @@ pub struct IoStats {
 
 const LATENCY_SAMPLES: usize = 1 << 20;
 
+/// Whether an event's handling goes on to the housekeeping after it ([`IoTask::tend`]): a
+/// frame that is not the autopilot's, a refused state sample or a setpoint not streamed does
+/// not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AfterEvent {
+    Tend,
+    Skip,
+}
+
 /// Run until `stop` turns true. Errors only when the link cannot be used at all.
-pub async fn run(mut s: IoSetup, mut e: IoEnds) -> crate::Result<IoStats> {
-    use anyhow::Context;
-    let endpoint = s.link.endpoint().map_err(|err| anyhow::anyhow!("{err}"))?;
-    let conn = MavConnection::open(&endpoint, s.link.system_id, s.link.component_id)
-        .await
-        .with_context(|| format!("opening the autopilot link {endpoint}"));
-    let mut conn = match conn {
-        Ok(c) => {
-            let _ = e.opened.send(Ok(()));
-            c
-        }
-        Err(err) => {
-            let _ = e.opened.send(Err(format!("{err:#}")));
-            return Err(err);
-        }
-    };
-    let signed_link = s.signer.is_some();
-    match s.signer.take() {
-        Some(signer) => {
-            let line = format!(
-                "link {endpoint} open, signed (key {}, link id {}): unsigned frames are refused",
-                crate::link::signing::key_id(&signer.key().0),
-                s.link.signing_link_id
-            );
-            tracing::info!("{line}");
-            e.log.event(&line);
-            conn.sign_with(signer);
-        }
-        None => e.log.event(&format!("link {endpoint} open")),
-    }
-    let target = (s.link.target_system, s.link.target_component);
-    let us = (s.link.system_id, s.link.component_id);
-    conn.lock_onto(target.0, target.1);
-    let mut strangers = Strangers::default();
-    let mut plausible = Plausible::new(s.plausible.clone());
-    let mut replies = ReplyBudget::default();
-    let mut commander = Commander::new(s.link.command_timeout_s, s.link.command_retries + 1);
-    let mut stats = IoStats {
-        latency_us: Vec::with_capacity(LATENCY_SAMPLES.min(1 << 16)),
-        ..Default::default()
-    };
-    let mut streaming = true;
-    let mut report = CommandReport::NONE;
-    let mut wrong_stack_reported = false;
-    let mut pending_state: Option<QuadState> = None;
+pub async fn run(s: IoSetup, e: IoEnds) -> crate::Result<IoStats> {
+    let mut io = IoTask::open(s, e).await?;
     let mut vicon_buf = vec![0u8; 2048];
-    let hb_period = Duration::from_secs_f64(1.0 / s.link.heartbeat_hz.max(0.1));
+    let hb_period = Duration::from_secs_f64(1.0 / io.s.link.heartbeat_hz.max(0.1));
     let mut heartbeat = tokio::time::interval(hb_period);
     heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut poll = tokio::time::interval(Duration::from_millis(20));
     poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let now = |epoch: Instant| epoch.elapsed().as_secs_f64();
-    let boot_ms = |epoch: Instant| epoch.elapsed().as_millis() as u32;
-    let now_ns = |epoch: Instant| epoch.elapsed().as_nanos().min(i64::MAX as u128) as i64;
-    // The autopilot's newest HEARTBEAT status, republished every 50 ms with the streams'
-    // verdict and period and the newest frame's time (its `t` stays the HEARTBEAT's).
-    let mut last_status: Option<AutopilotStatus> = None;
-    let mut next_period_publish = 0.0;
-    let mut link_t = f64::NEG_INFINITY;
-    let mut timesync = TimeSync::default();
-    let mut heartbeat_wait = HeartbeatWait::new(s.link.streams.report_s);
-    let mut refusals = SigningRefusals::default();
-    let mut clock_nudged = false;
-    let mut unsigned_told = false;
-    let mut fallbacks: Vec<MavMessage> = Vec::new();
     loop {
-        tokio::select! {
+        let after = tokio::select! {
             biased;
-            _ = e.stop.changed() => break,
-            frame = conn.recv() => {
-                let f = match frame {
-                    Ok(f) => f,
-                    Err(err) => {
-                        // UDP errors (ICMP port unreachable when the peer is gone) are not
-                        // fatal: the heartbeat ages and the gate acts.
-                        tracing::debug!("link receive: {err}");
-                        continue;
-                    }
-                };
-                let t = now(s.epoch);
-                let stranger = conn.last_stranger();
-                let sender = (f.header.system_id as u8, f.header.component_id);
-                // A command addressed to us gets its COMMAND_ACK (the command protocol), from
-                // whoever it came, at a bounded rate: the daemon takes no commands on the link.
-                if let Some(ack) = answer_command(&f.msg, us, sender) {
-                    if replies.allow(t) {
-                        stats.commands_answered += 1;
-                        let _ = match stranger {
-                            Some(addr) => conn.send_to(&ack, addr).await,
-                            None => conn.send(&ack).await,
-                        };
-                    }
+            _ = io.e.stop.changed() => break,
+            frame = io.conn.recv() => match frame {
+                Ok(f) => io.on_frame(f).await,
+                Err(err) => {
+                    // UDP errors (ICMP port unreachable when the peer is gone) are not
+                    // fatal: the heartbeat ages and the gate acts.
+                    tracing::debug!("link receive: {err}");
+                    AfterEvent::Skip
                 }
-                // Only the autopilot (its system and component, and on UDP the address of its
-                // first HEARTBEAT) moves state, mode, armed, ACKs or where setpoints go.
-                if stranger.is_some() || sender != target {
-                    stats.foreign_frames += 1;
-                    if let Some(line) = strangers.note(&f, sender, stranger, target, t) {
-                        tracing::warn!("{line}");
-                        e.log.event(&line);
-                    }
-                    continue;
-                }
-                link_t = t;
-                match &f.msg {
-                    MavMessage::HEARTBEAT(hb) => {
-                        if f.signed && !signed_link && !unsigned_told {
-                            unsigned_told = true;
-                            let line = "the autopilot signs its frames (MAVLink 2 signing is set up \
-                                on it), and it refuses unsigned commands: set [link] signing_key to \
-                                its key (docs/FLY.md, \"Signing\")";
-                            tracing::warn!("{line}");
-                            e.log.event(line);
-                        }
-                        match s.profile.status(hb, t, f.header.system_id as u8, f.header.component_id) {
-                            Ok(mut st) if f.header.system_id == target.0 as u32 => {
-                                for (cmd, label) in s.streams.on_heartbeat(t, target) {
-                                    e.log.event(&format!(
-                                        "asking for {label} at {:.0} Hz (MAV_CMD_SET_MESSAGE_INTERVAL, {:.0} us)",
-                                        1e6 / cmd.param2.max(1.0) as f64,
-                                        cmd.param2
-                                    ));
-                                    commander.submit(cmd, label);
-                                }
-                                st.streams = s.streams.readiness();
-                                st.state_period_s = s.streams.state_period_s(t).unwrap_or(f64::NAN);
-                                last_status = Some(st);
-                                e.autopilot.publish(st);
-                            }
-                            Ok(_) => {}
-                            Err(NotOurs::OtherStack(k)) if !wrong_stack_reported => {
-                                wrong_stack_reported = true;
-                                let msg = format!(
-                                    "the autopilot on the link is {} but [link] autopilot = {}; not flying it",
-                                    k.name(),
-                                    s.profile.kind.name()
-                                );
-                                tracing::error!("{msg}");
-                                e.log.event(&msg);
-                            }
-                            Err(_) => {}
-                        }
-                    }
-                    MavMessage::COMMAND_ACK(ack) if addressed_to(ack.target_system, ack.target_component, us) => {
-                        if let Some(o) = commander.on_ack(ack, t) {
-                            finished(&o, &mut report, &mut s.streams, target, &mut fallbacks, &mut e);
-                        }
-                    }
-                    MavMessage::TIMESYNC(ts) if f.header.system_id == target.0 as u32 => {
-                        if ts.tc1 == 0 {
-                            // The autopilot's request: answer with our clock, its ts1 echoed.
-                            let answer = mavlink_map::timesync(
-                                now_ns(s.epoch),
-                                ts.ts1,
-                                f.header.system_id as u8,
-                                f.header.component_id,
-                            );
-                            let _ = conn.send(&answer).await;
-                            stats.timesync_answered += 1;
-                        } else if let Some(line) = timesync.on_answer(ts.tc1, ts.ts1, now_ns(s.epoch)) {
-                            stats.timesync_offset_ns = timesync.offset_ns;
-                            stats.timesync_rtt_ns = timesync.rtt_ns;
-                            tracing::info!("{line}");
-                            e.log.event(&line);
-                        }
-                    }
-                    MavMessage::STATUSTEXT(st) => {
-                        let text = statustext_str(st);
-                        commander.on_statustext(&text, st.severity, t);
-                        if f.header.system_id == target.0 as u32 {
-                            s.streams.on_statustext(&text, t);
-                        }
-                        tracing::info!("autopilot says: {text}");
-                        e.log.event(&format!("autopilot ({:?}): {text}", st.severity));
-                    }
-                    MavMessage::SYSTEM_TIME(_) if s.publish_on_system_time => {
-                        if let Some(st) = pending_state.take() {
-                            stats.state_samples += 1;
-                            e.state.publish(Some(st));
-                        }
-                    }
-                    msg => {
-                        if f.header.system_id == target.0 as u32 {
-                            if let MavMessage::SYS_STATUS(st) = msg {
-                                s.streams.on_sys_status(st);
-                            }
-                            s.streams.on_message(msg, t);
-                        }
-                        if let Some(mut st) = s.source.feed(Input::Mavlink(msg), t) {
-                            st.t = t;
-                            // Judged on the autopilot's own clock: a lockstep SITL's runs
-                            // faster than the wall, a late datagram's sample is still its own.
-                            let sample_t = streams::sample_time_s(msg).map_or(t, |(_, at)| at);
-                            if !plausible.take(&QuadState { t: sample_t, ..st }, &e.log) {
-                                continue;
-                            }
-                            if s.publish_on_system_time {
-                                pending_state = Some(st);
-                            } else {
-                                stats.state_samples += 1;
-                                e.state.publish(Some(st));
-                            }
-                        }
-                    }
-                }
-            }
-            got = recv_vicon(&s.vicon, &mut vicon_buf) => {
-                let Some(n) = got else { continue };
-                let t = now(s.epoch);
-                let Some((_, object, world)) = &s.vicon else { continue };
-                match vicon::decode(&vicon_buf[..n]) {
-                    Ok(packet) => {
-                        let Some(o) = packet.find(object) else { continue };
-                        let (p, q) = o.pose_enu_flu(*world);
-                        let pose = MocapPose { frame: packet.frame_number, p, q };
-                        if let Some(st) = s.source.feed(Input::Mocap(&pose), t) {
-                            let sample_t = packet.frame_number as f64 / s.mocap_rate_hz;
-                            if !plausible.take(&QuadState { t: sample_t, ..st }, &e.log) {
-                                continue;
-                            }
-                            stats.state_samples += 1;
-                            e.state.publish(Some(st));
-                            if let Some(m) = forward(s.forward, &st, s.epoch) {
-                                let _ = conn.send(&m).await;
-                            }
-                        }
-                    }
-                    Err(err) => {
-                        stats.mocap_bad += 1;
-                        if stats.mocap_bad == 1 || stats.mocap_bad % 100 == 0 {
-                            tracing::warn!("bad Vicon datagram ({} so far): {err}", stats.mocap_bad);
-                        }
-                    }
-                }
-            }
-            Some(sp) = e.setpoints.recv() => {
-                if !streaming {
-                    continue;
-                }
-                let msg = mavlink_map::set_attitude_target(sp.thrust, sp.rates_frd, target.0, target.1, boot_ms(s.epoch));
-                if let Ok(true) = conn.send(&msg).await {
-                    stats.setpoints_sent += 1;
-                    if sp.state_t.is_finite() && stats.latency_us.len() < LATENCY_SAMPLES {
-                        stats.latency_us.push(((now(s.epoch) - sp.state_t) * 1e6) as f32);
-                    }
-                }
-            }
-            Some(r) = e.requests.recv() => {
-                request(r, &s.profile, target, &mut commander, &mut streaming, &e.log);
+            },
+            got = recv_vicon(&io.s.vicon, &mut vicon_buf) => match got {
+                Some(n) => io.on_vicon(vicon_buf.get(..n).unwrap_or(&[])).await,
+                None => AfterEvent::Skip,
+            },
+            Some(sp) = io.e.setpoints.recv() => io.on_setpoint(sp).await,
+            Some(r) = io.e.requests.recv() => {
+                io.on_request(r);
+                AfterEvent::Tend
             }
             _ = heartbeat.tick() => {
-                let _ = conn.send(&mavlink_map::onboard_heartbeat()).await;
-                // A signed sender whose clock is behind ours: one signed HEARTBEAT moves it on.
-                if let Some(addr) = conn.clock_behind() {
-                    if conn.send_to(&mavlink_map::onboard_heartbeat(), addr).await.is_ok() {
-                        let line = format!(
-                            "link signing: {addr} signs with this key but its timestamps are more \
-                             than a minute behind ours (an autopilot whose signing clock restarted \
-                             from its stored key); sent it a signed HEARTBEAT to move its clock on"
-                        );
-                        if !clock_nudged {
-                            tracing::info!("{line}");
-                            e.log.event(&line);
-                        }
-                        clock_nudged = true;
-                    }
-                }
-                // Our own TIMESYNC request, at the heartbeat rate: the round trip gives the
-                // offset between the autopilot's clock and ours, so the logs line up.
-                let ts1 = now_ns(s.epoch);
-                timesync.sent(ts1);
-                let _ = conn.send(&mavlink_map::timesync(0, ts1, target.0, target.1)).await;
+                io.on_heartbeat_tick().await;
+                AfterEvent::Tend
             }
-            _ = poll.tick() => {}
+            _ = poll.tick() => AfterEvent::Tend,
+        };
+        if after == AfterEvent::Tend {
+            io.tend().await;
         }
-        // Commands due for a (re)send, or timed out.
-        let (cmd, outcome) = commander.poll(now(s.epoch));
-        if let Some(c) = cmd {
-            let _ = conn.send(&MavMessage::COMMAND_LONG(c)).await;
-        }
-        for m in fallbacks.drain(..) {
-            let _ = conn.send(&m).await;
-        }
-        if let Some(o) = outcome {
-            finished(
-                &o,
-                &mut report,
-                &mut s.streams,
-                target,
-                &mut fallbacks,
-                &mut e,
-            );
-        }
-        // The streams: judged, reported while pending, and their period handed to the loop.
-        let t = now(s.epoch);
-        if let Some(line) = refusals.due(t, conn.stats(), false) {
-            tracing::warn!("{line}");
-            e.log.event(&line);
-        }
-        if last_status.is_none() {
-            if let Some(line) = heartbeat_wait.due(t, &endpoint, target.0, &conn.stats().refused) {
+    }
+    Ok(io.close())
+}
+
+/// Seconds, milliseconds and nanoseconds since `epoch` (our clock).
+fn secs(epoch: Instant) -> f64 {
+    epoch.elapsed().as_secs_f64()
+}
+
+fn boot_ms(epoch: Instant) -> u32 {
+    epoch.elapsed().as_millis() as u32
+}
+
+fn now_ns(epoch: Instant) -> i64 {
+    epoch.elapsed().as_nanos().min(i64::MAX as u128) as i64
+}
+
+/// The I/O task between events: the link, the channels, and what it remembers.
+struct IoTask {
+    s: IoSetup,
+    e: IoEnds,
+    conn: MavConnection,
+    endpoint: Endpoint,
+    /// The autopilot's ids, and ours.
+    target: (u8, u8),
+    us: (u8, u8),
+    signed_link: bool,
+    strangers: Strangers,
+    plausible: Plausible,
+    replies: ReplyBudget,
+    commander: Commander,
+    stats: IoStats,
+    /// Setpoints go out (until a hand-over).
+    streaming: bool,
+    report: CommandReport,
+    wrong_stack_reported: bool,
+    /// In lockstep, the state waiting for its burst's SYSTEM_TIME.
+    pending_state: Option<QuadState>,
+    /// The autopilot's newest HEARTBEAT status, republished every 50 ms with the streams'
+    /// verdict and period and the newest frame's time (its `t` stays the HEARTBEAT's).
+    last_status: Option<AutopilotStatus>,
+    next_period_publish: f64,
+    link_t: f64,
+    timesync: TimeSync,
+    heartbeat_wait: HeartbeatWait,
+    refusals: SigningRefusals,
+    clock_nudged: bool,
+    unsigned_told: bool,
+    /// REQUEST_DATA_STREAM fallbacks to send.
+    fallbacks: Vec<MavMessage>,
+}
+
+impl IoTask {
+    /// Open the link (telling `e.opened` whether it did), sign it if set up, lock onto the
+    /// autopilot.
+    async fn open(mut s: IoSetup, e: IoEnds) -> crate::Result<Self> {
+        use anyhow::Context;
+        let endpoint = s.link.endpoint().map_err(|err| anyhow::anyhow!("{err}"))?;
+        let conn = MavConnection::open(&endpoint, s.link.system_id, s.link.component_id)
+            .await
+            .with_context(|| format!("opening the autopilot link {endpoint}"));
+        let mut conn = match conn {
+            Ok(c) => {
+                let _ = e.opened.send(Ok(()));
+                c
+            }
+            Err(err) => {
+                let _ = e.opened.send(Err(format!("{err:#}")));
+                return Err(err);
+            }
+        };
+        let signed_link = s.signer.is_some();
+        match s.signer.take() {
+            Some(signer) => {
+                let line = format!(
+                    "link {endpoint} open, signed (key {}, link id {}): unsigned frames are refused",
+                    crate::link::signing::key_id(&signer.key().0),
+                    s.link.signing_link_id
+                );
                 tracing::info!("{line}");
                 e.log.event(&line);
+                conn.sign_with(signer);
+            }
+            None => e.log.event(&format!("link {endpoint} open")),
+        }
+        let target = (s.link.target_system, s.link.target_component);
+        conn.lock_onto(target.0, target.1);
+        Ok(Self {
+            us: (s.link.system_id, s.link.component_id),
+            target,
+            signed_link,
+            strangers: Strangers::default(),
+            plausible: Plausible::new(s.plausible.clone()),
+            replies: ReplyBudget::default(),
+            commander: Commander::new(s.link.command_timeout_s, s.link.command_retries + 1),
+            stats: IoStats {
+                latency_us: Vec::with_capacity(LATENCY_SAMPLES.min(1 << 16)),
+                ..Default::default()
+            },
+            streaming: true,
+            report: CommandReport::NONE,
+            wrong_stack_reported: false,
+            pending_state: None,
+            last_status: None,
+            next_period_publish: 0.0,
+            link_t: f64::NEG_INFINITY,
+            timesync: TimeSync::default(),
+            heartbeat_wait: HeartbeatWait::new(s.link.streams.report_s),
+            refusals: SigningRefusals::default(),
+            clock_nudged: false,
+            unsigned_told: false,
+            fallbacks: Vec::new(),
+            endpoint,
+            conn,
+            s,
+            e,
+        })
+    }
+
+    /// A frame from the link: commands addressed to us answered, anyone's but the
+    /// autopilot's counted and dropped, the autopilot's taken.
+    async fn on_frame(&mut self, f: Frame) -> AfterEvent {
+        let t = secs(self.s.epoch);
+        let stranger = self.conn.last_stranger();
+        let sender = (f.header.system_id as u8, f.header.component_id);
+        // A command addressed to us gets its COMMAND_ACK (the command protocol), from
+        // whoever it came, at a bounded rate: the daemon takes no commands on the link.
+        if let Some(ack) = answer_command(&f.msg, self.us, sender) {
+            if self.replies.allow(t) {
+                self.stats.commands_answered += 1;
+                let _ = match stranger {
+                    Some(addr) => self.conn.send_to(&ack, addr).await,
+                    None => self.conn.send(&ack).await,
+                };
+            }
+        }
+        // Only the autopilot (its system and component, and on UDP the address of its
+        // first HEARTBEAT) moves state, mode, armed, ACKs or where setpoints go.
+        if stranger.is_some() || sender != self.target {
+            self.stats.foreign_frames += 1;
+            if let Some(line) = self.strangers.note(&f, sender, stranger, self.target, t) {
+                tracing::warn!("{line}");
+                self.e.log.event(&line);
+            }
+            return AfterEvent::Skip;
+        }
+        self.link_t = t;
+        let from_target_system = f.header.system_id == self.target.0 as u32;
+        match &f.msg {
+            MavMessage::HEARTBEAT(hb) => self.on_heartbeat(&f, hb, t),
+            MavMessage::COMMAND_ACK(ack)
+                if addressed_to(ack.target_system, ack.target_component, self.us) =>
+            {
+                if let Some(o) = self.commander.on_ack(ack, t) {
+                    self.finished(&o);
+                }
+            }
+            MavMessage::TIMESYNC(ts) if from_target_system => {
+                self.on_timesync(ts, f.header.system_id as u8, f.header.component_id)
+                    .await
+            }
+            MavMessage::STATUSTEXT(st) => self.on_statustext(st, from_target_system, t),
+            MavMessage::SYSTEM_TIME(_) if self.s.publish_on_system_time => {
+                if let Some(st) = self.pending_state.take() {
+                    self.stats.state_samples += 1;
+                    self.e.state.publish(Some(st));
+                }
+            }
+            msg => return self.on_state_message(msg, from_target_system, t),
+        }
+        AfterEvent::Tend
+    }
+
+    /// The autopilot's HEARTBEAT: its status published, the streams asked for at the first.
+    fn on_heartbeat(&mut self, f: &Frame, hb: &HEARTBEAT_DATA, t: f64) {
+        if f.signed && !self.signed_link && !self.unsigned_told {
+            self.unsigned_told = true;
+            let line = "the autopilot signs its frames (MAVLink 2 signing is set up \
+                on it), and it refuses unsigned commands: set [link] signing_key to \
+                its key (docs/FLY.md, \"Signing\")";
+            tracing::warn!("{line}");
+            self.e.log.event(line);
+        }
+        let target = self.target;
+        match self
+            .s
+            .profile
+            .status(hb, t, f.header.system_id as u8, f.header.component_id)
+        {
+            Ok(mut st) if f.header.system_id == target.0 as u32 => {
+                for (cmd, label) in self.s.streams.on_heartbeat(t, target) {
+                    self.e.log.event(&format!(
+                        "asking for {label} at {:.0} Hz (MAV_CMD_SET_MESSAGE_INTERVAL, {:.0} us)",
+                        1e6 / cmd.param2.max(1.0) as f64,
+                        cmd.param2
+                    ));
+                    self.commander.submit(cmd, label);
+                }
+                st.streams = self.s.streams.readiness();
+                st.state_period_s = self.s.streams.state_period_s(t).unwrap_or(f64::NAN);
+                self.last_status = Some(st);
+                self.e.autopilot.publish(st);
+            }
+            Ok(_) => {}
+            Err(NotOurs::OtherStack(k)) if !self.wrong_stack_reported => {
+                self.wrong_stack_reported = true;
+                let msg = format!(
+                    "the autopilot on the link is {} but [link] autopilot = {}; not flying it",
+                    k.name(),
+                    self.s.profile.kind.name()
+                );
+                tracing::error!("{msg}");
+                self.e.log.event(&msg);
+            }
+            Err(_) => {}
+        }
+    }
+
+    /// TIMESYNC: the autopilot's request answered, or the answer to ours measured.
+    async fn on_timesync(&mut self, ts: &TIMESYNC_DATA, system: u8, component: u8) {
+        let epoch = self.s.epoch;
+        if ts.tc1 == 0 {
+            // The autopilot's request: answer with our clock, its ts1 echoed.
+            let answer = mavlink_map::timesync(now_ns(epoch), ts.ts1, system, component);
+            let _ = self.conn.send(&answer).await;
+            self.stats.timesync_answered += 1;
+        } else if let Some(line) = self.timesync.on_answer(ts.tc1, ts.ts1, now_ns(epoch)) {
+            self.stats.timesync_offset_ns = self.timesync.offset_ns;
+            self.stats.timesync_rtt_ns = self.timesync.rtt_ns;
+            tracing::info!("{line}");
+            self.e.log.event(&line);
+        }
+    }
+
+    /// STATUSTEXT: to the commander (a refusal's reason), the stream monitor and the log.
+    fn on_statustext(&mut self, st: &STATUSTEXT_DATA, from_target_system: bool, t: f64) {
+        let text = statustext_str(st);
+        self.commander.on_statustext(&text, st.severity, t);
+        if from_target_system {
+            self.s.streams.on_statustext(&text, t);
+        }
+        tracing::info!("autopilot says: {text}");
+        self.e
+            .log
+            .event(&format!("autopilot ({:?}): {text}", st.severity));
+    }
+
+    /// Any other message of the autopilot's: measured as a stream, and fed to the state
+    /// source; a plausible state is published (in lockstep, at its burst's SYSTEM_TIME).
+    fn on_state_message(
+        &mut self,
+        msg: &MavMessage,
+        from_target_system: bool,
+        t: f64,
+    ) -> AfterEvent {
+        if from_target_system {
+            if let MavMessage::SYS_STATUS(st) = msg {
+                self.s.streams.on_sys_status(st);
+            }
+            self.s.streams.on_message(msg, t);
+        }
+        let Some(mut st) = self.s.source.feed(Input::Mavlink(msg), t) else {
+            return AfterEvent::Tend;
+        };
+        st.t = t;
+        // Judged on the autopilot's own clock: a lockstep SITL's runs faster than the
+        // wall, a late datagram's sample is still its own.
+        let sample_t = streams::sample_time_s(msg).map_or(t, |(_, at)| at);
+        if !self
+            .plausible
+            .take(&QuadState { t: sample_t, ..st }, &self.e.log)
+        {
+            return AfterEvent::Skip;
+        }
+        if self.s.publish_on_system_time {
+            self.pending_state = Some(st);
+        } else {
+            self.stats.state_samples += 1;
+            self.e.state.publish(Some(st));
+        }
+        AfterEvent::Tend
+    }
+
+    /// A Vicon datagram: our object's pose fed to the state source, a plausible state
+    /// published and forwarded to the autopilot as configured.
+    async fn on_vicon(&mut self, datagram: &[u8]) -> AfterEvent {
+        let t = secs(self.s.epoch);
+        let Some((_, object, world)) = &self.s.vicon else {
+            return AfterEvent::Skip;
+        };
+        let packet = match vicon::decode(datagram) {
+            Ok(packet) => packet,
+            Err(err) => {
+                self.stats.mocap_bad += 1;
+                let bad = self.stats.mocap_bad;
+                if bad == 1 || bad % 100 == 0 {
+                    tracing::warn!("bad Vicon datagram ({bad} so far): {err}");
+                }
+                return AfterEvent::Tend;
+            }
+        };
+        let Some(o) = packet.find(object) else {
+            return AfterEvent::Skip;
+        };
+        let (p, q) = o.pose_enu_flu(*world);
+        let pose = MocapPose {
+            frame: packet.frame_number,
+            p,
+            q,
+        };
+        let Some(st) = self.s.source.feed(Input::Mocap(&pose), t) else {
+            return AfterEvent::Tend;
+        };
+        let sample_t = packet.frame_number as f64 / self.s.mocap_rate_hz;
+        if !self
+            .plausible
+            .take(&QuadState { t: sample_t, ..st }, &self.e.log)
+        {
+            return AfterEvent::Skip;
+        }
+        self.stats.state_samples += 1;
+        self.e.state.publish(Some(st));
+        if let Some(m) = forward(self.s.forward, &st, self.s.epoch) {
+            let _ = self.conn.send(&m).await;
+        }
+        AfterEvent::Tend
+    }
+
+    /// The control loop's setpoint: its wire values (computed once, by the pilot) sent as
+    /// SET_ATTITUDE_TARGET, unless handed over.
+    async fn on_setpoint(&mut self, sp: Setpoint) -> AfterEvent {
+        if !self.streaming {
+            return AfterEvent::Skip;
+        }
+        let epoch = self.s.epoch;
+        let (sys, comp) = self.target;
+        let msg =
+            mavlink_map::set_attitude_target(sp.thrust, sp.rates_frd, sys, comp, boot_ms(epoch));
+        if let Ok(true) = self.conn.send(&msg).await {
+            self.stats.setpoints_sent += 1;
+            if sp.state_t.is_finite() && self.stats.latency_us.len() < LATENCY_SAMPLES {
+                self.stats
+                    .latency_us
+                    .push(((secs(epoch) - sp.state_t) * 1e6) as f32);
+            }
+        }
+        AfterEvent::Tend
+    }
+
+    fn on_request(&mut self, r: Request) {
+        request(
+            r,
+            &self.s.profile,
+            self.target,
+            &mut self.commander,
+            &mut self.streaming,
+            &self.e.log,
+        );
+    }
+
+    /// Our 1 Hz HEARTBEAT (and a signed one to a sender whose signing clock is behind), and
+    /// our TIMESYNC request.
+    async fn on_heartbeat_tick(&mut self) {
+        let _ = self.conn.send(&mavlink_map::onboard_heartbeat()).await;
+        // A signed sender whose clock is behind ours: one signed HEARTBEAT moves it on.
+        if let Some(addr) = self.conn.clock_behind() {
+            if self
+                .conn
+                .send_to(&mavlink_map::onboard_heartbeat(), addr)
+                .await
+                .is_ok()
+            {
+                let line = format!(
+                    "link signing: {addr} signs with this key but its timestamps are more \
+                     than a minute behind ours (an autopilot whose signing clock restarted \
+                     from its stored key); sent it a signed HEARTBEAT to move its clock on"
+                );
+                if !self.clock_nudged {
+                    tracing::info!("{line}");
+                    self.e.log.event(&line);
+                }
+                self.clock_nudged = true;
+            }
+        }
+        // Our own TIMESYNC request, at the heartbeat rate: the round trip gives the
+        // offset between the autopilot's clock and ours, so the logs line up.
+        let ts1 = now_ns(self.s.epoch);
+        self.timesync.sent(ts1);
+        let (sys, comp) = self.target;
+        let _ = self
+            .conn
+            .send(&mavlink_map::timesync(0, ts1, sys, comp))
+            .await;
+    }
+
+    /// After an event: commands due for a (re)send or timed out, then the streams.
+    async fn tend(&mut self) {
+        let (cmd, outcome) = self.commander.poll(secs(self.s.epoch));
+        if let Some(c) = cmd {
+            let _ = self.conn.send(&MavMessage::COMMAND_LONG(c)).await;
+        }
+        for m in self.fallbacks.drain(..) {
+            let _ = self.conn.send(&m).await;
+        }
+        if let Some(o) = outcome {
+            self.finished(&o);
+        }
+        self.tend_streams();
+    }
+
+    /// The streams: judged, reported while pending, and their period handed to the loop;
+    /// signing refusals and the wait for the first HEARTBEAT said.
+    fn tend_streams(&mut self) {
+        let t = secs(self.s.epoch);
+        if let Some(line) = self.refusals.due(t, self.conn.stats(), false) {
+            tracing::warn!("{line}");
+            self.e.log.event(&line);
+        }
+        if self.last_status.is_none() {
+            let refused = &self.conn.stats().refused;
+            if let Some(line) = self
+                .heartbeat_wait
+                .due(t, &self.endpoint, self.target.0, refused)
+            {
+                tracing::info!("{line}");
+                self.e.log.event(&line);
             }
         }
         let mut changed = false;
-        if let Some((r, lines)) = s.streams.update(t) {
+        if let Some((r, lines)) = self.s.streams.update(t) {
             for l in &lines {
                 match r {
                     Readiness::Short => tracing::error!("{l}"),
                     _ => tracing::info!("{l}"),
                 }
-                e.log.event(l);
+                self.e.log.event(l);
             }
             changed = true;
         }
-        if let Some(line) = s.streams.progress(t) {
+        if let Some(line) = self.s.streams.progress(t) {
             tracing::info!("{line}");
-            e.log.event(&line);
+            self.e.log.event(&line);
         }
-        if let Some(st) = &mut last_status {
-            if changed || t >= next_period_publish {
-                next_period_publish = t + 0.05;
-                st.link_t = link_t;
-                st.streams = s.streams.readiness();
-                st.state_period_s = s.streams.state_period_s(t).unwrap_or(f64::NAN);
-                e.autopilot.publish(*st);
+        if let Some(st) = &mut self.last_status {
+            if changed || t >= self.next_period_publish {
+                self.next_period_publish = t + 0.05;
+                st.link_t = self.link_t;
+                st.streams = self.s.streams.readiness();
+                st.state_period_s = self.s.streams.state_period_s(t).unwrap_or(f64::NAN);
+                self.e.autopilot.publish(*st);
             }
         }
     }
-    // What the rate limits held back, said once at the end.
-    if let Some(line) = strangers.line(now(s.epoch), true) {
-        tracing::warn!("{line}");
-        e.log.event(&line);
+
+    /// A finished command: the handshake's go to the control loop, the stream requests' to
+    /// the monitor (whose fallback requests are queued on `fallbacks` to send).
+    fn finished(&mut self, o: &Outcome) {
+        finished(
+            o,
+            &mut self.report,
+            &mut self.s.streams,
+            self.target,
+            &mut self.fallbacks,
+            &mut self.e,
+        );
     }
-    if let Some(line) = refusals.due(now(s.epoch), conn.stats(), true) {
-        tracing::warn!("{line}");
-        e.log.event(&line);
+
+    /// What the rate limits held back, said once at the end; the link's counts.
+    fn close(mut self) -> IoStats {
+        if let Some(line) = self.strangers.line(secs(self.s.epoch), true) {
+            tracing::warn!("{line}");
+            self.e.log.event(&line);
+        }
+        if let Some(line) = self
+            .refusals
+            .due(secs(self.s.epoch), self.conn.stats(), true)
+        {
+            tracing::warn!("{line}");
+            self.e.log.event(&line);
+        }
+        self.stats.link_bad_frames = self.conn.stats().bad_frames;
+        self.stats.refused_signing = self.conn.stats().refused;
+        self.stats.implausible_states = self.plausible.check.refused;
+        self.stats
     }
-    stats.link_bad_frames = conn.stats().bad_frames;
-    stats.refused_signing = conn.stats().refused;
-    stats.implausible_states = plausible.check.refused;
-    Ok(stats)
 }
 
 async fn recv_vicon(
@@ -487,8 +678,11 @@ fn finished(
     }
     e.log.event(&text);
     report.seq += 1;
-    report.label = o.label();
-    report.accepted = matches!(o, Outcome::Accepted { .. });
+    report.command = AutopilotCommand::from_label(o.label());
+    report.outcome = match o {
+        Outcome::Accepted { .. } => AckOutcome::Accepted,
+        Outcome::Refused { .. } | Outcome::TimedOut { .. } => AckOutcome::Refused,
+    };
     e.report.publish(*report);
 }
 
@@ -500,12 +694,13 @@ fn request(
     streaming: &mut bool,
     log: &LogSender,
 ) {
+    let label = r.command().label();
     match r {
-        Request::SetMode(m, label) => commander.submit(profile.set_mode(m, target), label),
-        Request::Arm => commander.submit(profile.arm(true, false, target), "arm"),
-        Request::Disarm => commander.submit(profile.arm(false, false, target), "disarm"),
+        Request::Offboard(m) => commander.submit(profile.set_mode(m, target), label),
+        Request::Arm => commander.submit(profile.arm(true, false, target), label),
+        Request::Disarm => commander.submit(profile.arm(false, false, target), label),
         Request::ForceDisarm => {
-            let dropped = commander.preempt(profile.arm(false, true, target), "kill");
+            let dropped = commander.preempt(profile.arm(false, true, target), label);
             if !dropped.is_empty() {
                 log.event(&format!("kill preempts pending commands {dropped:?}"));
             }
@@ -515,7 +710,7 @@ fn request(
             match profile.handover_mode() {
                 Some(m) => {
                     log.event(&format!("setpoints stopped; requesting {}", m.name()));
-                    commander.preempt(profile.set_mode(m, target), "handover");
+                    commander.preempt(profile.set_mode(m, target), label);
                 }
                 None => log
                     .event("setpoints stopped; the autopilot's offboard-loss failsafe takes over"),
