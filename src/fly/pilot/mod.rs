@@ -326,21 +326,11 @@ impl Pilot {
             self.advance_phase(&s, t, log);
         }
         let obs_len = self.observe(&s);
-        let (action, controller) = match self.fly_task(&s, t, obs_len, &mut evidence, log) {
-            Some(action) => (action, self.task_controller_name()),
-            None => match self.fly_classical(&s, t, &mut out, log) {
-                Some(action) => (action, "classical"),
-                None => return self.after_flight(&now, inp, out, log),
-            },
+        let Some((action, controller)) = self.act(&s, t, obs_len, &mut evidence, &mut out, log)
+        else {
+            return self.after_flight(&now, inp, out, log);
         };
         let controller_us = ctrl_start.elapsed().as_secs_f64() * 1e6;
-        // Belt and braces: the classical controller never does this, but nothing non-finite
-        // may reach the wire.
-        let action = if action.iter().all(|x| x.is_finite()) {
-            action
-        } else {
-            self.s.fallback.hover_action()
-        };
         self.estimate_hover(&s, now.state_t, now.fresh, t, log);
         let cmd = self.s.map.command(&action);
         let sp = setpoint(cmd, &self.s.curve, t, now.state_t);
@@ -594,6 +584,31 @@ impl Pilot {
     fn observe(&mut self, s: &QuadState) -> usize {
         self.tasks.observe(s, &self.a_prev, &mut self.obs);
         tasks::obs_len(self.tasks.kind())
+    }
+
+    /// This tick's action and the controller that chose it: the task controller's when the
+    /// task flies, else the classical controller's (`None`: the vehicle is no longer ours to
+    /// fly). Nothing non-finite comes out.
+    fn act(
+        &mut self,
+        s: &QuadState,
+        t: f64,
+        obs_len: usize,
+        evidence: &mut Evidence,
+        out: &mut Outputs,
+        log: &mut TickSender,
+    ) -> Option<([f32; 4], &'static str)> {
+        let (action, controller) = match self.fly_task(s, t, obs_len, evidence, log) {
+            Some(action) => (action, self.task_controller_name()),
+            None => (self.fly_classical(s, t, out, log)?, "classical"),
+        };
+        // Belt and braces: the classical controller never does this, but nothing non-finite
+        // may reach the wire.
+        if action.iter().all(|x| x.is_finite()) {
+            Some((action, controller))
+        } else {
+            Some((self.s.fallback.hover_action(), controller))
+        }
     }
 
     /// The task controller's action, when the task flies this tick (nominal authority, the
