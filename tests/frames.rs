@@ -1,6 +1,6 @@
-//! Hand-worked frame conversions (SPEC 2): a pitch-up, a yaw of 90 degrees, a climb, a roll,
-//! accelerometer readings, Vicon Euler XYZ, and property checks that a converted attitude moves
-//! every body vector to the same physical direction.
+//! Hand-worked frame conversions (docs/DESIGN.md §4): a pitch-up, a yaw of 90 degrees, a climb, a
+//! roll, accelerometer readings, Vicon Euler XYZ, and property checks that a converted attitude
+//! moves every body vector to the same physical direction.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use quadpilot::frames::*;

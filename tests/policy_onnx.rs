@@ -1,6 +1,6 @@
-//! The policy file end to end (SPEC 7, issue 4): export every architecture, run it through
-//! tract with the production loader, compare with the reference forward pass, hand the files to
-//! onnx's checker and onnxruntime, and refuse every kind of bad or mismatched file with a
+//! The policy file end to end (docs/DESIGN.md §10, issue 4): export every architecture, run it
+//! through tract with the production loader, compare with the reference forward pass, hand the
+//! files to onnx's checker and onnxruntime, and refuse every kind of bad or mismatched file with a
 //! message that names the problem.
 
 #[path = "common/checker.rs"]

@@ -1,4 +1,4 @@
-//! Evaluation with the paper's metrics (SPEC section 6): `quadpilot eval`.
+//! Evaluation with the paper's metrics (docs/DESIGN.md §9): `quadpilot eval`.
 //!
 //! - [`protocol`]: the episodes and the metrics (one code path with training: `TaskEnv`).
 //! - [`report`]: the table and the JSON lines.

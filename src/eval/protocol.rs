@@ -1,8 +1,8 @@
-//! The paper's evaluation protocol (SPEC 6) in simulation, for any [`Controller`]: episodes of
-//! a learned task through [`TaskEnv`] (the code path training uses) on the single-vehicle
-//! simulator, with the configured sensor model between the true state and the controller, and
-//! the metrics computed on the true state. Plus the classical controller's two scenarios,
-//! hover and land.
+//! The paper's evaluation protocol (docs/DESIGN.md §9) in simulation, for any [`Controller`]:
+//! episodes of a learned task through [`TaskEnv`] (the code path training uses) on the
+//! single-vehicle simulator, with the configured sensor model between the true state and the
+//! controller, and the metrics computed on the true state. Plus the classical controller's two
+//! scenarios, hover and land.
 //!
 //! Metrics:
 //! - racing: success rate = episodes that complete a lap without a crash; mean gate error =

@@ -1,5 +1,5 @@
-//! The metrics table for people and the JSON lines for scripts (SPEC 1: one object per task
-//! with `task`, `episodes`, `success_rate`, `mean_gate_error_m`, `lap_time_s`, `t_half_s`,
+//! The metrics table for people and the JSON lines for scripts (docs/DESIGN.md §2: one object per
+//! task with `task`, `episodes`, `success_rate`, `mean_gate_error_m`, `lap_time_s`, `t_half_s`,
 //! `t_full_s`, `velocity_error_mps` as apply; a metric that applies but has no value, such as
 //! the lap time when no lap was completed, is `null`).
 

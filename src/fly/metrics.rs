@@ -1,13 +1,14 @@
-//! The task's figures for one real (or SITL) flight, in the paper's terms (SPEC 6), accumulated
-//! tick by tick while the task runs and printed when the flight ends: racing gate passes, mean
-//! gate error and lap time; stabilize t_half and t_full from the speed at hand-over; track e_v,
-//! the mean velocity error. Storage is reserved up front, so accumulating never allocates.
+//! The task's figures for one real (or SITL) flight, in the paper's terms (docs/DESIGN.md §9),
+//! accumulated tick by tick while the task runs and printed when the flight ends: racing gate
+//! passes, mean gate error and lap time; stabilize t_half and t_full from the speed at hand-over;
+//! track e_v, the mean velocity error. Storage is reserved up front, so accumulating never
+//! allocates.
 
 use crate::tasks::TaskKind;
 use nalgebra::Vector3;
 use std::fmt::Write as _;
 
-/// Speed below which a stabilize flight counts as recovered (SPEC 6: t_full).
+/// Speed below which a stabilize flight counts as recovered (docs/DESIGN.md §9: t_full).
 pub const STABILIZED_SPEED_MPS: f64 = 0.5;
 
 /// Gate passes kept (beyond this only the counts grow).
@@ -112,7 +113,7 @@ impl FlightMetrics {
         (self.velocity_samples > 0).then(|| self.velocity_error_sum / self.velocity_samples as f64)
     }
 
-    /// One JSON object, keys as `quadpilot eval --format json` names them (SPEC 1).
+    /// One JSON object, keys as `quadpilot eval --format json` names them (docs/DESIGN.md §2).
     pub fn to_json(&self) -> String {
         let num = |x: Option<f64>| match x {
             Some(v) if v.is_finite() => format!("{v:.4}"),

@@ -1,4 +1,4 @@
-//! The Vicon Tracker UDP Object Stream (SPEC 9), encode and decode, no I/O.
+//! The Vicon Tracker UDP Object Stream (docs/DESIGN.md §12), encode and decode, no I/O.
 //!
 //! Little-endian: `u32 frame number, u8 items in block`, then per item `u8 item id (0 = object),
 //! u16 item data size, char[24] name, f64 x, y, z (mm), f64 rx, ry, rz (rad, Euler XYZ)`.

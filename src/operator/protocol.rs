@@ -19,7 +19,7 @@ pub const COMMANDS: [&str; 10] = [
     "task", "race", "vel", "height", "hover", "land", "kill", "resume", "status", "watch",
 ];
 
-/// Values of `task`'s `task` field (`tracking` is the spec's spelling of `track`).
+/// Values of `task`'s `task` field (`tracking` is accepted for `track`, docs/DESIGN.md §2).
 pub const TASK_VALUES: [&str; 6] = ["racing", "stabilize", "track", "tracking", "hover", "land"];
 
 /// Fields every request may carry.

@@ -55,7 +55,7 @@ impl VehicleParams {
         self.mass * self.gravity
     }
 
-    /// The paper's vehicle (SPEC section 2) with the default model switches; the same numbers
+    /// The paper's vehicle (docs/DESIGN.md §3) with the default model switches; the same numbers
     /// as `config/quadrotor.toml`, used by tests that must not depend on a file.
     pub fn paper() -> Self {
         Self {

@@ -8,7 +8,7 @@
 //! tensor, and never blocks or panics. tract itself allocates each operator's output on every
 //! run (108 small heap allocations per call for the paper's `mtrl` network, the same count every
 //! call, nothing retained; measured in `tests/policy_onnx.rs`). Avoiding them would mean another
-//! inference engine; the SPEC names tract.
+//! inference engine; docs/DESIGN.md §10 names tract.
 
 use super::error::{PolicyFileError, Problem};
 use super::metadata::{Expectations, PolicyMetadata, INPUT_NAME, OUTPUT_NAME};

@@ -102,7 +102,7 @@ pub struct TaskLayout {
     pub fields: Vec<ObsField>,
 }
 
-/// The shared observation as this build's `tasks::observe` writes it (SPEC 3).
+/// The shared observation as this build's `tasks::observe` writes it (docs/DESIGN.md §5).
 pub fn shared_layout() -> Vec<ObsField> {
     vec![
         ObsField::new("p", 3),
@@ -113,7 +113,7 @@ pub fn shared_layout() -> Vec<ObsField> {
     ]
 }
 
-/// The task observation of `task` as this build's `tasks::observe` writes it (SPEC 3).
+/// The task observation of `task` as this build's `tasks::observe` writes it (docs/DESIGN.md §5).
 pub fn task_layout(task: TaskKind) -> TaskLayout {
     let fields = match task {
         TaskKind::Racing => vec![ObsField::new("dp1", 12), ObsField::new("dp2", 12)],

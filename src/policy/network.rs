@@ -4,8 +4,8 @@
 //! Input row (the policy input, [`INPUT_WIDTH`] wide): `[shared obs | task obs, zero padded to
 //! MAX_TASK_OBS | task one-hot (N_TASKS)]`, laid out by `tasks::observation_layout` (the one
 //! owner of those widths; re-exported here for the network's users). The one-hot both identifies the task
-//! (SPEC 3) and routes: every task-specific branch is evaluated and the branch outputs are summed
-//! weighted by the one-hot, which selects exactly the active task's branch.
+//! (docs/DESIGN.md §5) and routes: every task-specific branch is evaluated and the branch outputs
+//! are summed weighted by the one-hot, which selects exactly the active task's branch.
 //!
 //! Normalisation: the shared part has one normaliser (statistics over all tasks), each task's
 //! part its own; `x_norm = clamp((x - mean) * inv_std, -clip, clip)`.
@@ -97,7 +97,8 @@ impl Normalizer {
     }
 }
 
-/// The four architectures of SPEC 5. Branch vectors are indexed like [`ActorNetwork::tasks`].
+/// The four architectures of docs/DESIGN.md §8. Branch vectors are indexed like
+/// [`ActorNetwork::tasks`].
 #[derive(Debug, Clone, PartialEq)]
 pub enum ActorArch {
     /// The paper's: shared encoder on the shared obs; task encoder k on
@@ -199,12 +200,12 @@ impl ActorNetwork {
     }
 }
 
-/// The architecture names of SPEC 5, as `--arch` and the policy file spell them.
+/// The architecture names of docs/DESIGN.md §8, as `--arch` and the policy file spell them.
 pub const ARCH_NAMES: [&str; 4] = ["mtrl", "actor", "separate", "single"];
 
 impl ActorNetwork {
-    /// A network with SPEC 5's layer sizes, seeded random weights and random (non-trivial)
-    /// normalisers, for export round trips, tests and benches; never a policy to fly.
+    /// A network with docs/DESIGN.md §8's layer sizes, seeded random weights and random
+    /// (non-trivial) normalisers, for export round trips, tests and benches; never a policy to fly.
     /// Hidden layers are tanh, embeddings (encoder outputs) identity, the action layer tanh, so
     /// both activations reach the exporter. Unknown `arch` names are an error listing the four.
     pub fn random(arch: &str, seed: u64) -> crate::Result<Self> {

@@ -48,7 +48,8 @@ pub struct RacingConfig {
     pub gate_pass: f64,
     pub crash: f64,
     /// Training only: the share of episodes that start on the track, in front of a random
-    /// gate, instead of in the start box (evaluation always starts in the box, SPEC 4).
+    /// gate, instead of in the start box (evaluation always starts in the box, docs/DESIGN.md
+    /// §7.2).
     pub track_start_share: f64,
     /// Those starts lie this far in front of the gate, m (uniform in the range), moving
     /// through it at up to `track_start_speed_mps`.

@@ -1,5 +1,5 @@
-//! The curricula of SPEC 4 as pure functions of the total number of training samples (every
-//! environment step of every task counts one): stabilize's initial-speed limits grow by a
+//! The curricula of docs/DESIGN.md §7 as pure functions of the total number of training samples
+//! (every environment step of every task counts one): stabilize's initial-speed limits grow by a
 //! factor, track's reference-speed limits by a fixed step, every `every_samples`, each capped
 //! at its maximum. Evaluation does not use them: it always draws from the maxima.
 

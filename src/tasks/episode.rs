@@ -29,7 +29,8 @@ use std::sync::Arc;
 pub enum Protocol {
     /// Curriculum-limited starts; racing continues lap after lap until the time is up.
     Training,
-    /// The paper's evaluation protocol (SPEC 6): the full ranges; racing ends after one lap.
+    /// The paper's evaluation protocol (docs/DESIGN.md §9): the full ranges; racing ends after one
+    /// lap.
     Evaluation,
 }
 

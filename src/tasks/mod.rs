@@ -37,7 +37,8 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
-/// A learned task of the multi-task policy (SPEC 3-4). One-hot order is [`TaskKind::LEARNED`].
+/// A learned task of the multi-task policy (docs/DESIGN.md §5, §7). One-hot order is
+/// [`TaskKind::LEARNED`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TaskKind {
@@ -51,7 +52,7 @@ impl TaskKind {
     pub const LEARNED: [TaskKind; N_TASKS] =
         [TaskKind::Racing, TaskKind::Stabilize, TaskKind::Track];
 
-    /// Width of the task-specific observation (SPEC 3).
+    /// Width of the task-specific observation (docs/DESIGN.md §5).
     pub const fn obs_dim(self) -> usize {
         match self {
             TaskKind::Racing => observation_layout::RACING_OBS,
@@ -156,7 +157,7 @@ fn put3(out: &mut [f32], at: usize, v: &Vector3<f64>) {
 }
 
 /// Write the observation of `state` for the task in `ctx` into `out[..obs_len(kind)]`
-/// (SPEC 3, f32, world ENU / body FLU):
+/// (docs/DESIGN.md §5, f32, world ENU / body FLU):
 ///
 /// | index | value |
 /// |---|---|

@@ -4,14 +4,15 @@
 //! [`super::observe`] writes the observation; the policy, training and the exporter read these
 //! widths from here (`policy::network` re-exports them for its users).
 
-/// Width of the shared observation (SPEC 3): p, the first two columns of R_WB, v, omega_B,
-/// a_prev.
+/// Width of the shared observation (docs/DESIGN.md §5): p, the first two columns of R_WB, v,
+/// omega_B, a_prev.
 pub const SHARED_OBS: usize = 19;
-/// Width of racing's own observation (SPEC 3): the next gate's corners and the one after's.
+/// Width of racing's own observation (docs/DESIGN.md §5): the next gate's corners and the one
+/// after's.
 pub const RACING_OBS: usize = 24;
-/// Width of stabilize's own observation (SPEC 3): p_ddot_W and z_d.
+/// Width of stabilize's own observation (docs/DESIGN.md §5): p_ddot_W and z_d.
 pub const STABILIZE_OBS: usize = 4;
-/// Width of track's own observation (SPEC 3): v_d and p_ddot_W.
+/// Width of track's own observation (docs/DESIGN.md §5): v_d and p_ddot_W.
 pub const TRACK_OBS: usize = 6;
 /// Longest task observation (racing's).
 pub const MAX_TASK_OBS: usize = RACING_OBS;

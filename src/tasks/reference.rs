@@ -1,4 +1,5 @@
-//! Velocity references of the track task: a random walk in acceleration space (SPEC 4).
+//! Velocity references of the track task: a random walk in acceleration space (docs/DESIGN.md
+//! §7.4).
 //!
 //! Each axis's acceleration takes Gaussian increments of `walk * sqrt(dt)` per step (a Wiener
 //! process, so the statistics do not depend on the control rate), clamped to the acceleration

@@ -1,5 +1,5 @@
-//! The reward terms of the three tasks (SPEC 4, the paper's Table "reward parameters"), one
-//! function per task returning every term separately so each can be tested and logged. The
+//! The reward terms of the three tasks (docs/DESIGN.md §7, the paper's Table "reward parameters"),
+//! one function per task returning every term separately so each can be tested and logged. The
 //! coefficients come from `tasks.toml`; norms are Euclidean; actions are in policy space.
 
 use super::config::{RacingConfig, StabilizeConfig, TrackTaskConfig};

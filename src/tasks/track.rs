@@ -13,7 +13,8 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// One gate as written in a track file (SPEC 4 table: x, y, z, yaw in degrees, world ENU).
+/// One gate as written in a track file (docs/DESIGN.md §7.2 table: x, y, z, yaw in degrees, world
+/// ENU).
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct GateSpec {

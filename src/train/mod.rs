@@ -6,8 +6,8 @@
 //!   objective of one sample with its gradient (used by [`ppo`] and [`engine`] alike).
 //! - [`engine`]: the CPU engine that runs the networks for the rollout and computes minibatch
 //!   gradients on a fixed number of threads ([`engine::Learner`]).
-//! - [`net`]: the four architectures of SPEC 5 as trainable modules, and their export to the
-//!   deployable `policy::network::ActorNetwork`.
+//! - [`net`]: the four architectures of docs/DESIGN.md §8 as trainable modules, and their export to
+//!   the deployable `policy::network::ActorNetwork`.
 //! - [`dense`], [`matmul`], [`activation`]: dense layers with manual backward, the matrix
 //!   products (`gemm`), and the vectorised elementwise kernels (tanh).
 //! - [`gaussian`]: the policy's action distribution. [`normalize`]: observation and reward

@@ -1,8 +1,8 @@
-//! The paper's networks as trainable modules: the actor path of each architecture of SPEC 5,
-//! one critic per task, the per-task log-std, and the conversion to the deployable
+//! The paper's networks as trainable modules: the actor path of each architecture of docs/DESIGN.md
+//! §8, one critic per task, the per-task log-std, and the conversion to the deployable
 //! `policy::network::ActorNetwork`.
 //!
-//! Widths (SPEC 5, paper section Training Configurations):
+//! Widths (docs/DESIGN.md §8, paper section Training Configurations):
 //! - `mtrl`: shared encoder 19->128->128->32; task encoder k on `[shared emb 32 | task obs k]`
 //!   ->128->128->32; shared actor on `[shared emb | task emb]` 64->256->256->4 (tanh out).
 //! - `actor`: encoder k on `[shared obs 19 | task obs k]` ->128->128->64; the shared actor on
@@ -47,7 +47,7 @@ pub const ENCODER_HIDDEN: usize = 128;
 /// Hidden width of the actor and of the critics.
 pub const HEAD_HIDDEN: usize = 256;
 
-/// The architectures of SPEC 5.
+/// The architectures of docs/DESIGN.md §8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Arch {

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Test-side check of quadpilot policy files with the reference ONNX tooling.
 
-Why: SPEC 7 requires that a policy file passes onnx's own checker and that onnxruntime computes
-the same actions as tract. tests/policy_onnx.rs exports files, runs them through tract, and hands
-them here with the rows and tract's actions.
+Why: docs/DESIGN.md §10 requires that a policy file passes onnx's own checker and that onnxruntime
+computes the same actions as tract. tests/policy_onnx.rs exports files, runs them through tract, and
+hands them here with the rows and tract's actions.
 
 Usage: check_onnx.py MODEL.onnx CASES.json [MODEL.onnx CASES.json ...]
 CASES.json: {"rows": [[46 floats], ...], "expected": [[4 floats], ...], "tolerance": 1e-5}

@@ -28,7 +28,7 @@ use mavlink::dialects::common::{MavCmd, MavFrame};
 use modes::AutopilotKind;
 use std::fmt;
 
-/// Component id of an onboard computer (SPEC 8).
+/// Component id of an onboard computer (docs/DESIGN.md §11).
 pub const COMP_ID_ONBOARD_COMPUTER: u8 = 191;
 /// Component id of the autopilot.
 pub const COMP_ID_AUTOPILOT: u8 = 1;

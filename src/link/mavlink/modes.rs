@@ -331,7 +331,7 @@ pub fn heartbeat(mode: FlightMode, armed: bool, system_status: MavState) -> MavM
     })
 }
 
-/// The daemon's HEARTBEAT as an onboard controller (SPEC 8).
+/// The daemon's HEARTBEAT as an onboard controller (docs/DESIGN.md §11).
 pub fn onboard_heartbeat() -> MavMessage {
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
         custom_mode: 0,

@@ -23,7 +23,7 @@ pub struct AttitudeTarget {
 }
 
 impl AttitudeTarget {
-    /// The setpoint SPEC 8 prescribes: rates and thrust, attitude ignored.
+    /// The setpoint docs/DESIGN.md §11 prescribes: rates and thrust, attitude ignored.
     pub fn is_rates_and_thrust(&self) -> bool {
         self.attitude.is_none() && self.throttle.is_some()
     }
