@@ -7,9 +7,9 @@ mod fly_rig;
 
 use fly_rig::*;
 use quadpilot::fly::{self, Daemon};
-use quadpilot::operator::command::{Command, Status};
+use quadpilot::operator::command::Command;
 use quadpilot::tasks::TaskKind;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 fn start(f: &Flight) -> Daemon {
     let args = fly::Args {
@@ -18,20 +18,6 @@ fn start(f: &Flight) -> Daemon {
     };
     let loaded = quadpilot::program::load_fly(&args).expect("config");
     fly::start(loaded, f.log_path()).expect("daemon starts")
-}
-
-/// Poll the daemon's status until `ok` holds (or fail after `limit`).
-fn wait_for(d: &mut Daemon, what: &str, limit: Duration, ok: impl Fn(&Status) -> bool) -> Status {
-    let end = Instant::now() + limit;
-    loop {
-        let s = d.status();
-        if ok(&s) {
-            return s;
-        }
-        assert!(!s.done, "the flight ended while waiting for {what}: {s:?}");
-        assert!(Instant::now() < end, "timed out waiting for {what}: {s:?}");
-        std::thread::sleep(Duration::from_micros(500));
-    }
 }
 
 fn flight(test: &str) -> Flight {

@@ -1,7 +1,9 @@
 //! The house rules of ARCHITECTURE.md, checked on the source itself: the layering of the
-//! top-level modules, no cycles between modules, no I/O in physics and tasks, no function over
-//! 100 lines outside tests (but the ones ARCHITECTURE.md names, with why), and every file
-//! opening with the comment that says what it is for.
+//! top-level modules, no cycles between modules, no I/O in physics and tasks, no MAVLink
+//! message built and no axis flipped in the daemon outside the mapping and `frames.rs`, no
+//! panicking shortcut on the flight path, no function over 100 lines outside tests (but the ones
+//! ARCHITECTURE.md names, with why), and every file opening with the comment that says what it
+//! is for.
 //!
 //! The source is read as text by a small lexer: comments and the insides of string and char
 //! literals are blanked (so a `crate::` in a doc link or a `{` in a string counts for nothing),
@@ -201,6 +203,27 @@ fn is_char_literal(c: &[char], i: usize) -> bool {
     }
 }
 
+/// From `from`, where the item there ends: at its `;` when one comes before any `{` (false: no
+/// body), else at the `}` that closes the first `{` (true); the text's last index if it ends
+/// first.
+fn item_end(c: &[char], from: usize) -> (usize, bool) {
+    let mut depth = 0usize;
+    for (k, &ch) in c.iter().enumerate().skip(from) {
+        match ch {
+            ';' if depth == 0 => return (k, false),
+            '{' => depth += 1,
+            '}' if depth > 0 => {
+                depth -= 1;
+                if depth == 0 {
+                    return (k, true);
+                }
+            }
+            _ => {}
+        }
+    }
+    (c.len().saturating_sub(1), depth > 0)
+}
+
 /// Cut every item under `#[cfg(test)]` (to its `;` or its closing brace), keeping newlines.
 fn cut_test_items(src: &str) -> String {
     let mut s: Vec<char> = src.chars().collect();
@@ -211,22 +234,7 @@ fn cut_test_items(src: &str) -> String {
             i += 1;
             continue;
         }
-        let mut j = i + pat.len();
-        let mut depth = 0usize;
-        while j < s.len() {
-            match s[j] {
-                ';' if depth == 0 => break,
-                '{' => depth += 1,
-                '}' => {
-                    depth -= 1;
-                    if depth == 0 {
-                        break;
-                    }
-                }
-                _ => {}
-            }
-            j += 1;
-        }
+        let (j, _) = item_end(&s, i + pat.len());
         let end = (j + 1).min(s.len());
         for ch in &mut s[i..end] {
             if *ch != '\n' {
@@ -519,29 +527,10 @@ fn functions(s: &Source) -> Vec<(String, usize, usize)> {
             continue;
         }
         let name: String = c[name_start..j].iter().collect();
-        // the body: the first `{` before a `;` (a declaration without a body has none)
-        let mut k = j;
-        while k < c.len() && c[k] != '{' && c[k] != ';' {
-            k += 1;
-        }
-        if k >= c.len() || c[k] == ';' {
+        let (end, has_body) = item_end(&c, j);
+        if !has_body {
             i = j;
             continue;
-        }
-        let mut depth = 0;
-        let mut end = k;
-        while end < c.len() {
-            match c[end] {
-                '{' => depth += 1,
-                '}' => {
-                    depth -= 1;
-                    if depth == 0 {
-                        break;
-                    }
-                }
-                _ => {}
-            }
-            end += 1;
         }
         let first = line_of[i];
         let last = line_of[end.min(c.len() - 1)];
@@ -549,6 +538,127 @@ fn functions(s: &Source) -> Vec<(String, usize, usize)> {
         i = j;
     }
     out
+}
+
+/// Every line of the program in the sources under `prefix` (a module path), with its file and
+/// number.
+fn program_lines(prefixes: &[&[&str]]) -> Vec<(String, usize, String)> {
+    let mut out = Vec::new();
+    for s in sources() {
+        let inside = prefixes.iter().any(|p| {
+            p.iter()
+                .enumerate()
+                .all(|(i, seg)| s.module.get(i).map(String::as_str) == Some(*seg))
+        });
+        if !inside {
+            continue;
+        }
+        for (n, line) in s.program.lines().enumerate() {
+            out.push((format!("src/{}", s.path.display()), n + 1, line.to_string()));
+        }
+    }
+    out
+}
+
+#[test]
+fn the_daemon_builds_no_mavlink_message_itself() {
+    // A message is built by a struct literal of the `mavlink` crate's `X_DATA` type; in `fly`
+    // only the mapping (`link/mavlink/`) may write one. A return type `-> X_DATA {` is not one.
+    let mut problems = Vec::new();
+    for (file, n, line) in program_lines(&[&["fly"]]) {
+        let mut rest = line.as_str();
+        while let Some(at) = rest.find("_DATA") {
+            let after = rest[at + 5..].trim_start();
+            let before = rest[..at].trim_end_matches(|c: char| {
+                c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_'
+            });
+            if after.starts_with('{') && !before.trim_end().ends_with("->") {
+                problems.push(format!("{file}:{n}: {}", line.trim()));
+            }
+            rest = &rest[at + 5..];
+        }
+    }
+    assert!(
+        problems.is_empty(),
+        "MAVLink messages built outside link/mavlink/:\n{}",
+        problems.join("\n")
+    );
+}
+
+#[test]
+fn no_axis_is_flipped_outside_frames() {
+    // ENU/FLU <-> NED/FRD negates y and z: a unary minus on a `.y`, `.z`, `[1]` or `[2]` in the
+    // daemon or the MAVLink mapping would be a conversion written outside src/frames.rs.
+    let mut problems = Vec::new();
+    for (file, n, line) in program_lines(&[&["fly"], &["link", "mavlink"]]) {
+        let c: Vec<char> = line.chars().collect();
+        for (i, &ch) in c.iter().enumerate() {
+            if ch != '-' {
+                continue;
+            }
+            let prev = c[..i].iter().rev().find(|x| !x.is_whitespace());
+            let unary = matches!(
+                prev,
+                None | Some('(' | ',' | '=' | '[' | '{' | '*' | '+' | '/')
+            ) && c.get(i + 1) != Some(&'>')
+                && c.get(i + 1) != Some(&'=');
+            if !unary {
+                continue;
+            }
+            let operand: String = c[i + 1..]
+                .iter()
+                .skip_while(|x| x.is_whitespace())
+                .take_while(|x| is_ident(**x) || matches!(x, '.' | '[' | ']'))
+                .collect();
+            let flips = [".y", ".z", "[1]", "[2]"]
+                .iter()
+                .any(|a| operand.ends_with(a));
+            if flips {
+                problems.push(format!("{file}:{n}: {}", line.trim()));
+            }
+        }
+    }
+    assert!(
+        problems.is_empty(),
+        "axis sign flips outside src/frames.rs:\n{}",
+        problems.join("\n")
+    );
+}
+
+#[test]
+fn the_flight_path_has_no_panicking_shortcuts() {
+    // The modules a flight runs through: the daemon, the operator seam, the link, the
+    // controllers, the policy, frames and the flight log. (Indexing is not checked here.)
+    let modules: &[&[&str]] = &[
+        &["fly"],
+        &["operator"],
+        &["link"],
+        &["control"],
+        &["policy"],
+        &["frames"],
+        &["flightlog"],
+    ];
+    let shortcuts = [
+        ".unwrap()",
+        ".expect(",
+        "panic!",
+        "unreachable!",
+        "todo!",
+        "unimplemented!",
+    ];
+    let mut problems = Vec::new();
+    for (file, n, line) in program_lines(modules) {
+        for what in shortcuts {
+            if line.contains(what) {
+                problems.push(format!("{file}:{n}: {what}"));
+            }
+        }
+    }
+    assert!(
+        problems.is_empty(),
+        "a flight could panic here:\n{}",
+        problems.join("\n")
+    );
 }
 
 #[test]

@@ -320,18 +320,16 @@ pub fn start(l: Loaded, log_path: PathBuf) -> crate::Result<Daemon> {
         .map(Arc::new);
     let f = &l.program.fly;
     let profile = Profile::new(l.program.link.autopilot, f.ardupilot_mode, f.handover_mode);
-    let what = format!(
-        "task {} with {what} at {rate_hz} Hz; link {} ({}); state {:?}; trigger {:?}",
-        f.task,
-        l.program.link.connection,
-        profile.kind.name(),
-        f.state_source,
-        f.trigger
+    let (task, link, stack) = (f.task, &l.program.link.connection, profile.kind.name());
+    let (source, trigger) = (f.state_source, f.trigger);
+    tracing::info!(
+        "flying {task} with {what} at {rate_hz} Hz over {link} ({stack}), state from {source:?}, \
+         trigger {trigger:?}"
     );
-    tracing::info!("flying {what}");
     let (log, ticks) = FlightLog::create(&log_path, f.log_capacity, epoch)?;
     log.events.event(&format!(
-        "quadpilot fly {}: {what}",
+        "quadpilot fly {}: task {task} with {what} at {rate_hz} Hz; link {link} ({stack}); state \
+         {source:?}; trigger {trigger:?}",
         env!("CARGO_PKG_VERSION")
     ));
     let (io_ends, loop_io, ends) = wire(f.task, log.events.clone(), ticks);

@@ -282,9 +282,9 @@ impl MavConnection {
             Endpoint::UdpOut(h) => {
                 let peer = h.resolve().await.map_err(ctx)?;
                 let any: SocketAddr = if peer.is_ipv4() {
-                    "0.0.0.0:0".parse().expect("literal")
+                    (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
                 } else {
-                    "[::]:0".parse().expect("literal")
+                    (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
                 };
                 Transport::Udp {
                     socket: UdpSocket::bind(any).await.map_err(ctx)?,

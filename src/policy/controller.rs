@@ -12,7 +12,6 @@ use crate::tasks::{self, TaskKind};
 
 pub struct PolicyController {
     policy: OnnxPolicy,
-    obs: [f32; tasks::MAX_OBS_LEN],
     row: [f32; INPUT_WIDTH],
     /// Inferences that failed (non-finite input or output, tract error).
     pub failures: u64,
@@ -22,7 +21,6 @@ impl PolicyController {
     pub fn new(policy: OnnxPolicy) -> Self {
         Self {
             policy,
-            obs: [0.0; tasks::MAX_OBS_LEN],
             row: [0.0; INPUT_WIDTH],
             failures: 0,
         }
@@ -57,16 +55,10 @@ impl Controller for PolicyController {
     }
 
     fn act(&mut self, input: &ControlInput<'_>) -> [f32; 4] {
-        let kind = input.task.kind();
-        tasks::observe(input.task, input.state, &input.a_prev, &mut self.obs);
-        let obs = self.obs.get(..tasks::obs_len(kind)).unwrap_or(&[]);
-        infer(
-            &mut self.policy,
-            &mut self.row,
-            &mut self.failures,
-            kind,
-            obs,
-        )
+        let mut obs = [0.0; tasks::MAX_OBS_LEN];
+        tasks::observe(input.task, input.state, &input.a_prev, &mut obs);
+        let n = tasks::obs_len(input.task.kind());
+        self.act_observed(input, obs.get(..n).unwrap_or(&[]))
     }
 
     fn act_observed(&mut self, input: &ControlInput<'_>, obs: &[f32]) -> [f32; 4] {

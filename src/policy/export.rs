@@ -495,6 +495,7 @@ impl GraphBuilder {
                 ),
             });
         }
-        acc.expect("N_TASKS > 0")
+        // N_TASKS > 0, so there is a sum; an empty name would be a graph tract refuses to load.
+        acc.unwrap_or_default()
     }
 }

@@ -37,6 +37,31 @@ use std::str::FromStr;
 pub const OBS_WIDTH: usize = SHARED_OBS + MAX_TASK_OBS;
 
 /// Columns `c0..c0 + cols` of the normalised inputs `x` (`[row][OBS_WIDTH]`) over rows `s`.
+/// Task k's network `nets[k]`, on `[shared obs | task obs k]`, backward over task k's rows
+/// (its parameter gradients added into `grad`).
+fn backward_per_task(
+    p: &[f32],
+    nets: &[MlpSpec],
+    x: &[f32],
+    bufs: &mut MlpBuffers,
+    seg: &Segments,
+    grad: &mut [f32],
+) {
+    for (k, s) in seg.iter().enumerate() {
+        if let (false, Some(net)) = (s.is_empty(), nets.get(k)) {
+            let d = task_obs_dim(k);
+            net.backward(
+                p,
+                grad,
+                obs_view(x, s, 0, SHARED_OBS + d),
+                bufs,
+                s.start,
+                None,
+            );
+        }
+    }
+}
+
 fn obs_view<'a>(x: &'a [f32], s: &Range<usize>, c0: usize, cols: usize) -> View<'a> {
     View::strided(&x[s.start * OBS_WIDTH + c0..], s.len(), cols, OBS_WIDTH)
 }
@@ -387,20 +412,8 @@ impl ActorCritic {
 
     /// Each task's critic, on `[shared obs | task obs k]`, over its own rows.
     fn backward_critics(&self, ws: &mut Workspace, seg: &Segments, grad: &mut [f32]) {
-        let (p, l, x) = (&self.params, &self.layout, &ws.x);
-        for (k, s) in seg.iter().enumerate() {
-            if !s.is_empty() {
-                let d = task_obs_dim(k);
-                l.critic[k].backward(
-                    p,
-                    grad,
-                    obs_view(x, s, 0, SHARED_OBS + d),
-                    &mut ws.critic,
-                    s.start,
-                    None,
-                );
-            }
-        }
+        let nets = &self.layout.critic;
+        backward_per_task(&self.params, nets, &ws.x, &mut ws.critic, seg, grad);
     }
 
     /// MTRL and MTRL-Separate: the actor on `[shared emb | task emb]`, then the task encoders
@@ -524,20 +537,8 @@ impl ActorCritic {
 
     /// Single-task policies: actor k on `[shared obs | task obs k]` over its own rows.
     fn backward_single(&self, ws: &mut Workspace, seg: &Segments, grad: &mut [f32]) {
-        let (p, l, x) = (&self.params, &self.layout, &ws.x);
-        for (k, s) in seg.iter().enumerate() {
-            if !s.is_empty() {
-                let d = task_obs_dim(k);
-                l.actor[k].backward(
-                    p,
-                    grad,
-                    obs_view(x, s, 0, SHARED_OBS + d),
-                    &mut ws.actor,
-                    s.start,
-                    None,
-                );
-            }
-        }
+        let nets = &self.layout.actor;
+        backward_per_task(&self.params, nets, &ws.x, &mut ws.actor, seg, grad);
     }
 
     /// The deployable actor (means only) with the given frozen observation normalisers.

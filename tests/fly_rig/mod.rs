@@ -419,3 +419,23 @@ pub fn assert_clean_hover(o: &Outcome) {
     );
     assert_eq!(o.truth.last("crashed"), Some(0.0), "{}", o.context());
 }
+
+/// Poll an in-process daemon's status until `ok` holds (or fail after `limit`, or when the
+/// flight ends first).
+pub fn wait_for(
+    d: &mut quadpilot::fly::Daemon,
+    what: &str,
+    limit: Duration,
+    ok: impl Fn(&quadpilot::operator::command::Status) -> bool,
+) -> quadpilot::operator::command::Status {
+    let end = Instant::now() + limit;
+    loop {
+        let s = d.status();
+        if ok(&s) {
+            return s;
+        }
+        assert!(!s.done, "the flight ended while waiting for {what}: {s:?}");
+        assert!(Instant::now() < end, "timed out waiting for {what}: {s:?}");
+        std::thread::sleep(Duration::from_micros(500));
+    }
+}

@@ -567,15 +567,7 @@ impl Pilot {
         );
         self.s.gate.autopilot_took_over(mode);
         let v = self.s.gate.verdict();
-        log.event(
-            t,
-            format_args!(
-                "authority {} -> {}: {}",
-                authority_name(self.verdict.authority),
-                authority_name(v.authority),
-                ReasonText(v)
-            ),
-        );
+        self.log_authority_change(v, t, log);
         self.verdict = v;
         self.set_phase(Phase::HandedOver { since: self.wall }, t, log);
     }
@@ -1079,18 +1071,23 @@ impl Pilot {
         out
     }
 
+    /// The flight log's line for a change of authority, from the verdict in force to `v`.
+    fn log_authority_change(&self, v: Verdict, t: f64, log: &mut TickSender) {
+        log.event(
+            t,
+            format_args!(
+                "authority {} -> {}: {}",
+                authority_name(self.verdict.authority),
+                authority_name(v.authority),
+                ReasonText(v)
+            ),
+        );
+    }
+
     fn assess(&mut self, e: &Evidence, t: f64, log: &mut TickSender) {
         let v = self.s.gate.assess(e);
         if v != self.verdict {
-            log.event(
-                t,
-                format_args!(
-                    "authority {} -> {}: {}",
-                    authority_name(self.verdict.authority),
-                    authority_name(v.authority),
-                    ReasonText(v)
-                ),
-            );
+            self.log_authority_change(v, t, log);
             match v.authority {
                 // Already landing: the land controller levels the vehicle as the hover would,
                 // and a hover here would never end (hover timeouts do not run while landing).
