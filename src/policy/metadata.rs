@@ -59,6 +59,7 @@
 use super::error::Problem;
 use super::network::{ActorNetwork, ARCH_NAMES, MAX_TASK_OBS, N_TASKS, SHARED_OBS};
 use crate::physics::{ActionMap, ModelConfig, QuadrotorFile, RateControllerConfig, VehicleConfig};
+use crate::tasks::observation_layout as layout;
 use crate::tasks::TaskKind;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -102,23 +103,23 @@ pub struct TaskLayout {
     pub fields: Vec<ObsField>,
 }
 
-/// The shared observation as this build's `tasks::observe` writes it (docs/DESIGN.md §5).
+/// Fields as the policy file records them.
+fn fields(table: &[(&str, usize)]) -> Vec<ObsField> {
+    table.iter().map(|&(n, w)| ObsField::new(n, w)).collect()
+}
+
+/// The shared observation as this build's `tasks::observe` writes it (docs/DESIGN.md §5;
+/// `tasks::observation_layout` owns the fields).
 pub fn shared_layout() -> Vec<ObsField> {
-    vec![
-        ObsField::new("p", 3),
-        ObsField::new("R~", 6),
-        ObsField::new("v", 3),
-        ObsField::new("omega_B", 3),
-        ObsField::new("a_prev", 4),
-    ]
+    fields(&layout::SHARED_FIELDS)
 }
 
 /// The task observation of `task` as this build's `tasks::observe` writes it (docs/DESIGN.md §5).
 pub fn task_layout(task: TaskKind) -> TaskLayout {
     let fields = match task {
-        TaskKind::Racing => vec![ObsField::new("dp1", 12), ObsField::new("dp2", 12)],
-        TaskKind::Stabilize => vec![ObsField::new("p_ddot_W", 3), ObsField::new("z_d", 1)],
-        TaskKind::Track => vec![ObsField::new("v_d", 3), ObsField::new("p_ddot_W", 3)],
+        TaskKind::Racing => fields(&layout::RACING_FIELDS),
+        TaskKind::Stabilize => fields(&layout::STABILIZE_FIELDS),
+        TaskKind::Track => fields(&layout::TRACK_FIELDS),
     };
     TaskLayout { task, fields }
 }

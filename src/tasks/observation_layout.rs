@@ -4,16 +4,36 @@
 //! [`super::observe`] writes the observation; the policy, training and the exporter read these
 //! widths from here (`policy::network` re-exports them for its users).
 
-/// Width of the shared observation (docs/DESIGN.md §5): p, the first two columns of R_WB, v,
-/// omega_B, a_prev.
-pub const SHARED_OBS: usize = 19;
-/// Width of racing's own observation (docs/DESIGN.md §5): the next gate's corners and the one
-/// after's.
-pub const RACING_OBS: usize = 24;
-/// Width of stabilize's own observation (docs/DESIGN.md §5): p_ddot_W and z_d.
-pub const STABILIZE_OBS: usize = 4;
-/// Width of track's own observation (docs/DESIGN.md §5): v_d and p_ddot_W.
-pub const TRACK_OBS: usize = 6;
+/// The shared observation's fields in order, `(name, width)` (docs/DESIGN.md §5): position,
+/// the first two columns of R_WB, velocity, body rates, the previous action. The policy file
+/// records them by these names.
+pub const SHARED_FIELDS: [(&str, usize); 5] =
+    [("p", 3), ("R~", 6), ("v", 3), ("omega_B", 3), ("a_prev", 4)];
+/// Racing's own fields: the next gate's corners and the one after's, relative.
+pub const RACING_FIELDS: [(&str, usize); 2] = [("dp1", 12), ("dp2", 12)];
+/// Stabilize's own fields: the world-frame acceleration and the target height.
+pub const STABILIZE_FIELDS: [(&str, usize); 2] = [("p_ddot_W", 3), ("z_d", 1)];
+/// Track's own fields: the velocity reference and the world-frame acceleration.
+pub const TRACK_FIELDS: [(&str, usize); 2] = [("v_d", 3), ("p_ddot_W", 3)];
+
+const fn width(fields: &[(&str, usize)]) -> usize {
+    let mut sum = 0;
+    let mut i = 0;
+    while i < fields.len() {
+        sum += fields[i].1;
+        i += 1;
+    }
+    sum
+}
+
+/// Width of the shared observation.
+pub const SHARED_OBS: usize = width(&SHARED_FIELDS);
+/// Width of racing's own observation.
+pub const RACING_OBS: usize = width(&RACING_FIELDS);
+/// Width of stabilize's own observation.
+pub const STABILIZE_OBS: usize = width(&STABILIZE_FIELDS);
+/// Width of track's own observation.
+pub const TRACK_OBS: usize = width(&TRACK_FIELDS);
 /// Longest task observation (racing's).
 pub const MAX_TASK_OBS: usize = RACING_OBS;
 /// Number of learned tasks (racing, stabilize, track): the width of the one-hot.
@@ -38,6 +58,14 @@ pub fn pack_input(task_index: usize, obs: &[f32], row: &mut [f32; INPUT_WIDTH]) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_widths_are_the_policy_files() {
+        assert_eq!(
+            (SHARED_OBS, RACING_OBS, STABILIZE_OBS, TRACK_OBS),
+            (19, 24, 4, 6)
+        );
+    }
 
     #[test]
     fn input_row_is_observation_then_padding_then_one_hot() {
