@@ -80,13 +80,9 @@ struct Imu {
 fn imu_of(msg: &MavMessage, t: f64) -> Option<Imu> {
     match msg {
         MavMessage::HIGHRES_IMU(m) => {
-            let f = Vector3::new(m.xacc as f64, m.yacc as f64, m.zacc as f64);
-            let w = Vector3::new(m.xgyro as f64, m.ygyro as f64, m.zgyro as f64);
-            (f.iter().chain(w.iter()).all(|x| x.is_finite())).then_some(Imu {
-                t,
-                f_frd: f,
-                w_frd: w,
-            })
+            let (f_frd, w_frd) =
+                crate::link::mavlink::state::force_and_rates_from_highres_imu(m).ok()?;
+            Some(Imu { t, f_frd, w_frd })
         }
         _ => None,
     }

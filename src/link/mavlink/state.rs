@@ -267,6 +267,22 @@ pub fn specific_force_from_highres_imu(m: &HIGHRES_IMU_DATA) -> Result<Vector3<f
     Ok(Vector3::new(m.xacc as f64, m.yacc as f64, m.zacc as f64))
 }
 
+/// Specific force and body rates, both FRD, from HIGHRES_IMU (what a motion-capture source
+/// differentiates against); refused unless all six are finite.
+pub fn force_and_rates_from_highres_imu(
+    m: &HIGHRES_IMU_DATA,
+) -> Result<(Vector3<f64>, Vector3<f64>), MapError> {
+    let force = specific_force_from_highres_imu(m)?;
+    finite(
+        "HIGHRES_IMU",
+        &[("xgyro", m.xgyro), ("ygyro", m.ygyro), ("zgyro", m.zgyro)],
+    )?;
+    Ok((
+        force,
+        Vector3::new(m.xgyro as f64, m.ygyro as f64, m.zgyro as f64),
+    ))
+}
+
 /// Builds a [`QuadState`] from the state messages a flight controller streams: position and
 /// velocity (LOCAL_POSITION_NED or ODOMETRY), attitude and rates (ATTITUDE_QUATERNION or
 /// ODOMETRY), acceleration (HIGHRES_IMU with the attitude), each read by its parser above. Bad
@@ -343,6 +359,23 @@ impl StateAssembler {
 mod tests {
     use super::*;
     use crate::link::mavlink::wire;
+
+    #[test]
+    fn highres_imu_gives_force_and_rates_and_refuses_a_non_finite_gyro() {
+        let st = state();
+        let MavMessage::HIGHRES_IMU(mut m) = highres_imu(&st, 9.81, 1) else {
+            panic!("not HIGHRES_IMU")
+        };
+        let (f, w) = force_and_rates_from_highres_imu(&m).unwrap();
+        assert_eq!(f, specific_force_from_highres_imu(&m).unwrap());
+        assert!((w - frames::flu_to_frd(&st.omega)).norm() < 1e-5);
+        m.ygyro = f32::NAN;
+        assert!(force_and_rates_from_highres_imu(&m).is_err());
+        assert!(
+            specific_force_from_highres_imu(&m).is_ok(),
+            "acceleration alone still reads"
+        );
+    }
 
     fn state() -> QuadState {
         QuadState {
