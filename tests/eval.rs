@@ -496,6 +496,7 @@ fn another_track_file_flies() {
         vehicle: s.vehicle,
         tasks: Arc::new(tasks),
         link: EvalSetup::PERFECT_LINK,
+        plant: s.plant,
     };
     let mut ctrl = ClassicalController::new(c, &s.vehicle);
     let mut trace = FlightTrace::new("racing", None);
@@ -550,4 +551,107 @@ fn eval_runs_an_onnx_policy_through_the_production_loader() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("mass"), "{err}");
+}
+
+/// `eval --robustness`: the plant changes under a controller that still believes the config.
+/// The classical controller's hover thrust is the configured vehicle's, so a vehicle that needs
+/// 30 % more throttle than configured sinks when braking, and its stabilize takes longer than
+/// on the nominal vehicle; the nominal point is the plain protocol's result exactly.
+#[test]
+fn a_mismatched_plant_degrades_the_classical_controller_and_nominal_is_the_protocol() {
+    use eval::robustness::{run_sweep, Factor, SweepPoint};
+    let (s, c) = setup();
+    let make = || -> quadpilot::Result<Box<dyn quadpilot::control::Controller>> {
+        let mut k = ClassicalController::new(c.clone(), &s.vehicle);
+        k.set_mode(quadpilot::control::ClassicalMode::FollowTask);
+        Ok(Box::new(k))
+    };
+    let all = eval::robustness::sweep_points(s.vehicle.control_dt());
+    let pick = |f: Factor, v: f64| -> SweepPoint {
+        *all.iter()
+            .find(|p| p.factor == f && p.value == v)
+            .expect("point")
+    };
+    let points = [
+        pick(Factor::HoverThrottle, 1.0),
+        pick(Factor::HoverThrottle, 1.3),
+    ];
+    let rows = run_sweep(&s, &[&make], &points, 6, 1, 2).expect("sweep");
+    assert_eq!(rows.len(), 2);
+    let stab = |i: usize| {
+        rows[i]
+            .metrics
+            .iter()
+            .find(|m| m.task == EvalTask::Stabilize)
+            .cloned()
+            .expect("stabilize metrics")
+    };
+    let mut ctrl = ClassicalController::new(c.clone(), &s.vehicle);
+    ctrl.set_mode(quadpilot::control::ClassicalMode::FollowTask);
+    let plain = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 6, 1, None);
+    assert_eq!(stab(0), plain, "the nominal point is the protocol");
+    let (nominal, heavy) = (stab(0), stab(1));
+    let later = match (nominal.t_full_s, heavy.t_full_s) {
+        (Some(a), Some(b)) => b > a,
+        (Some(_), None) => true,
+        _ => false,
+    };
+    assert!(
+        later || heavy.success_rate < nominal.success_rate,
+        "nominal {nominal:?}\nunder-powered {heavy:?}"
+    );
+}
+
+#[test]
+fn eval_robustness_prints_every_point_of_every_factor() {
+    let out = bin()
+        .args([
+            "eval",
+            "--controller",
+            "classical",
+            "--robustness",
+            "--episodes",
+            "1",
+            "--threads",
+            "2",
+            "--format",
+            "json",
+        ])
+        .output()
+        .expect("run quadpilot eval --robustness");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect();
+    assert_eq!(lines.len(), 33 * 3, "33 points x racing, stabilize, track");
+    for f in [
+        "mass",
+        "hover_throttle",
+        "rate_bandwidth",
+        "px4_rate_loop",
+        "motor_tau",
+        "latency_ms",
+        "drag",
+    ] {
+        assert!(lines.iter().any(|l| l["factor"] == f), "no {f}");
+    }
+    let bad = bin()
+        .args([
+            "eval",
+            "--controller",
+            "classical",
+            "--robustness",
+            "--task",
+            "hover",
+        ])
+        .output()
+        .expect("run");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--robustness sweeps racing"));
 }

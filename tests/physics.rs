@@ -2,8 +2,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 use quadpilot::physics::batch::BatchSim;
-use quadpilot::physics::model::{self, Actuation, Command, RigidBody, VehicleParams};
-use quadpilot::physics::{Quadrotor, QuadrotorFile};
+use quadpilot::physics::model::{self, Actuation, Command, RateFilter, RigidBody, VehicleParams};
+use quadpilot::physics::{Px4RateGains, Quadrotor, QuadrotorFile, Variation};
 use rand::{Rng, SeedableRng};
 
 fn paper() -> VehicleParams {
@@ -278,6 +278,7 @@ fn batch_and_single_stepping_agree_bit_for_bit() {
                 rng.random_range(0.0..8.5),
             ],
             rate_integral: [0.0; 3],
+            rate_filter: RateFilter::settled([0.0; 3]),
         };
         let cmd = Command {
             thrust: rng.random_range(0.0..34.0),
@@ -300,6 +301,106 @@ fn batch_and_single_stepping_agree_bit_for_bit() {
         }
         assert_eq!(batch.get(i), b, "vehicle {i} differs");
     }
+}
+
+/// Each vehicle of a batch may fly its own numbers, PX4's rate loop included, and still
+/// follows exactly the trajectory the single-vehicle path gives it.
+#[test]
+fn batch_vehicles_with_their_own_numbers_step_as_single_vehicles_do() {
+    let base = paper();
+    let n = 13;
+    let mut batch = BatchSim::new(base.clone(), n, 2);
+    let mut singles = Vec::new();
+    for i in 0..n {
+        let v = Variation {
+            mass: 0.8 + 0.03 * i as f64,
+            hover_throttle: 0.7 + 0.05 * i as f64,
+            rate_bandwidth: 0.5 + 0.1 * i as f64,
+            motor_tau: 2.0 - 0.1 * i as f64,
+            drag: 0.2 * i as f64,
+            px4_rate_loop: (i % 3 == 0).then_some(Px4RateGains::DEFAULTS),
+        };
+        let p = v.apply(&base);
+        batch.set_vehicle(i, &p).expect("same switches");
+        let mut b = RigidBody::at_rest([0.0, 0.0, 2.0], p.hover_thrust() / 4.0);
+        b.w = [0.3 * i as f64, -0.2, 0.1];
+        b.rate_filter = RateFilter::settled(b.w);
+        let cmd = Command {
+            thrust: 4.0 + i as f64,
+            rates: [2.0, -1.0 + 0.2 * i as f64, 0.5],
+        };
+        batch.set(i, &b);
+        batch.set_command(i, &cmd);
+        singles.push((p, b, cmd));
+    }
+    batch.advance(50);
+    for (i, (p, b, cmd)) in singles.iter_mut().enumerate() {
+        for _ in 0..50 {
+            model::substep(p, b, &Actuation::Rates(*cmd));
+        }
+        assert_eq!(batch.get(i), *b, "vehicle {i} differs");
+        assert_eq!(batch.vehicle(i), p);
+        let s = batch.quad_state(i, 0.05);
+        assert_eq!(
+            s.acc,
+            Vector3::from(model::acceleration(p, b)),
+            "acc of {i} uses its own mass"
+        );
+    }
+    let mut other = base.clone();
+    other.drag = !other.drag;
+    assert!(
+        batch.set_vehicle(0, &other).is_err(),
+        "the switches are the batch's"
+    );
+}
+
+/// PX4's PID, with PX4's default gains on the paper's vehicle, holds a rate step as a flight
+/// controller must: it gets to the commanded roll rate within 0.1 s, settles there, and the
+/// response is faster than the emulator's PI (PX4's defaults are stiff for a 0.6 kg vehicle
+/// with thrust-to-weight 5.8).
+#[test]
+fn px4_rate_loop_follows_a_roll_rate_step() {
+    let pi = paper();
+    let px4 = Variation {
+        px4_rate_loop: Some(Px4RateGains::DEFAULTS),
+        ..Variation::NOMINAL
+    }
+    .apply(&pi);
+    let cmd = Command {
+        thrust: pi.hover_thrust(),
+        rates: [3.0, 0.0, 0.0],
+    };
+    let reach = |p: &VehicleParams| {
+        let mut q = Quadrotor::hovering_at(p.clone(), [0.0, 0.0, 10.0]);
+        let mut first = None;
+        let mut late_dev = 0.0f64;
+        for step in 0..300 {
+            q.advance(&Actuation::Rates(cmd), 1);
+            let w = q.body.w[0];
+            if first.is_none() && w >= 0.9 * 3.0 {
+                first = Some(step as f64 * p.substep);
+            }
+            if step >= 200 {
+                late_dev = late_dev.max((w - 3.0).abs());
+            }
+        }
+        (first, late_dev, q.body.w[1].abs())
+    };
+    let (t_pi, dev_pi, _) = reach(&pi);
+    let (t_px4, dev_px4, cross) = reach(&px4);
+    let t_px4 = t_px4.expect("PX4 loop reaches 90 % of the step");
+    assert!(t_px4 < 0.1, "PX4 loop reaches 2.7 rad/s after {t_px4} s");
+    assert!(
+        dev_px4 < 0.15,
+        "PX4 loop settles: {dev_px4} rad/s off after 0.2 s"
+    );
+    assert!(cross < 0.2, "pitch stays still: {cross} rad/s");
+    assert!(
+        t_px4 < t_pi.expect("PI reaches it too"),
+        "{t_px4} vs {t_pi:?}"
+    );
+    eprintln!("90 % of a 3 rad/s roll step: PX4 {t_px4:.3} s, PI {t_pi:?} s; after 0.2 s within {dev_px4:.3} / {dev_pi:.3} rad/s");
 }
 
 #[derive(serde::Deserialize)]
@@ -346,6 +447,7 @@ fn rigid_body_core_reproduces_the_independent_reference() {
             w: [s[10], s[11], s[12]],
             motors: [0.0; 4],
             rate_integral: [0.0; 3],
+            rate_filter: RateFilter::settled([0.0; 3]),
         };
         let act = wrench(case.thrust_n, case.torque_nm);
         let mut t = 0.0;

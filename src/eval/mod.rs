@@ -2,11 +2,14 @@
 //!
 //! - [`protocol`]: the episodes and the metrics (one code path with training: `TaskEnv`).
 //! - [`report`]: the table and the JSON lines.
+//! - [`robustness`]: `--robustness`, the same protocol over a vehicle that differs from its
+//!   config one factor at a time.
 //!
 //! A recorded episode is a [`crate::trace::FlightTrace`] (re-exported here).
 
 pub mod protocol;
 pub mod report;
+pub mod robustness;
 
 pub use crate::trace::FlightTrace;
 pub use protocol::{
@@ -82,6 +85,15 @@ pub struct Args {
     /// it received. Default 0.
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub link_loss: f64,
+    /// Sweep the vehicle one factor at a time (mass, hover throttle, rate-loop bandwidth, PX4's
+    /// PID rate loop, motor time constant, latency, drag; docs/DESIGN.md §15) and print each
+    /// point's racing, stabilize and track metrics; a policy is swept together with the
+    /// classical controller. With --plot DIR the figure goes to DIR/robustness.png.
+    #[arg(long)]
+    pub robustness: bool,
+    /// Worker threads of --robustness (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
 }
 
 /// THE place where `--policy FILE` becomes a controller: the production loader checks the
@@ -117,6 +129,7 @@ pub fn load_setup(
             vehicle,
             tasks: Arc::new(tasks),
             link: EvalSetup::PERFECT_LINK,
+            plant: crate::physics::Variation::NOMINAL,
         },
         classical,
     ))
@@ -147,6 +160,9 @@ pub fn run(args: Args) -> crate::Result<()> {
         bail!("--link-loss {}: allowed 0 ..= 0.9", args.link_loss);
     }
     let (mut setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
+    if args.robustness {
+        return run_robustness(&args, &setup, &classical_cfg);
+    }
     if args.link_delay_steps > 0 || args.link_loss > 0.0 {
         setup.link = EvalSetup::degraded_link(args.link_delay_steps, args.link_loss);
     }
@@ -215,6 +231,75 @@ pub fn run(args: Args) -> crate::Result<()> {
     }
     if args.format == Format::Table {
         print!("{}", report::table(&all));
+    }
+    Ok(())
+}
+
+/// `eval --robustness`: the sweep, its table (or JSON lines), the envelope and the figure.
+fn run_robustness(
+    args: &Args,
+    setup: &EvalSetup,
+    classical: &ClassicalConfig,
+) -> crate::Result<()> {
+    if !args.task.is_empty()
+        || args.csv.is_some()
+        || args.link_delay_steps > 0
+        || args.link_loss > 0.0
+    {
+        bail!(
+            "--robustness sweeps racing, stabilize and track over a perfect link (latency is one \
+             of its factors): drop --task, --csv, --link-delay-steps and --link-loss"
+        );
+    }
+    let vehicle = &setup.vehicle;
+    let make_classical = || -> crate::Result<Box<dyn Controller>> {
+        let mut c = ClassicalController::new(classical.clone(), vehicle);
+        c.set_mode(crate::control::ClassicalMode::FollowTask);
+        Ok(Box::new(c))
+    };
+    let make_policy = |path: &Path| {
+        let path = path.to_path_buf();
+        move || load_policy_controller(&path, vehicle)
+    };
+    let policy_maker = args.policy.as_deref().map(make_policy);
+    let mut makers: Vec<&robustness::ControllerFactory<'_>> = Vec::new();
+    if let Some(m) = &policy_maker {
+        m()?; // a bad file fails here, once, with the loader's message
+        makers.push(m);
+    }
+    makers.push(&make_classical);
+    let threads = if args.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        args.threads
+    };
+    let points = robustness::sweep_points(setup.vehicle.control_dt());
+    let rows = robustness::run_sweep(setup, &makers, &points, args.episodes, args.seed, threads)?;
+    match args.format {
+        Format::Json => {
+            for v in robustness::json_lines(&rows) {
+                println!("{v}");
+            }
+        }
+        Format::Table => {
+            print!("{}", robustness::table(&rows));
+            print!(
+                "{}",
+                robustness::envelope_text(&robustness::envelopes(&rows))
+            );
+        }
+    }
+    #[cfg(feature = "plot")]
+    if let Some(dir) = &args.plot {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let out = dir.join("robustness.png");
+        crate::plot::panels::plot_panels(
+            &robustness::panels(&rows),
+            4,
+            &out,
+            &crate::plot::PlotStyle::detect(),
+        )?;
+        eprintln!("wrote {}", out.display());
     }
     Ok(())
 }

@@ -18,7 +18,7 @@
 
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::physics::sensors::SensorModel;
-use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile};
+use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile, Variation};
 use crate::tasks::channel::CommandChannel;
 use crate::tasks::config::TrainingLinkConfig;
 use crate::tasks::episode::initial_body;
@@ -133,6 +133,9 @@ pub struct EvalSetup {
     /// The setpoint link every episode flies ([`EvalSetup::PERFECT_LINK`] for the paper's
     /// protocol; `eval --link-delay-steps/--link-loss` degrade it).
     pub link: TrainingLinkConfig,
+    /// How the flown vehicle differs from `vehicle`, which the controller believes
+    /// ([`Variation::NOMINAL`] for the paper's protocol; `eval --robustness` sweeps it).
+    pub plant: Variation,
 }
 
 impl EvalSetup {
@@ -165,8 +168,9 @@ struct Sim {
 }
 
 impl Sim {
-    fn new(vehicle: &QuadrotorFile, s0: &QuadState, seed: u64) -> (Self, QuadState) {
-        let params = vehicle.params();
+    fn new(setup: &EvalSetup, s0: &QuadState, seed: u64) -> (Self, QuadState) {
+        let vehicle = &setup.vehicle;
+        let params = setup.plant.apply(&vehicle.params());
         let mut quad = Quadrotor::hovering_at(params.clone(), [0.0; 3]);
         quad.body = initial_body(s0, &params);
         quad.t = 0.0;
@@ -313,7 +317,7 @@ fn fly_learned_episode(
         Protocol::Evaluation,
     );
     let s0 = env.reset();
-    let (mut sim, mut s) = Sim::new(&setup.vehicle, &s0, derive_seed(ep_seed, 1));
+    let (mut sim, mut s) = Sim::new(setup, &s0, derive_seed(ep_seed, 1));
     let mut link = CommandChannel::new(&setup.link, kind, derive_seed(ep_seed, 2));
     link.reset(env.a_prev());
     controller.reset();
@@ -467,11 +471,8 @@ pub fn evaluate_hover(
         let mut rng = StdRng::seed_from_u64(ep_seed);
         let target = scenario_start(&mut rng, c.start_xy_m, c.start_z_range_m);
         let ctx = TaskContext::Stabilize { z_d: target.z };
-        let (mut sim, mut s) = Sim::new(
-            &setup.vehicle,
-            &QuadState::at_rest(target),
-            derive_seed(ep_seed, 1),
-        );
+        let (mut sim, mut s) =
+            Sim::new(setup, &QuadState::at_rest(target), derive_seed(ep_seed, 1));
         ctrl.set_mode(ClassicalMode::Hover(Some(target)));
         let mut a_prev = ctrl.hover_action();
         let mut err: f64 = 0.0;
@@ -533,11 +534,7 @@ pub fn evaluate_land(
         let mut rng = StdRng::seed_from_u64(ep_seed);
         let start = scenario_start(&mut rng, c.start_xy_m, c.start_z_range_m);
         let ctx = TaskContext::Stabilize { z_d: ground };
-        let (mut sim, mut s) = Sim::new(
-            &setup.vehicle,
-            &QuadState::at_rest(start),
-            derive_seed(ep_seed, 1),
-        );
+        let (mut sim, mut s) = Sim::new(setup, &QuadState::at_rest(start), derive_seed(ep_seed, 1));
         ctrl.set_mode(ClassicalMode::Land);
         let mut a_prev = ctrl.hover_action();
         let record = records(&trace, ep);

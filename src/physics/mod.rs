@@ -7,14 +7,17 @@
 //! - [`QuadState`]: the state type every layer above physics speaks (tasks, control, fly).
 //! - [`ActionMap`]: policy action in [-1, 1]^4 to a flight-controller [`Command`].
 //! - [`sensors`]: seeded noise and latency applied to what a controller sees.
+//! - [`variation`]: how a real vehicle differs from its config (robustness, randomisation).
 
 pub mod batch;
 pub mod model;
 pub mod real;
 pub mod sensors;
+pub mod variation;
 mod vehicle_config;
 
-pub use model::{Actuation, Command, RigidBody, VehicleParams};
+pub use model::{Actuation, Command, Px4RateGains, RateLoopKind, RigidBody, VehicleParams};
+pub use variation::Variation;
 pub use vehicle_config::{
     ActionConfig, ModelConfig, QuadrotorFile, RateControllerConfig, SensorConfig, VehicleConfig,
 };
@@ -95,6 +98,7 @@ impl RigidBody<f64> {
             w: s.omega.into(),
             motors: [motor_thrust; 4],
             rate_integral: [0.0; 3],
+            rate_filter: model::RateFilter::settled(s.omega.into()),
         }
     }
 }
@@ -121,8 +125,9 @@ impl Quadrotor {
 
     /// Advance by `n` sub-steps holding `act`.
     pub fn advance(&mut self, act: &Actuation<f64>, n: usize) {
+        let k = model::Coefficients::of(&self.params);
         for _ in 0..n {
-            model::substep(&self.params, &mut self.body, act);
+            model::substep_with(&self.params, &k, &mut self.body, act);
         }
         self.t += n as f64 * self.params.substep;
     }

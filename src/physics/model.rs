@@ -1,5 +1,10 @@
 //! The quadrotor model, written once over [`Real`]: rigid body, X-frame mixer, motor lag,
-//! linear drag, the flight controller's body-rate loop, and the RK4 sub-step.
+//! linear drag, the flight controller's body-rate loop (the emulator's PI or PX4's PID,
+//! [`RateLoopKind`]), and the RK4 sub-step.
+//!
+//! The integrator reads the vehicle's numbers as [`Coefficients`]: `f64` for one vehicle, one
+//! lane per vehicle for the batch, so every vehicle of a batch may fly its own mass, motor lag,
+//! drag and rate loop (training's per-episode randomisation) through the same formulas.
 //!
 //! Conventions: world ENU (z up, gravity along -z), body FLU, Hamilton quaternion (w, x, y, z)
 //! rotating body to world, `q_dot = 0.5 q (x) (0, omega_B)`. Motors (PX4 quad-X numbering, FLU
@@ -40,9 +45,88 @@ pub struct VehicleParams {
     pub rate_ki: [f64; 3],
     /// Clamp of the rate integral, rad.
     pub rate_integral_limit: f64,
+    /// Which rate loop the flight controller runs: the PI above or PX4's PID.
+    pub rate_loop: RateLoopKind,
+    /// Thrust the motors make per newton the flight controller's mixer asks of them (1 = the
+    /// thrust curve the controller was told; a vehicle that needs 30 % more throttle to hover
+    /// than its configured hover throttle says has 1 / 1.3). Scales collective thrust and
+    /// torque alike, before each motor's limit.
+    pub thrust_response: f64,
     /// Integration sub-step, s.
     pub substep: f64,
 }
+
+/// The flight controller's body-rate loop.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RateLoopKind {
+    /// Angular-acceleration PI on the true rates with gyroscopic feed-forward: `rate_kp`,
+    /// `rate_ki`, `rate_integral_limit` (config/quadrotor.toml `[rate_controller]`).
+    Pi,
+    /// PX4's multicopter rate controller (mc_rate_control), docs/DESIGN.md §3.
+    Px4(Px4RateGains),
+}
+
+/// One axis of PX4's rate PID, in PX4's units: normalised torque per rad/s (P), per rad (I),
+/// per rad/s^2 (D); `k` multiplies all three; `int_lim` clamps the integral term (normalised
+/// torque). Parameter names MC_ROLLRATE_P/I/D/K and MC_RR_INT_LIM (pitch: MC_PITCHRATE_*,
+/// MC_PR_INT_LIM; yaw: MC_YAWRATE_*, MC_YR_INT_LIM).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Px4AxisGains {
+    pub p: f64,
+    pub i: f64,
+    pub d: f64,
+    pub k: f64,
+    pub int_lim: f64,
+}
+
+/// PX4's rate controller and the gyro filters in front of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Px4RateGains {
+    /// Roll, pitch, yaw (FLU axes; PX4's FRD pitch and yaw differ only in sign, which the
+    /// PID does not see).
+    pub axes: [Px4AxisGains; 3],
+    /// IMU_GYRO_CUTOFF: low-pass on the rates the PID closes on, Hz (0 = none).
+    pub gyro_cutoff_hz: f64,
+    /// IMU_DGYRO_CUTOFF: low-pass on the differentiated rates of the D term, Hz (0 = none).
+    pub dgyro_cutoff_hz: f64,
+}
+
+impl Px4RateGains {
+    /// PX4's defaults (main, mc_rate_control_params.yaml and imu_gyro_parameters.yaml):
+    /// roll and pitch P 0.15, I 0.2, D 0.003, yaw P 0.2, I 0.1, D 0; K 1, integral limits 0.3;
+    /// gyro cut-off 40 Hz, D-term cut-off 20 Hz.
+    pub const DEFAULTS: Self = Self {
+        axes: [
+            Px4AxisGains {
+                p: 0.15,
+                i: 0.2,
+                d: 0.003,
+                k: 1.0,
+                int_lim: 0.3,
+            },
+            Px4AxisGains {
+                p: 0.15,
+                i: 0.2,
+                d: 0.003,
+                k: 1.0,
+                int_lim: 0.3,
+            },
+            Px4AxisGains {
+                p: 0.2,
+                i: 0.1,
+                d: 0.0,
+                k: 1.0,
+                int_lim: 0.3,
+            },
+        ],
+        gyro_cutoff_hz: 40.0,
+        dgyro_cutoff_hz: 20.0,
+    };
+}
+
+/// PX4 stops integrating a rate error of this size (its RateControl's i_factor falls from 1 at
+/// no error to 0 at 400 deg/s), rad/s.
+const PX4_I_FACTOR_RATE: f64 = 400.0 * std::f64::consts::PI / 180.0;
 
 impl VehicleParams {
     /// Maximum collective thrust of all four motors, N.
@@ -74,8 +158,23 @@ impl VehicleParams {
             rate_kp: [15.0, 15.0, 8.0],
             rate_ki: [5.0, 5.0, 2.0],
             rate_integral_limit: 0.5,
+            rate_loop: RateLoopKind::Pi,
+            thrust_response: 1.0,
             substep: 0.001,
         }
+    }
+
+    /// Torque, N m, that a normalised torque of 1 from PX4's rate controller asks of this
+    /// vehicle's motors, per axis: PX4's control allocator scales its quad-X mix so that a
+    /// normalised roll or pitch of 1 moves each motor by 1 / sqrt 2 of its range and a yaw of 1
+    /// by all of it, which is `2 arm f_max` about roll and pitch and `4 kappa f_max` about yaw.
+    pub fn px4_torque_authority(&self) -> [f64; 3] {
+        let rp = 2.0 * self.arm_length * self.motor_thrust_max;
+        [
+            rp,
+            rp,
+            4.0 * self.yaw_torque_per_thrust * self.motor_thrust_max,
+        ]
     }
 
     /// The bare rigid body: no motor lag, no drag, no rate loop.
@@ -102,6 +201,29 @@ pub struct RigidBody<R> {
     pub motors: [R; 4],
     /// Integral of the rate error (the flight controller's rate-loop state), rad.
     pub rate_integral: [R; 3],
+    /// The rate loop's gyro filters (PX4's PID; the PI reads the true rates).
+    pub rate_filter: RateFilter<R>,
+}
+
+/// The rate loop's view of the gyro: the low-passed rates, the last raw rates and the
+/// low-passed angular acceleration of the D term.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateFilter<R> {
+    pub rates: [R; 3],
+    pub last: [R; 3],
+    pub accel: [R; 3],
+}
+
+impl<R: Real> RateFilter<R> {
+    /// Settled on body rates `w` (no angular acceleration): what a vehicle has after holding
+    /// `w` for a while; a body placed anywhere starts so.
+    pub fn settled(w: [R; 3]) -> Self {
+        Self {
+            rates: w,
+            last: w,
+            accel: [R::splat(0.0); 3],
+        }
+    }
 }
 
 impl<R: Real> RigidBody<R> {
@@ -115,6 +237,7 @@ impl<R: Real> RigidBody<R> {
             w: [z; 3],
             motors: [R::splat(motor_thrust); 4],
             rate_integral: [z; 3],
+            rate_filter: RateFilter::settled([z; 3]),
         }
     }
 }
@@ -168,34 +291,184 @@ pub fn rotate_inv<R: Real>(q: [R; 4], v: [R; 3]) -> [R; 3] {
     rotate([q[0], -q[1], -q[2], -q[3]], v)
 }
 
+/// A vehicle's numbers as the integrator reads them: `f64` for one vehicle, [`Lanes`] with one
+/// lane per vehicle for the batch. Built from [`VehicleParams`] by [`Coefficients::of`]; the
+/// switches (`motor_lag`, `drag`, `rate_controller`), gravity and the sub-step stay in the
+/// params, shared by a whole batch.
+///
+/// [`Lanes`]: super::real::Lanes
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Coefficients<R> {
+    pub inv_mass: R,
+    pub inertia: [R; 3],
+    /// Lever of each motor about the roll and pitch axes, `arm / sqrt 2`, m, and its inverse.
+    pub lever: R,
+    pub inv_lever: R,
+    /// Yaw torque per unit thrust, m, and its inverse.
+    pub kappa: R,
+    pub inv_kappa: R,
+    /// Each motor's thrust limit, N.
+    pub motor_max: [R; 4],
+    /// 1 / motor time constant, 1/s.
+    pub inv_motor_tau: R,
+    pub drag: [R; 3],
+    /// Rate loop, angular acceleration per rad/s of error, per rad of integral, per rad/s^2 of
+    /// filtered angular acceleration; the integral's clamp, rad.
+    pub rate_kp: [R; 3],
+    pub rate_ki: [R; 3],
+    pub rate_kd: [R; 3],
+    pub rate_int_lim: [R; 3],
+    /// 1 adds the gyroscopic torque `w x J w` (the PI), 0 leaves it to the PID (PX4).
+    pub gyro_feedforward: R,
+    /// First-order gyro low-pass per sub-step: new = old * keep + raw * alpha (alpha 1 = none).
+    pub gyro_alpha: R,
+    pub gyro_keep: R,
+    pub dgyro_alpha: R,
+    pub dgyro_keep: R,
+    /// The integral's weight falls as `1 - (e * this)^2` (PX4's i_factor; 0 = always 1).
+    pub i_factor_per_rate: R,
+    pub thrust_response: R,
+}
+
+/// First-order low-pass at `hz` sampled every `h` s: (alpha, keep); 0 Hz = no filter.
+fn low_pass(hz: f64, h: f64) -> (f64, f64) {
+    if hz <= 0.0 {
+        return (1.0, 0.0);
+    }
+    let alpha = 1.0 - (-2.0 * std::f64::consts::PI * hz * h).exp();
+    (alpha, 1.0 - alpha)
+}
+
+impl Coefficients<f64> {
+    pub fn of(p: &VehicleParams) -> Self {
+        let d = p.arm_length / std::f64::consts::SQRT_2;
+        let motor_max = [0, 1, 2, 3].map(|i| p.motor_thrust_max * p.motor_max_scale[i]);
+        let pi = Self {
+            inv_mass: 1.0 / p.mass,
+            inertia: p.inertia,
+            lever: d,
+            inv_lever: 1.0 / d,
+            kappa: p.yaw_torque_per_thrust,
+            inv_kappa: 1.0 / p.yaw_torque_per_thrust,
+            motor_max,
+            inv_motor_tau: 1.0 / p.motor_time_constant,
+            drag: p.drag_coefficients,
+            rate_kp: p.rate_kp,
+            rate_ki: p.rate_ki,
+            rate_kd: [0.0; 3],
+            rate_int_lim: [p.rate_integral_limit; 3],
+            gyro_feedforward: 1.0,
+            gyro_alpha: 1.0,
+            gyro_keep: 0.0,
+            dgyro_alpha: 1.0,
+            dgyro_keep: 0.0,
+            i_factor_per_rate: 0.0,
+            thrust_response: p.thrust_response,
+        };
+        match &p.rate_loop {
+            RateLoopKind::Pi => pi,
+            RateLoopKind::Px4(g) => {
+                let authority = p.px4_torque_authority();
+                let per_axis = |f: &dyn Fn(&Px4AxisGains) -> f64| {
+                    [0, 1, 2].map(|i| f(&g.axes[i]) * authority[i] / p.inertia[i])
+                };
+                let (gyro_alpha, gyro_keep) = low_pass(g.gyro_cutoff_hz, p.substep);
+                let (dgyro_alpha, dgyro_keep) = low_pass(g.dgyro_cutoff_hz, p.substep);
+                Self {
+                    rate_kp: per_axis(&|a| a.k * a.p),
+                    rate_ki: per_axis(&|a| a.k * a.i),
+                    rate_kd: per_axis(&|a| a.k * a.d),
+                    rate_int_lim: g.axes.map(|a| {
+                        if a.k * a.i > 0.0 {
+                            a.int_lim / (a.k * a.i)
+                        } else {
+                            0.0
+                        }
+                    }),
+                    gyro_feedforward: 0.0,
+                    gyro_alpha,
+                    gyro_keep,
+                    dgyro_alpha,
+                    dgyro_keep,
+                    i_factor_per_rate: 1.0 / PX4_I_FACTOR_RATE,
+                    ..pi
+                }
+            }
+        }
+    }
+}
+
+impl<R: Real> Coefficients<R> {
+    /// The same numbers in every lane.
+    pub fn splat(c: &Coefficients<f64>) -> Self {
+        let s = |x: f64| R::splat(x);
+        let s3 = |x: [f64; 3]| x.map(R::splat);
+        Self {
+            inv_mass: s(c.inv_mass),
+            inertia: s3(c.inertia),
+            lever: s(c.lever),
+            inv_lever: s(c.inv_lever),
+            kappa: s(c.kappa),
+            inv_kappa: s(c.inv_kappa),
+            motor_max: c.motor_max.map(R::splat),
+            inv_motor_tau: s(c.inv_motor_tau),
+            drag: s3(c.drag),
+            rate_kp: s3(c.rate_kp),
+            rate_ki: s3(c.rate_ki),
+            rate_kd: s3(c.rate_kd),
+            rate_int_lim: s3(c.rate_int_lim),
+            gyro_feedforward: s(c.gyro_feedforward),
+            gyro_alpha: s(c.gyro_alpha),
+            gyro_keep: s(c.gyro_keep),
+            dgyro_alpha: s(c.dgyro_alpha),
+            dgyro_keep: s(c.dgyro_keep),
+            i_factor_per_rate: s(c.i_factor_per_rate),
+            thrust_response: s(c.thrust_response),
+        }
+    }
+}
+
 /// Motor thrusts that produce collective `thrust` and body `torque` (the X mixer), clamped to
 /// what each motor can give.
 #[inline(always)]
 pub fn mix<R: Real>(params: &VehicleParams, thrust: R, torque: [R; 3]) -> [R; 4] {
-    let d = params.arm_length / std::f64::consts::SQRT_2;
-    let tx = torque[0] * R::splat(1.0 / d);
-    let ty = torque[1] * R::splat(1.0 / d);
-    let tz = torque[2] * R::splat(1.0 / params.yaw_torque_per_thrust);
+    mix_with(
+        &Coefficients::<R>::splat(&Coefficients::of(params)),
+        thrust,
+        torque,
+    )
+}
+
+#[inline(always)]
+fn mix_with<R: Real>(k: &Coefficients<R>, thrust: R, torque: [R; 3]) -> [R; 4] {
+    let tx = torque[0] * k.inv_lever;
+    let ty = torque[1] * k.inv_lever;
+    let tz = torque[2] * k.inv_kappa;
     let quarter = R::splat(0.25);
     let lo = R::splat(0.0);
-    let hi = |i: usize| R::splat(params.motor_thrust_max * params.motor_max_scale[i]);
+    let hi = k.motor_max;
     [
-        ((thrust - tx - ty - tz) * quarter).clamp(lo, hi(0)),
-        ((thrust + tx + ty - tz) * quarter).clamp(lo, hi(1)),
-        ((thrust + tx - ty + tz) * quarter).clamp(lo, hi(2)),
-        ((thrust - tx + ty + tz) * quarter).clamp(lo, hi(3)),
+        ((thrust - tx - ty - tz) * quarter).clamp(lo, hi[0]),
+        ((thrust + tx + ty - tz) * quarter).clamp(lo, hi[1]),
+        ((thrust + tx - ty + tz) * quarter).clamp(lo, hi[2]),
+        ((thrust - tx + ty + tz) * quarter).clamp(lo, hi[3]),
     ]
 }
 
 /// Collective thrust and body torque that motor thrusts `f` produce.
 #[inline(always)]
 pub fn wrench_of_motors<R: Real>(params: &VehicleParams, f: [R; 4]) -> (R, [R; 3]) {
-    let d = R::splat(params.arm_length / std::f64::consts::SQRT_2);
-    let k = R::splat(params.yaw_torque_per_thrust);
+    wrench_with(&Coefficients::<R>::splat(&Coefficients::of(params)), f)
+}
+
+#[inline(always)]
+fn wrench_with<R: Real>(k: &Coefficients<R>, f: [R; 4]) -> (R, [R; 3]) {
+    let d = k.lever;
+    let kappa = k.kappa;
     let thrust = f[0] + f[1] + f[2] + f[3];
     let tx = d * (f[1] + f[2] - f[0] - f[3]);
     let ty = d * (f[1] + f[3] - f[0] - f[2]);
-    let tz = k * (f[2] + f[3] - f[0] - f[1]);
+    let tz = kappa * (f[2] + f[3] - f[0] - f[1]);
     (thrust, [tx, ty, tz])
 }
 
@@ -209,17 +482,23 @@ struct Derivative<R> {
 }
 
 #[inline(always)]
-fn linear_acceleration<R: Real>(params: &VehicleParams, q: [R; 4], v: [R; 3], thrust: R) -> [R; 3] {
-    let inv_m = R::splat(1.0 / params.mass);
+fn linear_acceleration<R: Real>(
+    params: &VehicleParams,
+    k: &Coefficients<R>,
+    q: [R; 4],
+    v: [R; 3],
+    thrust: R,
+) -> [R; 3] {
+    let inv_m = k.inv_mass;
     let zero = R::splat(0.0);
     let mut a = rotate(q, [zero, zero, thrust * inv_m]);
     a[2] = a[2] - R::splat(params.gravity);
     if params.drag {
         let vb = rotate_inv(q, v);
         let fb = [
-            -R::splat(params.drag_coefficients[0]) * vb[0] * inv_m,
-            -R::splat(params.drag_coefficients[1]) * vb[1] * inv_m,
-            -R::splat(params.drag_coefficients[2]) * vb[2] * inv_m,
+            -k.drag[0] * vb[0] * inv_m,
+            -k.drag[1] * vb[1] * inv_m,
+            -k.drag[2] * vb[2] * inv_m,
         ];
         let fw = rotate(q, fb);
         a = [a[0] + fw[0], a[1] + fw[1], a[2] + fw[2]];
@@ -230,13 +509,14 @@ fn linear_acceleration<R: Real>(params: &VehicleParams, q: [R; 4], v: [R; 3], th
 #[inline(always)]
 fn derivative<R: Real>(
     params: &VehicleParams,
+    k: &Coefficients<R>,
     x: &RigidBody<R>,
     motor_cmd: &[R; 4],
     wrench: Option<(R, [R; 3])>,
 ) -> Derivative<R> {
     let (thrust, torque) = match wrench {
         Some(w) => w,
-        None => wrench_of_motors(params, x.motors),
+        None => wrench_with(k, x.motors),
     };
     let half = R::splat(0.5);
     let [qw, qx, qy, qz] = x.q;
@@ -248,12 +528,8 @@ fn derivative<R: Real>(
         half * (qw * wy - qx * wz + qz * wx),
         half * (qw * wz + qx * wy - qy * wx),
     ];
-    let dv = linear_acceleration(params, x.q, x.v, thrust);
-    let j = [
-        R::splat(params.inertia[0]),
-        R::splat(params.inertia[1]),
-        R::splat(params.inertia[2]),
-    ];
+    let dv = linear_acceleration(params, k, x.q, x.v, thrust);
+    let j = k.inertia;
     let jw = [j[0] * x.w[0], j[1] * x.w[1], j[2] * x.w[2]];
     let gyro = cross(x.w, jw);
     let dw = [
@@ -263,12 +539,12 @@ fn derivative<R: Real>(
     ];
     let zero = R::splat(0.0);
     let dm = if params.motor_lag && wrench.is_none() {
-        let k = R::splat(1.0 / params.motor_time_constant);
+        let kt = k.inv_motor_tau;
         [
-            (motor_cmd[0] - x.motors[0]) * k,
-            (motor_cmd[1] - x.motors[1]) * k,
-            (motor_cmd[2] - x.motors[2]) * k,
-            (motor_cmd[3] - x.motors[3]) * k,
+            (motor_cmd[0] - x.motors[0]) * kt,
+            (motor_cmd[1] - x.motors[1]) * kt,
+            (motor_cmd[2] - x.motors[2]) * kt,
+            (motor_cmd[3] - x.motors[3]) * kt,
         ]
     } else {
         [zero; 4]
@@ -297,43 +573,95 @@ fn add_scaled<R: Real>(x: &RigidBody<R>, d: &Derivative<R>, h: R) -> RigidBody<R
     y
 }
 
-/// The flight controller's rate loop: torque that drives body rates to `cmd.rates`, with
-/// gyroscopic feed-forward; updates the rate integral. Returns motor commands.
+/// The flight controller's rate loop: torque that drives body rates to `cmd.rates`; updates
+/// the rate integral and the gyro filters. Returns motor commands.
+///
+/// One formula for both loops ([`RateLoopKind`]): `alpha = kp e + ki I - kd a_f` on the
+/// filtered rates, torque `J alpha` plus the gyroscopic feed-forward where the loop has it.
+/// The PI's coefficients make the filters pass the true rates, `kd` zero and the integral's
+/// weight one, so it runs exactly its own equations.
 #[inline(always)]
 pub fn rate_loop<R: Real>(
     params: &VehicleParams,
     x: &mut RigidBody<R>,
     cmd: &Command<R>,
 ) -> [R; 4] {
+    rate_loop_with(
+        params,
+        &Coefficients::<R>::splat(&Coefficients::of(params)),
+        x,
+        cmd,
+    )
+}
+
+#[inline(always)]
+fn rate_loop_with<R: Real>(
+    params: &VehicleParams,
+    k: &Coefficients<R>,
+    x: &mut RigidBody<R>,
+    cmd: &Command<R>,
+) -> [R; 4] {
     let zero = R::splat(0.0);
+    let one = R::splat(1.0);
+    let response = k.thrust_response;
     if !params.rate_controller {
-        return mix(params, cmd.thrust, [zero; 3]);
+        return mix_with(k, cmd.thrust * response, [zero; 3]);
     }
     let h = R::splat(params.substep);
-    let lim = R::splat(params.rate_integral_limit);
-    let j = [
-        R::splat(params.inertia[0]),
-        R::splat(params.inertia[1]),
-        R::splat(params.inertia[2]),
-    ];
+    let inv_h = R::splat(1.0 / params.substep);
+    let j = k.inertia;
     let jw = [j[0] * x.w[0], j[1] * x.w[1], j[2] * x.w[2]];
     let gyro = cross(x.w, jw);
+    let f = &mut x.rate_filter;
     let mut torque = [zero; 3];
     for i in 0..3 {
-        let e = cmd.rates[i] - x.w[i];
-        x.rate_integral[i] = (x.rate_integral[i] + e * h).clamp(-lim, lim);
+        let w = x.w[i];
+        f.rates[i] = f.rates[i] * k.gyro_keep + w * k.gyro_alpha;
+        let accel = (w - f.last[i]) * inv_h;
+        f.accel[i] = f.accel[i] * k.dgyro_keep + accel * k.dgyro_alpha;
+        f.last[i] = w;
+        let e = cmd.rates[i] - f.rates[i];
+        let scaled = e * k.i_factor_per_rate;
+        let i_factor = (one - scaled * scaled).max(zero);
+        let lim = k.rate_int_lim[i];
+        x.rate_integral[i] = (x.rate_integral[i] + i_factor * e * h).clamp(-lim, lim);
         let alpha =
-            R::splat(params.rate_kp[i]) * e + R::splat(params.rate_ki[i]) * x.rate_integral[i];
-        torque[i] = j[i] * alpha + gyro[i];
+            k.rate_kp[i] * e + k.rate_ki[i] * x.rate_integral[i] - k.rate_kd[i] * f.accel[i];
+        torque[i] = j[i] * alpha + gyro[i] * k.gyro_feedforward;
     }
-    mix(params, cmd.thrust, torque)
+    mix_with(
+        k,
+        cmd.thrust * response,
+        [
+            torque[0] * response,
+            torque[1] * response,
+            torque[2] * response,
+        ],
+    )
 }
 
 /// Advance one vehicle by one sub-step (`params.substep`) with RK4.
 #[inline(always)]
 pub fn substep<R: Real>(params: &VehicleParams, x: &mut RigidBody<R>, act: &Actuation<R>) {
+    substep_with(
+        params,
+        &Coefficients::<R>::splat(&Coefficients::of(params)),
+        x,
+        act,
+    )
+}
+
+/// [`substep`] with the vehicle's numbers in `k` (per lane for the batch); `params` gives the
+/// switches, gravity and the sub-step.
+#[inline(always)]
+pub fn substep_with<R: Real>(
+    params: &VehicleParams,
+    k: &Coefficients<R>,
+    x: &mut RigidBody<R>,
+    act: &Actuation<R>,
+) {
     let (motor_cmd, wrench) = match act {
-        Actuation::Rates(cmd) => (rate_loop(params, x, cmd), None),
+        Actuation::Rates(cmd) => (rate_loop_with(params, k, x, cmd), None),
         Actuation::Wrench { thrust, torque } => ([R::splat(0.0); 4], Some((*thrust, *torque))),
     };
     if !params.motor_lag && wrench.is_none() {
@@ -341,13 +669,13 @@ pub fn substep<R: Real>(params: &VehicleParams, x: &mut RigidBody<R>, act: &Actu
     }
     let h = R::splat(params.substep);
     let half_h = R::splat(0.5 * params.substep);
-    let k1 = derivative(params, x, &motor_cmd, wrench);
+    let k1 = derivative(params, k, x, &motor_cmd, wrench);
     let x2 = add_scaled(x, &k1, half_h);
-    let k2 = derivative(params, &x2, &motor_cmd, wrench);
+    let k2 = derivative(params, k, &x2, &motor_cmd, wrench);
     let x3 = add_scaled(x, &k2, half_h);
-    let k3 = derivative(params, &x3, &motor_cmd, wrench);
+    let k3 = derivative(params, k, &x3, &motor_cmd, wrench);
     let x4 = add_scaled(x, &k3, h);
-    let k4 = derivative(params, &x4, &motor_cmd, wrench);
+    let k4 = derivative(params, k, &x4, &motor_cmd, wrench);
     let sixth = R::splat(params.substep / 6.0);
     let two = R::splat(2.0);
     for i in 0..3 {
@@ -371,8 +699,21 @@ pub fn substep<R: Real>(params: &VehicleParams, x: &mut RigidBody<R>, act: &Actu
 /// reports): thrust of the motors as they are, drag and gravity.
 #[inline(always)]
 pub fn acceleration<R: Real>(params: &VehicleParams, x: &RigidBody<R>) -> [R; 3] {
-    let (thrust, _) = wrench_of_motors(params, x.motors);
-    linear_acceleration(params, x.q, x.v, thrust)
+    acceleration_with(
+        params,
+        &Coefficients::<R>::splat(&Coefficients::of(params)),
+        x,
+    )
+}
+
+#[inline(always)]
+pub fn acceleration_with<R: Real>(
+    params: &VehicleParams,
+    k: &Coefficients<R>,
+    x: &RigidBody<R>,
+) -> [R; 3] {
+    let (thrust, _) = wrench_with(k, x.motors);
+    linear_acceleration(params, k, x.q, x.v, thrust)
 }
 
 #[cfg(test)]

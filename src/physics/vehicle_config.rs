@@ -213,6 +213,8 @@ impl QuadrotorFile {
             rate_kp: self.rate_controller.kp_per_s,
             rate_ki: self.rate_controller.ki_per_s2,
             rate_integral_limit: self.rate_controller.integral_limit_rad,
+            rate_loop: super::model::RateLoopKind::Pi,
+            thrust_response: 1.0,
             substep: self.model.substep_s,
         }
     }

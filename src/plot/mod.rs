@@ -3,6 +3,7 @@
 //! - [`training`]: return curves per task from training logs (the paper's return figure).
 //! - [`flight`]: the paper's flight figures from a flight trace (racing: 3-D path with the
 //!   gates; stabilize: speed over time; track: commanded vs flown velocity).
+//! - [`panels`]: a grid of line panels from plain numbers (eval's robustness figure).
 //!
 //! Text: plotters is built with `ab_glyph` (no system font lookup), so the one font is loaded
 //! at run time from [`FONT_PATH`] and registered as `sans-serif`. Without it the plots are
@@ -10,6 +11,7 @@
 
 pub mod flight;
 pub mod flightlog;
+pub mod panels;
 pub mod training;
 
 use crate::tasks::Track;
