@@ -894,6 +894,11 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
     patched.stabilize.stopped = 0.0;
     patched.stabilize.yaw_rate = 0.0;
     patched.training_link = one.file.training_link.clone();
+    assert_eq!(
+        one.file.randomisation.share, 0.0,
+        "the comparison flies one vehicle"
+    );
+    patched.randomisation = one.file.randomisation.clone();
     patched.racing.track_file = one.file.racing.track_file.clone();
     assert_eq!(one.file, patched);
 }
@@ -930,4 +935,42 @@ fn vec_env_delays_the_actions_of_the_tasks_the_training_link_names() {
         shipped.share > 0.0 && shipped.delay_steps[1] >= 3,
         "{shipped:?}"
     );
+}
+
+#[test]
+fn vec_env_flies_each_episode_of_the_named_tasks_on_a_drawn_vehicle() {
+    // Every stabilize episode on a drawn vehicle, racing and track on the configured one; a
+    // new episode draws again. The physics of a drawn vehicle is tests/physics.rs's.
+    let mut cfg = tasks();
+    let r = &mut cfg.file.randomisation;
+    (r.tasks, r.share) = (vec![TaskKind::Stabilize], 1.0);
+    let nominal = vehicle().params();
+    let mut env = VecEnv::new(&cfg, &vehicle(), &TaskKind::LEARNED, 6, 3, 1);
+    let mut first = Vec::new();
+    for i in 0..6 {
+        let v = env.vehicle(i).clone();
+        if env.task_of(i) == TaskKind::Stabilize {
+            assert_ne!(v, nominal, "env {i} draws");
+            assert!(
+                (0.8 * nominal.mass..=1.2 * nominal.mass).contains(&v.mass),
+                "{v:?}"
+            );
+            assert!((0.7..=1.0 / 0.7).contains(&v.thrust_response), "{v:?}");
+        } else {
+            assert_eq!(v, nominal, "env {i} ({}) flies the config", env.task_of(i));
+        }
+        first.push(v);
+    }
+    env.reset_all();
+    for i in 0..6 {
+        if env.task_of(i) == TaskKind::Stabilize {
+            assert_ne!(*env.vehicle(i), first[i], "env {i} draws anew per episode");
+        }
+    }
+    // Shipped and one-track: the comparison setting never randomises.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let one = TasksConfig::load(&dir.join("experiments/one-track/tasks.toml")).unwrap();
+    let mut plain = VecEnv::new(&one, &vehicle(), &TaskKind::LEARNED, 6, 3, 1);
+    plain.reset_all();
+    assert!((0..6).all(|i| *plain.vehicle(i) == nominal));
 }

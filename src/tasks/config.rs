@@ -4,6 +4,7 @@
 //! race track file it names is loaded next to it into a [`TasksConfig`].
 
 pub use super::channel::TrainingLinkConfig;
+pub use super::randomisation::RandomisationConfig;
 use super::track::Track;
 use super::TaskKind;
 use crate::config::{self, join_key, Checker, ConfigError, Validate};
@@ -22,6 +23,7 @@ pub struct TasksFile {
     pub hover: HoverScenarioConfig,
     pub land: LandScenarioConfig,
     pub training_link: TrainingLinkConfig,
+    pub randomisation: RandomisationConfig,
 }
 
 /// Terminations shared by every task (each task has its own crash penalty).
@@ -209,6 +211,8 @@ impl Validate for TasksFile {
         self.land.validate(c, &join_key(prefix, "land"));
         self.training_link
             .validate(c, &join_key(prefix, "training_link"));
+        self.randomisation
+            .validate(c, &join_key(prefix, "randomisation"));
     }
 }
 

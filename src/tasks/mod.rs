@@ -9,7 +9,8 @@
 //!   the one code path that evaluation (one vehicle) and training ([`vec_env::VecEnv`]) share.
 //! - [`track`]: race tracks as data and gate geometry; [`reference`]: velocity references;
 //!   [`curriculum`]: the schedules; [`channel`]: the training link's delay and loss;
-//!   [`reward`]: the reward terms; [`config`]: `tasks.toml`.
+//!   [`reward`]: the reward terms; [`config`]: `tasks.toml`; [`randomisation`]: training's
+//!   per-episode vehicle draws.
 //! - [`observation_layout`]: the widths of the observation and the policy input row made of
 //!   it ([`pack_input`]); the one owner of those numbers.
 
@@ -18,6 +19,7 @@ pub mod config;
 pub mod curriculum;
 pub mod episode;
 pub mod observation_layout;
+pub mod randomisation;
 pub mod reference;
 pub mod reward;
 pub mod track;

@@ -11,9 +11,10 @@
 use super::channel::CommandChannel;
 use super::config::TasksConfig;
 use super::episode::{initial_body, Crash, Protocol, TaskEnv};
+use super::randomisation::VehicleDraw;
 use super::{derive_seed, pack_input, TaskKind, INPUT_WIDTH, MAX_OBS_LEN, N_TASKS};
 use crate::physics::batch::BatchSim;
-use crate::physics::{substeps_per, ActionMap, QuadState, QuadrotorFile};
+use crate::physics::{substeps_per, ActionMap, QuadState, QuadrotorFile, VehicleParams};
 use std::sync::Arc;
 
 /// An episode that ended during a step (for logging).
@@ -85,10 +86,16 @@ pub struct VecEnv {
     task_probe: [Option<usize>; N_TASKS],
     pending_reset: Vec<bool>,
     channels: Vec<CommandChannel>,
+    /// Each environment's vehicle draws (`[randomisation]`).
+    draws: Vec<VehicleDraw>,
+    /// The configured vehicle the draws vary.
+    base: VehicleParams,
 }
 
 /// Seed stream of the channels, apart from the environments' own.
 const CHANNEL_SEED: u64 = 0x11A4_C0DE_5EED_0001;
+/// Seed stream of the vehicle draws.
+const DRAW_SEED: u64 = 0x11A4_C0DE_5EED_0002;
 
 impl VecEnv {
     /// `n_envs` environments; env `i` runs `tasks[i % tasks.len()]`; `threads` workers for the
@@ -124,9 +131,19 @@ impl VecEnv {
         let mut sim = BatchSim::new(params.clone(), n_envs, threads);
         let mut states = Vec::with_capacity(n_envs);
         let mut channels = Vec::with_capacity(n_envs);
+        let mut draws = Vec::with_capacity(n_envs);
         for (i, env) in envs.iter_mut().enumerate() {
+            let mut draw = VehicleDraw::new(
+                &cfg.file.randomisation,
+                env.kind(),
+                derive_seed(seed ^ DRAW_SEED, i as u64),
+            );
+            let vehicle = draw.draw().apply(&params);
+            sim.set_vehicle(i, &vehicle)
+                .expect("a variation keeps the batch's switches");
+            draws.push(draw);
             let s0 = env.reset();
-            sim.set(i, &initial_body(&s0, &params));
+            sim.set(i, &initial_body(&s0, &vehicle));
             states.push(sim.quad_state(i, 0.0));
             let mut ch = CommandChannel::new(
                 &cfg.file.training_link,
@@ -152,6 +169,8 @@ impl VecEnv {
             task_probe,
             pending_reset: vec![false; n_envs],
             channels,
+            draws,
+            base: params,
         }
     }
 
@@ -176,6 +195,12 @@ impl VecEnv {
     /// The setpoint channel of environment `i` (this episode's delay and loss).
     pub fn channel(&self, i: usize) -> &CommandChannel {
         &self.channels[i]
+    }
+
+    /// The vehicle environment `i` flies this episode (the configured one, or its
+    /// `[randomisation]` draw).
+    pub fn vehicle(&self, i: usize) -> &VehicleParams {
+        self.sim.vehicle(i)
     }
 
     /// Environment `i` (its task context, a_prev, episode counters).
@@ -329,8 +354,12 @@ impl VecEnv {
 
     /// A fresh episode in environment `i`, written into the simulator.
     fn reset_one(&mut self, i: usize) {
+        let vehicle = self.draws[i].draw().apply(&self.base);
+        self.sim
+            .set_vehicle(i, &vehicle)
+            .expect("a variation keeps the batch's switches");
         let s0 = self.envs[i].reset();
-        self.sim.set(i, &initial_body(&s0, &self.sim.params));
+        self.sim.set(i, &initial_body(&s0, &vehicle));
         self.states[i] = self.sim.quad_state(i, 0.0);
         self.channels[i].reset(self.envs[i].a_prev());
         self.pending_reset[i] = false;

@@ -1,0 +1,188 @@
+//! Training's per-episode vehicle randomisation (`config/tasks.toml` `[randomisation]`,
+//! docs/DESIGN.md §15): a share of the training episodes of the named tasks fly a vehicle
+//! drawn from ranges of the [`Variation`] factors, so the policy learns what real vehicles
+//! vary instead of one set of numbers. Evaluation always flies the configured vehicle (or
+//! `eval --robustness`'s). Each environment draws from its own seeded stream.
+
+use super::TaskKind;
+use crate::config::{Checker, Validate};
+use crate::physics::{Px4RateGains, Variation};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// `[randomisation]`. A range `[1, 1]` (`[1, 1]` for drag too) keeps that factor nominal.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RandomisationConfig {
+    /// Tasks whose episodes may fly a drawn vehicle.
+    pub tasks: Vec<TaskKind>,
+    /// Share of those tasks' episodes that do (0 = off).
+    pub share: f64,
+    /// Factor ranges, uniform in `[low, high]`; `rate_bandwidth` and `motor_tau` log-uniform
+    /// (x0.5 as likely as x2).
+    pub mass: [f64; 2],
+    pub hover_throttle: [f64; 2],
+    pub rate_bandwidth: [f64; 2],
+    pub motor_tau: [f64; 2],
+    pub drag: [f64; 2],
+    /// Share of the drawn vehicles whose rate loop is PX4's PID (PX4's defaults, MC_*RATE_K
+    /// the drawn bandwidth) instead of the configured PI.
+    pub px4_rate_loop_share: f64,
+}
+
+impl RandomisationConfig {
+    /// Nothing drawn: every episode flies the configured vehicle.
+    pub fn off() -> Self {
+        Self {
+            tasks: Vec::new(),
+            share: 0.0,
+            mass: [1.0, 1.0],
+            hover_throttle: [1.0, 1.0],
+            rate_bandwidth: [1.0, 1.0],
+            motor_tau: [1.0, 1.0],
+            drag: [1.0, 1.0],
+            px4_rate_loop_share: 0.0,
+        }
+    }
+}
+
+impl Validate for RandomisationConfig {
+    fn validate(&self, c: &mut Checker, p: &str) {
+        c.range(p, "share", self.share, 0.0, 1.0);
+        c.range(p, "px4_rate_loop_share", self.px4_rate_loop_share, 0.0, 1.0);
+        let ranges: [(&str, [f64; 2], f64, f64); 5] = [
+            ("mass", self.mass, 0.5, 2.0),
+            ("hover_throttle", self.hover_throttle, 0.5, 2.0),
+            ("rate_bandwidth", self.rate_bandwidth, 0.1, 10.0),
+            ("motor_tau", self.motor_tau, 0.1, 10.0),
+            ("drag", self.drag, 0.0, 10.0),
+        ];
+        for (name, r, lo, hi) in ranges {
+            c.range(p, &format!("{name}[0]"), r[0], lo, hi);
+            c.range(p, &format!("{name}[1]"), r[1], lo, hi);
+            if r[0] > r[1] {
+                c.fail(
+                    p,
+                    name,
+                    format!("{r:?} is not [low, high]; allowed: low <= high"),
+                );
+            }
+        }
+    }
+}
+
+/// One environment's draws.
+#[derive(Debug, Clone)]
+pub struct VehicleDraw {
+    cfg: RandomisationConfig,
+    /// This environment's chance of a drawn vehicle (0 when `tasks` does not name its task).
+    share: f64,
+    rng: StdRng,
+}
+
+impl VehicleDraw {
+    pub fn new(cfg: &RandomisationConfig, task: TaskKind, seed: u64) -> Self {
+        Self {
+            share: if cfg.tasks.contains(&task) {
+                cfg.share
+            } else {
+                0.0
+            },
+            cfg: cfg.clone(),
+            rng: StdRng::seed_from_u64(seed),
+        }
+    }
+
+    /// The vehicle of the next episode. An environment whose draws are off takes nothing from
+    /// its stream, so turning randomisation off leaves training as it was.
+    pub fn draw(&mut self) -> Variation {
+        if self.share <= 0.0 || self.rng.random::<f64>() >= self.share {
+            return Variation::NOMINAL;
+        }
+        let c = &self.cfg;
+        let rng = &mut self.rng;
+        let mut uniform = |r: [f64; 2]| {
+            if r[0] < r[1] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
+        let mass = uniform(c.mass);
+        let hover_throttle = uniform(c.hover_throttle);
+        let drag = uniform(c.drag);
+        let bw = uniform([c.rate_bandwidth[0].ln(), c.rate_bandwidth[1].ln()]).exp();
+        let tau = uniform([c.motor_tau[0].ln(), c.motor_tau[1].ln()]).exp();
+        let px4 = c.px4_rate_loop_share > 0.0 && rng.random::<f64>() < c.px4_rate_loop_share;
+        Variation {
+            mass,
+            hover_throttle,
+            rate_bandwidth: bw,
+            motor_tau: tau,
+            drag,
+            px4_rate_loop: px4.then_some(Px4RateGains::DEFAULTS),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn on() -> RandomisationConfig {
+        RandomisationConfig {
+            tasks: vec![TaskKind::Stabilize],
+            share: 0.5,
+            mass: [0.8, 1.2],
+            hover_throttle: [0.7, 1.3],
+            rate_bandwidth: [0.5, 2.0],
+            motor_tau: [0.5, 2.0],
+            drag: [0.0, 3.0],
+            px4_rate_loop_share: 0.5,
+        }
+    }
+
+    #[test]
+    fn draws_stay_in_their_ranges_in_the_share_asked_for() {
+        let mut d = VehicleDraw::new(&on(), TaskKind::Stabilize, 7);
+        let draws: Vec<Variation> = (0..4000).map(|_| d.draw()).collect();
+        let varied: Vec<&Variation> = draws.iter().filter(|v| !v.is_nominal()).collect();
+        let share = varied.len() as f64 / draws.len() as f64;
+        assert!((share - 0.5).abs() < 0.04, "share {share}");
+        for v in &varied {
+            assert!((0.8..=1.2).contains(&v.mass), "{v:?}");
+            assert!((0.7..=1.3).contains(&v.hover_throttle), "{v:?}");
+            assert!((0.5..=2.0).contains(&v.rate_bandwidth), "{v:?}");
+            assert!((0.5..=2.0).contains(&v.motor_tau), "{v:?}");
+            assert!((0.0..=3.0).contains(&v.drag), "{v:?}");
+        }
+        let px4 = varied.iter().filter(|v| v.px4_rate_loop.is_some()).count();
+        assert!((px4 as f64 / varied.len() as f64 - 0.5).abs() < 0.06);
+        let slow = varied.iter().filter(|v| v.motor_tau < 1.0).count() as f64;
+        assert!(
+            (slow / varied.len() as f64 - 0.5).abs() < 0.06,
+            "log-uniform about 1"
+        );
+    }
+
+    #[test]
+    fn other_tasks_and_off_fly_the_configured_vehicle() {
+        let mut d = VehicleDraw::new(&on(), TaskKind::Racing, 7);
+        assert!((0..100).all(|_| d.draw().is_nominal()));
+        let mut d = VehicleDraw::new(&RandomisationConfig::off(), TaskKind::Stabilize, 7);
+        assert!((0..100).all(|_| d.draw().is_nominal()));
+    }
+
+    #[test]
+    fn a_reversed_range_is_refused_by_name() {
+        let mut c = on();
+        c.motor_tau = [2.0, 0.5];
+        let mut k = Checker::new();
+        c.validate(&mut k, "randomisation");
+        let e = k
+            .into_result(std::path::Path::new("tasks.toml"))
+            .unwrap_err();
+        assert_eq!(e.key, "randomisation.motor_tau");
+    }
+}
