@@ -1016,3 +1016,31 @@ fn parameters_read_list_and_set_change_the_failsafe() {
     );
     assert!(sitl.stderr().contains("PARAM COM_OF_LOSS_T"), "logged");
 }
+
+/// `--rate-loop px4`: PX4's rate gains are parameters of the emulated PX4 (REAL32, PX4's
+/// defaults), a PARAM_SET takes within PX4's ranges, and the banner names the loop flown.
+#[test]
+fn px4_rate_gains_are_parameters_of_the_emulated_px4() {
+    let sitl = Sitl::start("rate_pid", &["--rate-loop", "px4"]);
+    let mut l = Link::new(&sitl.addr);
+    l.heartbeat(WAIT, |_| true).expect("heartbeat");
+    let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+    for (name, want) in [
+        ("MC_ROLLRATE_P", 0.15),
+        ("MC_ROLLRATE_D", 0.003),
+        ("MC_YAWRATE_I", 0.1),
+        ("IMU_GYRO_CUTOFF", 40.0),
+    ] {
+        let v = l.read_param(name, -1).unwrap_or_else(|| panic!("{name}"));
+        assert_eq!((v.param_value, v.param_type), (want as f32, real), "{name}");
+    }
+    let v = l.set_param("MC_ROLLRATE_K", 0.5, real).expect("answered");
+    assert_eq!(v.param_value, 0.5);
+    let v = l.set_param("MC_ROLLRATE_P", 9.0, real).expect("answered");
+    assert_eq!(v.param_value, 0.15, "outside PX4's range: not taken");
+    let banner = sitl.banner.join("\n");
+    assert!(
+        banner.contains("rate loop: PX4 PID, MC_ROLLRATE_P 0.15"),
+        "{banner}"
+    );
+}

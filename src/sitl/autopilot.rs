@@ -215,6 +215,11 @@ impl Autopilot {
         self.cfg.kind
     }
 
+    /// The emulated PX4's parameters as they are now (PARAM_SET included).
+    pub fn px4_params(&self) -> &Px4Params {
+        &self.cfg.px4
+    }
+
     fn px4(&self) -> bool {
         self.cfg.kind == AutopilotKind::Px4
     }

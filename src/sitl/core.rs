@@ -14,7 +14,7 @@
 
 use super::autopilot::{Autopilot, AutopilotConfig};
 use super::messages;
-use super::settings::{ClockMode, SitlConfig};
+use super::settings::{ClockMode, SitlConfig, SitlRateLoop};
 use super::streams::{realtime_step, StreamKind, Streams};
 use super::vehicle::{EmulatedVehicle, VehicleEvent};
 use crate::link::codec::Frame;
@@ -22,7 +22,7 @@ use crate::link::mavlink::{state, status};
 use crate::link::thrust_curve::ThrustCurve;
 use crate::link::vicon::{self, ViconObject};
 use crate::physics::sensors::SensorModel;
-use crate::physics::{Command, QuadrotorFile};
+use crate::physics::{Command, QuadrotorFile, RateLoopKind};
 use mavlink::dialects::common::{
     MavCmd, MavEstimatorType, MavMessage, MavResult, MavSeverity, AUTOPILOT_VERSION_DATA,
     SET_ATTITUDE_TARGET_DATA,
@@ -389,6 +389,18 @@ impl SitlCore {
     }
 
     /// Advance one control period and produce this step's telemetry.
+    /// `[sitl] rate_loop = "px4"`: the vehicle flies PX4's PID with the gains the emulated
+    /// PX4's MC_* / IMU_* parameters hold now (a PARAM_SET retunes it from this step on).
+    fn fly_configured_rate_loop(&mut self) {
+        if self.cfg.rate_loop != SitlRateLoop::Px4 {
+            return;
+        }
+        let want = RateLoopKind::Px4(self.autopilot.px4_params().rate_pid.gains());
+        if self.vehicle.quad.params.rate_loop != want {
+            self.vehicle.quad.params.rate_loop = want;
+        }
+    }
+
     pub fn step(&mut self, out: &mut Outbox) {
         while let Some((release, _)) = self.uplink.front() {
             if *release > self.t + 1e-9 {
@@ -401,6 +413,7 @@ impl SitlCore {
         let est = self.est;
         let cmd = self.autopilot.control(self.t, self.dt, &est);
         self.last_cmd = cmd;
+        self.fly_configured_rate_loop();
         self.vehicle_events.clear();
         self.vehicle.step(&cmd, self.dt, &mut self.vehicle_events);
         self.steps += 1;

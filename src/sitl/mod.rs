@@ -51,6 +51,7 @@ pub mod core;
 pub mod fc_control;
 pub mod messages;
 pub mod params;
+pub mod rate_pid;
 pub mod server;
 mod settings;
 pub mod signing;
@@ -59,7 +60,7 @@ pub mod vehicle;
 
 pub use settings::{
     ArduPilotParams, ClockMode, FaultConfig, GroundConfig, LossAction, Px4Params, RatesConfig,
-    SitlConfig, ViconOutputConfig,
+    SitlConfig, SitlRateLoop, ViconOutputConfig,
 };
 
 use crate::config::{Checker, Validate};
@@ -111,6 +112,10 @@ pub struct Args {
     /// Offboard-loss failsafe: land or hold (overrides sitl.px4.offboard_loss_action).
     #[arg(long, value_parser = parse_loss_action)]
     pub offboard_loss: Option<LossAction>,
+    /// The emulated vehicle's rate loop: vehicle (config/quadrotor.toml's PI) or px4 (PX4's
+    /// PID with [sitl.px4.rate_pid]; overrides sitl.rate_loop).
+    #[arg(long, value_enum)]
+    pub rate_loop: Option<SitlRateLoop>,
     /// Fault injection, KEY=VALUE of [sitl.faults] (repeatable), e.g. loss_uplink=0.1,
     /// motor_failure=2, mass_scale=1.2, wind_n=[1.0,0.0,0.0].
     #[arg(long = "fault", value_name = "KEY=VALUE")]
@@ -185,6 +190,9 @@ pub fn resolve_config(
         Some("off") => cfg.vicon.rate_hz = 0.0,
         Some(t) => cfg.vicon.target = t.to_string(),
         None => {}
+    }
+    if let Some(r) = args.rate_loop {
+        cfg.rate_loop = r;
     }
     if let Some(a) = args.offboard_loss {
         cfg.px4.offboard_loss_action = a;
@@ -382,6 +390,24 @@ fn print_banner(
             o,
             "GUID_OPTIONS bit 3 unset: thrust is a climb rate, 0.5 holds altitude"
         )?;
+    }
+    match cfg.rate_loop {
+        settings::SitlRateLoop::Vehicle => writeln!(o, "rate loop: the vehicle's PI")?,
+        settings::SitlRateLoop::Px4 => {
+            let g = &cfg.px4.rate_pid;
+            writeln!(
+                o,
+                "rate loop: PX4 PID, MC_ROLLRATE_P {} I {} D {} K {}, MC_YAWRATE_P {} I {}, \
+                 IMU_GYRO_CUTOFF {} Hz",
+                g.mc_rollrate_p,
+                g.mc_rollrate_i,
+                g.mc_rollrate_d,
+                g.mc_rollrate_k,
+                g.mc_yawrate_p,
+                g.mc_yawrate_i,
+                g.imu_gyro_cutoff
+            )?
+        }
     }
     writeln!(o, "hover throttle {:.3}", c.hover_throttle)?;
     if !cfg.param_overrides.is_empty() {

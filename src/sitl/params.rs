@@ -23,10 +23,14 @@
 //! NAME=VALUE` sets any of them at start. Indices count each stack's table (alphabetical), and
 //! `param_count` is its length, not PX4's ~980 or ArduPilot's ~1350.
 //!
+//! PX4's rate-controller gains (MC_ROLLRATE_P ... MC_YR_INT_LIM, IMU_GYRO_CUTOFF,
+//! IMU_DGYRO_CUTOFF, REAL32) read and write `[sitl.px4.rate_pid]`, which the emulated vehicle
+//! flies when `[sitl] rate_loop = "px4"`, from the next step on.
+//!
 //! An unknown name: PX4 answers with a STATUSTEXT (the recorded PX4; PX4 main sends
 //! PARAM_ERROR, a development-dialect message), ArduPilot with nothing.
 
-use super::settings::{ArduPilotParams, LossAction, Px4Params};
+use super::settings::{ArduPilotParams, LossAction, Px4Params, Px4RatePid};
 use crate::link::mavlink::modes::AutopilotKind;
 use mavlink::dialects::common::{MavMessage, MavParamType, PARAM_VALUE_DATA};
 
@@ -60,12 +64,29 @@ const PX4: &[(&str, Source)] = &[
     ("COM_RC_IN_MODE", Stored(Int(3))),
     ("EKF2_EV_CTRL", Stored(Int(0))),
     ("EKF2_HGT_REF", Stored(Int(1))),
+    ("IMU_DGYRO_CUTOFF", Flown),
+    ("IMU_GYRO_CUTOFF", Flown),
     ("MAV_0_MODE", Stored(Int(0))),
     ("MAV_0_RATE", Stored(Int(1200))),
     ("MAV_1_MODE", Stored(Int(2))),
     ("MAV_1_RATE", Stored(Int(0))),
     ("MAV_2_MODE", Stored(Int(0))),
     ("MAV_2_RATE", Stored(Int(0))),
+    ("MC_PITCHRATE_D", Flown),
+    ("MC_PITCHRATE_I", Flown),
+    ("MC_PITCHRATE_K", Flown),
+    ("MC_PITCHRATE_P", Flown),
+    ("MC_PR_INT_LIM", Flown),
+    ("MC_ROLLRATE_D", Flown),
+    ("MC_ROLLRATE_I", Flown),
+    ("MC_ROLLRATE_K", Flown),
+    ("MC_ROLLRATE_P", Flown),
+    ("MC_RR_INT_LIM", Flown),
+    ("MC_YAWRATE_D", Flown),
+    ("MC_YAWRATE_I", Flown),
+    ("MC_YAWRATE_K", Flown),
+    ("MC_YAWRATE_P", Flown),
+    ("MC_YR_INT_LIM", Flown),
     ("MPC_LAND_SPEED", Flown),
     ("MPC_THR_HOVER", Flown),
     ("NAV_DLL_ACT", Stored(Int(0))),
@@ -198,7 +219,7 @@ impl ParamTable {
             "DISARM_DELAY" => Int8(ap.disarm_delay_s.round().clamp(0.0, 127.0) as i8),
             "GUID_OPTIONS" => Int(ap.guid_options.min(i32::MAX as u32) as i32),
             "GUID_TIMEOUT" => Real(ap.guid_timeout_s as f32),
-            _ => return None,
+            other => Real(px4.rate_pid.get(other)? as f32),
         })
     }
 
@@ -314,7 +335,14 @@ impl ParamTable {
             "DISARM_DELAY" => int(0.0, 127.0).map(|x| a.disarm_delay_s = x),
             "GUID_OPTIONS" => int(0.0, 65535.0).map(|x| a.guid_options = x as u32),
             "GUID_TIMEOUT" => real(0.1, 60.0).map(|x| a.guid_timeout_s = x),
-            _ => Err(format!("{name}: not emulated")),
+            other => match Px4RatePid::range(other) {
+                Some((lo, hi)) => real(lo, hi).map(|x| {
+                    if let Some(slot) = p.rate_pid.slot(other) {
+                        *slot = x;
+                    }
+                }),
+                None => Err(format!("{name}: not emulated")),
+            },
         };
         match r {
             Ok(()) => SetOutcome::Set,

@@ -2,6 +2,7 @@
 //! addresses, telemetry rates, the stack parameters it honours (PX4 COM_*, ArduPilot GUID_*),
 //! the ground model and the faults it injects. Every key is documented in the .toml.
 
+pub use super::rate_pid::{Px4RatePid, SitlRateLoop};
 use crate::config::{join_key, Checker, Validate};
 use crate::frames::MocapWorld;
 use crate::link::mavlink::modes::AutopilotKind;
@@ -50,6 +51,8 @@ pub struct SitlConfig {
     pub start_yaw_deg: f64,
     pub thrust_model_factor: f64,
     pub lockstep_idle_timeout_s: f64,
+    /// The emulated vehicle's rate loop: the configured PI or PX4's PID.
+    pub rate_loop: SitlRateLoop,
     pub log_path: Option<PathBuf>,
     pub rates: RatesConfig,
     pub px4: Px4Params,
@@ -94,6 +97,8 @@ pub struct Px4Params {
     pub com_disarm_land_s: f64,
     pub com_disarm_prflt_s: f64,
     pub land_speed_mps: f64,
+    /// PX4's rate controller, flown when `[sitl] rate_loop = "px4"`.
+    pub rate_pid: Px4RatePid,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,6 +234,7 @@ impl Validate for SitlConfig {
         c.range(&p, "com_disarm_land_s", x.com_disarm_land_s, 0.0, 60.0);
         c.range(&p, "com_disarm_prflt_s", x.com_disarm_prflt_s, 0.0, 600.0);
         c.range(&p, "land_speed_mps", x.land_speed_mps, 0.1, 5.0);
+        x.rate_pid.validate(c, &join_key(&p, "rate_pid"));
         let p = join_key(prefix, "ardupilot");
         let a = &self.ardupilot;
         c.range_u(&p, "guid_options", a.guid_options as u64, 0, 0xFFFF);
