@@ -27,6 +27,7 @@ fn full_loop(c: &mut Criterion) {
         resume: false,
         quiet: true,
         snapshot_every: None,
+        threads: None,
     };
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.checkpoint_interval = 0;

@@ -346,6 +346,25 @@ pub fn folder_of(file: &Path) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
+/// `40M`, `500k`, `1000000`.
+pub fn parse_samples(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (num, mult) = match t.chars().last() {
+        Some('k' | 'K') => (&t[..t.len() - 1], 1e3),
+        Some('M' | 'm') => (&t[..t.len() - 1], 1e6),
+        Some('G' | 'g') => (&t[..t.len() - 1], 1e9),
+        _ => (t, 1.0),
+    };
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("{s:?} is not a sample count; allowed e.g. 40M, 500k, 100000"))?;
+    let n = v * mult;
+    if !(n >= 1.0 && n <= 1e12) {
+        return Err(format!("{s:?}: allowed 1 ..= 1e12 samples"));
+    }
+    Ok(n.round() as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -21,6 +21,7 @@ pub mod program;
 pub mod scenario;
 pub mod sim;
 pub mod sitl;
+pub mod sweep;
 pub mod tasks;
 pub mod trace;
 #[cfg(feature = "train")]

@@ -75,6 +75,9 @@ enum Command {
     Plot(Absent),
     /// A short open-loop simulated flight printed as a table.
     Sim(sim::Args),
+    /// Train and evaluate a grid of architectures x seeds x budgets (resumable, or as a Slurm
+    /// array job) and write its comparison table and figure into the results file.
+    Sweep(quadpilot::sweep::Args),
 }
 
 /// `quadpilot sitl`: the emulator's flags, or `run` and scenarios.
@@ -155,6 +158,7 @@ fn main() {
         #[cfg(not(feature = "plot"))]
         Command::Plot(_) => Err(quadpilot::not_in_this_build("quadpilot plot", "plot")),
         Command::Sim(a) => sim::run(a),
+        Command::Sweep(a) => quadpilot::sweep::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -29,7 +29,7 @@ const LAYERS: &[&[&str]] = &[
     &["fly"],
     &["sitl"],
     &["program"],
-    &["scenario", "fuzz"],
+    &["scenario", "fuzz", "sweep"],
 ];
 
 /// One source file of `src/` as the rules see it.

@@ -31,6 +31,7 @@ fn stabilize_training_improves_the_evaluated_return() {
         resume: false,
         quiet: true,
         snapshot_every: None,
+        threads: None,
     };
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.n_envs = 256;
@@ -128,6 +129,7 @@ fn training_is_deterministic_for_a_seed() {
             resume: false,
             quiet: true,
             snapshot_every: None,
+            threads: None,
         };
         let mut setup = Setup::load(&args).unwrap();
         setup.ppo.n_envs = 64;

@@ -61,26 +61,13 @@ pub struct Args {
     /// multiple of this many samples (e.g. 20M, for the paper's 20M/40M comparison).
     #[arg(long, value_parser = parse_samples, value_name = "SAMPLES")]
     pub snapshot_every: Option<u64>,
+    /// Threads of the training engine (overrides train.toml `threads`; the same seed gives the
+    /// same run at any count up to 8). 1 ..= 256.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
+    pub threads: Option<u64>,
 }
 
-/// `40M`, `500k`, `1000000`.
-pub fn parse_samples(s: &str) -> Result<u64, String> {
-    let t = s.trim();
-    let (num, mult) = match t.chars().last() {
-        Some('k' | 'K') => (&t[..t.len() - 1], 1e3),
-        Some('M' | 'm') => (&t[..t.len() - 1], 1e6),
-        Some('G' | 'g') => (&t[..t.len() - 1], 1e9),
-        _ => (t, 1.0),
-    };
-    let v: f64 = num
-        .parse()
-        .map_err(|_| format!("{s:?} is not a sample count; allowed e.g. 40M, 500k, 100000"))?;
-    let n = v * mult;
-    if !(n >= 1.0 && n <= 1e12) {
-        return Err(format!("{s:?}: allowed 1 ..= 1e12 samples"));
-    }
-    Ok(n.round() as u64)
-}
+pub use crate::config::parse_samples;
 
 /// Everything one run needs, loaded and checked before anything trains.
 pub struct Setup {
@@ -102,6 +89,9 @@ impl Setup {
         let mut ppo: PpoConfig = crate::config::load(&ppo_path)?;
         if let Some(s) = args.seed {
             ppo.seed = s;
+        }
+        if let Some(t) = args.threads {
+            ppo.threads = t as usize;
         }
         let vehicle = QuadrotorFile::load(&dir.join("quadrotor.toml"))?;
         let tasks_cfg = TasksConfig::load(&dir.join("tasks.toml"))?;

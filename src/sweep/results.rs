@@ -1,0 +1,334 @@
+//! A sweep's evaluations gathered into its section of the results file: per budget, a table
+//! of each architecture's mean, standard deviation (over seeds, n - 1) and n per metric, the
+//! seed-by-seed rows under it, and the return-curve figure (each architecture's mean over its
+//! seeds). The section sits between `<!-- sweep:NAME -->` and `<!-- /sweep:NAME -->` and is
+//! rewritten whole each time; the rest of the file is left as it is.
+
+use super::grid::{budget_name, Grid};
+use super::jobs::eval_file;
+use anyhow::Context;
+use std::path::Path;
+
+/// The metrics of one evaluation (`quadpilot eval --format json`, racing, stabilize, track).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CellMetrics {
+    pub racing_sr: Option<f64>,
+    pub mge: Option<f64>,
+    pub stabilize_sr: Option<f64>,
+    pub t_half: Option<f64>,
+    pub t_full: Option<f64>,
+    pub track_e_v: Option<f64>,
+}
+
+impl CellMetrics {
+    /// Parse the JSON lines of one evaluation.
+    pub fn parse(text: &str) -> crate::Result<Self> {
+        let mut m = Self::default();
+        for (i, line) in text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+        {
+            let v: serde_json::Value = serde_json::from_str(line)
+                .with_context(|| format!("line {}: not a JSON object", i + 1))?;
+            let f = |k: &str| v[k].as_f64();
+            match v["task"].as_str() {
+                Some("racing") => {
+                    m.racing_sr = f("success_rate");
+                    m.mge = f("mean_gate_error_m");
+                }
+                Some("stabilize") => {
+                    m.stabilize_sr = f("success_rate");
+                    m.t_half = f("t_half_s");
+                    m.t_full = f("t_full_s");
+                }
+                Some("track") => m.track_e_v = f("velocity_error_mps"),
+                _ => {}
+            }
+        }
+        Ok(m)
+    }
+
+    fn columns(&self) -> [Option<f64>; 6] {
+        [
+            self.racing_sr,
+            self.mge,
+            self.stabilize_sr,
+            self.t_half,
+            self.t_full,
+            self.track_e_v,
+        ]
+    }
+}
+
+/// Every evaluation found: (arch, budget, seed, metrics).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Report {
+    pub rows: Vec<(String, u64, u64, CellMetrics)>,
+    cells_complete: usize,
+}
+
+impl Report {
+    /// Cells with an evaluation at every budget.
+    pub fn complete_cells(&self) -> usize {
+        self.cells_complete
+    }
+}
+
+pub fn collect(grid: &Grid) -> crate::Result<Report> {
+    let mut r = Report::default();
+    for cell in grid.cells() {
+        let dir = cell.dir(grid);
+        let mut all = true;
+        for &b in &grid.budgets {
+            let f = eval_file(&dir, b);
+            match std::fs::read_to_string(&f) {
+                Ok(text) => {
+                    let m = CellMetrics::parse(&text)
+                        .with_context(|| format!("reading {}", f.display()))?;
+                    r.rows.push((cell.arch.clone(), b, cell.seed, m));
+                }
+                Err(_) => all = false,
+            }
+        }
+        r.cells_complete += all as usize;
+    }
+    Ok(r)
+}
+
+/// Mean, sample standard deviation and count of the values present.
+pub fn spread(xs: &[Option<f64>]) -> Option<(f64, f64, usize)> {
+    let v: Vec<f64> = xs
+        .iter()
+        .flatten()
+        .copied()
+        .filter(|x| x.is_finite())
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    let n = v.len();
+    let mean = v.iter().sum::<f64>() / n as f64;
+    let std = if n > 1 {
+        (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+    } else {
+        0.0
+    };
+    Some((mean, std, n))
+}
+
+const HEADER: &str =
+    "| racing SR | MGE [m] | stabilize SR | t_half [s] | t_full [s] | track e_v [m/s] |";
+const DIGITS: [usize; 6] = [2, 3, 2, 2, 2, 2];
+
+/// The section's markdown (without its markers).
+pub fn section(grid: &Grid, grid_path_note: &str, r: &Report) -> String {
+    let mut s = format!(
+        "Written by `quadpilot sweep {grid_path_note}` (archs {}, seeds {:?}, budgets {}, {} \
+         evaluation episodes per task; mean ± standard deviation over seeds (n - 1), n = seeds \
+         with the figure). {} of {} cells evaluated.\n",
+        grid.archs.join(", "),
+        grid.seeds,
+        grid.budgets
+            .iter()
+            .map(|b| budget_name(*b))
+            .collect::<Vec<_>>()
+            .join(", "),
+        grid.episodes,
+        r.complete_cells(),
+        grid.cells().len()
+    );
+    for &b in &grid.budgets {
+        s.push_str(&format!(
+            "\n**{}**\n\n| architecture | seeds {HEADER}\n",
+            budget_name(b)
+        ));
+        s.push_str("|---|---|---|---|---|---|---|---|\n");
+        for arch in &grid.archs {
+            let rows: Vec<&CellMetrics> = r
+                .rows
+                .iter()
+                .filter(|(a, bb, _, _)| a == arch && *bb == b)
+                .map(|(_, _, _, m)| m)
+                .collect();
+            let mut line = format!("| {arch} | {} |", rows.len());
+            for (k, d) in DIGITS.iter().enumerate() {
+                let col: Vec<Option<f64>> = rows.iter().map(|m| m.columns()[k]).collect();
+                match spread(&col) {
+                    Some((m, sd, n)) => {
+                        line.push_str(&format!(" {m:.d$} ± {sd:.d$} (n={n}) |", d = *d))
+                    }
+                    None => line.push_str(" - |"),
+                }
+            }
+            s.push_str(&line);
+            s.push('\n');
+        }
+    }
+    s.push_str("\nSeed by seed:\n\n| architecture | budget | seed ");
+    s.push_str(HEADER);
+    s.push_str("\n|---|---|---|---|---|---|---|---|---|\n");
+    for (arch, b, seed, m) in &r.rows {
+        let mut line = format!("| {arch} | {} | {seed} |", budget_name(*b));
+        for (k, d) in DIGITS.iter().enumerate() {
+            match m.columns()[k] {
+                Some(x) if x.is_finite() => line.push_str(&format!(" {x:.d$} |", d = *d)),
+                _ => line.push_str(" - |"),
+            }
+        }
+        s.push_str(&line);
+        s.push('\n');
+    }
+    s
+}
+
+/// Put `body` between the section's markers in `text` (appended under a heading if absent).
+pub fn splice(text: &str, name: &str, body: &str) -> String {
+    let open = format!("<!-- sweep:{name} -->");
+    let close = format!("<!-- /sweep:{name} -->");
+    if let (Some(a), Some(b)) = (text.find(&open), text.find(&close)) {
+        if a < b {
+            return format!("{}{open}\n{body}{}", &text[..a], &text[b..]);
+        }
+    }
+    let mut t = text.to_string();
+    if !t.is_empty() && !t.ends_with('\n') {
+        t.push('\n');
+    }
+    format!("{t}\n## Sweep `{name}`\n\n{open}\n{body}{close}\n")
+}
+
+/// Write the section (and, with plots, the figure) for `r`.
+pub fn write(grid: &Grid, grid_file: &Path, r: &Report) -> crate::Result<()> {
+    let mut body = section(grid, &grid_file.display().to_string(), r);
+    #[cfg(feature = "plot")]
+    if let Some(rel) = figure(grid)? {
+        body.push_str(&format!(
+            "\nReturn curves (each architecture's mean over its seeds):\n\n![{}]({})\n",
+            grid.name, rel
+        ));
+    }
+    let old = std::fs::read_to_string(&grid.results).unwrap_or_default();
+    let new = splice(&old, &grid.name, &body);
+    if let Some(dir) = grid.results.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(&grid.results, new)
+        .with_context(|| format!("writing {}", grid.results.display()))?;
+    Ok(())
+}
+
+/// The return-curve figure; its path relative to the results file, None when no run has a
+/// log yet.
+#[cfg(feature = "plot")]
+fn figure(grid: &Grid) -> crate::Result<Option<String>> {
+    use crate::plot::training::ReturnCurves;
+    let mut curves = Vec::new();
+    for arch in &grid.archs {
+        let runs: Vec<ReturnCurves> = grid
+            .cells()
+            .iter()
+            .filter(|c| &c.arch == arch)
+            .filter_map(|c| ReturnCurves::read(&c.dir(grid)).ok())
+            .collect();
+        if let Some(mean) = mean_curves(arch, &runs) {
+            curves.push(mean);
+        }
+    }
+    if curves.is_empty() {
+        return Ok(None);
+    }
+    crate::plot::training::plot_returns(&curves, &grid.figure, &crate::plot::PlotStyle::detect())?;
+    let base = grid.results.parent().unwrap_or(Path::new(""));
+    let rel = relative(&grid.figure, base);
+    Ok(Some(rel))
+}
+
+/// The seeds' curves averaged point by point (the seeds of one grid log at the same sample
+/// counts), as far as the shortest goes.
+#[cfg(feature = "plot")]
+fn mean_curves(
+    arch: &str,
+    runs: &[crate::plot::training::ReturnCurves],
+) -> Option<crate::plot::training::ReturnCurves> {
+    let first = runs.iter().find(|r| !r.tasks.is_empty())?;
+    let runs: Vec<&crate::plot::training::ReturnCurves> =
+        runs.iter().filter(|r| !r.tasks.is_empty()).collect();
+    let mut tasks = Vec::new();
+    for (task, _) in &first.tasks {
+        let per: Vec<&Vec<(f64, f64)>> = runs
+            .iter()
+            .filter_map(|r| r.tasks.iter().find(|(t, _)| t == task).map(|(_, p)| p))
+            .collect();
+        let len = per.iter().map(|p| p.len()).min().unwrap_or(0);
+        let pts = (0..len)
+            .map(|i| {
+                let x = per[0][i].0;
+                let y = per.iter().map(|p| p[i].1).sum::<f64>() / per.len() as f64;
+                (x, y)
+            })
+            .collect();
+        tasks.push((task.clone(), pts));
+    }
+    tasks.retain(|(_, p): &(String, Vec<(f64, f64)>)| !p.is_empty());
+    if tasks.is_empty() {
+        return None;
+    }
+    Some(crate::plot::training::ReturnCurves {
+        name: format!("{arch} (n={})", runs.len()),
+        tasks,
+    })
+}
+
+/// `path` relative to `base` when it lies under it, else as given.
+fn relative(path: &Path, base: &Path) -> String {
+    path.strip_prefix(base)
+        .unwrap_or(path)
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spread_is_the_sample_standard_deviation_over_what_is_there() {
+        let (m, sd, n) = spread(&[Some(1.0), None, Some(3.0)]).unwrap();
+        assert_eq!((m, n), (2.0, 2));
+        assert!((sd - 2f64.sqrt()).abs() < 1e-12);
+        assert_eq!(spread(&[None]), None);
+        assert_eq!(spread(&[Some(0.5)]), Some((0.5, 0.0, 1)));
+    }
+
+    #[test]
+    fn splice_replaces_only_its_own_section() {
+        let t = "# R\n\nintro\n";
+        let once = splice(t, "a", "one\n");
+        assert!(once.starts_with(
+            "# R\n\nintro\n\n## Sweep `a`\n\n<!-- sweep:a -->\none\n<!-- /sweep:a -->\n"
+        ));
+        let twice = splice(&format!("{once}\ntail\n"), "a", "two\n");
+        assert!(
+            twice.contains("<!-- sweep:a -->\ntwo\n<!-- /sweep:a -->\n\ntail"),
+            "{twice}"
+        );
+        assert!(!twice.contains("one"));
+        let other = splice(&twice, "b", "x\n");
+        assert!(other.contains("two") && other.contains("<!-- sweep:b -->\nx\n"));
+    }
+
+    #[test]
+    fn eval_json_lines_give_the_columns() {
+        let text = r#"{"task":"racing","success_rate":1.0,"mean_gate_error_m":0.2}
+{"task":"stabilize","success_rate":0.9,"t_half_s":0.5,"t_full_s":null}
+{"task":"track","velocity_error_mps":1.1}
+"#;
+        let m = CellMetrics::parse(text).unwrap();
+        assert_eq!(
+            m.columns(),
+            [Some(1.0), Some(0.2), Some(0.9), Some(0.5), None, Some(1.1)]
+        );
+        assert!(CellMetrics::parse("not json").is_err());
+    }
+}

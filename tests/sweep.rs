@@ -1,0 +1,212 @@
+//! `quadpilot sweep`: a real grid of real training runs (tiny budgets), each cell its own
+//! `quadpilot train` and `quadpilot eval` process, resumed and collected; and its Slurm array
+//! script run task by task as bash runs it.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_quadpilot"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn grid(dir: &Path, name: &str, archs: &str, seeds: &str, samples: &str) -> PathBuf {
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let text = format!(
+        r#"name = "{name}"
+out = "{out}"
+config_dir = "{config}"
+archs = {archs}
+seeds = {seeds}
+samples = {samples}
+threads = 1
+episodes = 2
+results = "{results}"
+figure = "{figure}"
+"#,
+        out = dir.join("runs").display(),
+        config = config.display(),
+        results = dir.join("RESULTS.md").display(),
+        figure = dir.join("figures/returns.png").display(),
+    );
+    let p = dir.join("grid.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn mtime(p: &Path) -> std::time::SystemTime {
+    std::fs::metadata(p)
+        .and_then(|m| m.modified())
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
+    let dir = temp_dir("sweep-grid");
+    let g = grid(
+        &dir,
+        "tiny",
+        r#"["mtrl", "single"]"#,
+        "[1, 2]",
+        r#"["16k", "33k"]"#,
+    );
+    std::fs::write(dir.join("RESULTS.md"), "# Results\n\nkept as it is\n").unwrap();
+    let out = bin()
+        .arg("sweep")
+        .arg(&g)
+        .args(["--jobs", "2"])
+        .output()
+        .expect("run quadpilot sweep");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let runs = dir.join("runs");
+    for cell in ["mtrl-s1", "mtrl-s2", "single-s1", "single-s2"] {
+        for f in [
+            "train.done",
+            "eval-16k.jsonl",
+            "eval-33k.jsonl",
+            "policy.onnx",
+        ] {
+            assert!(runs.join(cell).join(f).exists(), "{cell}/{f}\n{err}");
+        }
+        let cmd = std::fs::read_to_string(runs.join(cell).join("command.txt")).unwrap();
+        assert!(
+            cmd.contains("--threads 1") && cmd.contains("--snapshot-every 16000"),
+            "{cmd}"
+        );
+    }
+    let results = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    assert!(
+        results.starts_with("# Results\n\nkept as it is\n"),
+        "{results}"
+    );
+    assert!(results.contains("<!-- sweep:tiny -->") && results.contains("<!-- /sweep:tiny -->"));
+    assert!(
+        results.contains("**16k**") && results.contains("**33k**"),
+        "{results}"
+    );
+    assert!(
+        results.contains("| mtrl | 2 |") && results.contains("| single | 2 |"),
+        "{results}"
+    );
+    assert!(results.contains("(n=2)"), "{results}");
+    assert!(results.contains("4 of 4 cells evaluated"), "{results}");
+    assert!(results.contains("| single | 33k | 2 |"), "{results}");
+    assert!(results.contains("](figures/returns.png)"), "{results}");
+    assert!(dir.join("figures/returns.png").exists());
+
+    // Again: nothing is retrained or re-evaluated; the section is rewritten in place.
+    let train_log = runs.join("mtrl-s1/train.log");
+    let eval_log = runs.join("single-s2/eval-33k.jsonl");
+    let (t0, e0) = (mtime(&train_log), mtime(&eval_log));
+    // A cell whose evaluation went missing (a stop mid-sweep) gets only that step redone.
+    std::fs::remove_file(runs.join("mtrl-s2/eval-16k.jsonl")).unwrap();
+    let out = bin().arg("sweep").arg(&g).output().expect("run again");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(mtime(&train_log), t0, "trained again");
+    assert_eq!(mtime(&eval_log), e0, "evaluated again");
+    assert!(runs.join("mtrl-s2/eval-16k.jsonl").exists());
+    let again = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    assert_eq!(again.matches("<!-- sweep:tiny -->").count(), 1);
+
+    // A stopped run resumes from its checkpoint.
+    std::fs::remove_file(runs.join("single-s1/train.done")).unwrap();
+    std::fs::remove_file(runs.join("single-s1/eval-33k.jsonl")).unwrap();
+    let out = bin().arg("sweep").arg(&g).output().expect("resume");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cmd = std::fs::read_to_string(runs.join("single-s1/command.txt")).unwrap();
+    assert!(cmd.contains("--resume"), "{cmd}");
+
+    // Bad input names what is wrong.
+    let bad = bin()
+        .arg("sweep")
+        .arg(&g)
+        .args(["--cell", "mtrl:9"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not in the grid"));
+}
+
+#[test]
+fn the_slurm_array_script_runs_each_cell_as_its_task() {
+    let dir = temp_dir("sweep-slurm");
+    let g = grid(&dir, "slurm", r#"["mtrl"]"#, "[3, 4]", r#"["16k"]"#);
+    let script = dir.join("sweep.sbatch");
+    let out = bin()
+        .arg("sweep")
+        .arg(&g)
+        .arg("--emit-slurm")
+        .arg(&script)
+        .output()
+        .expect("emit");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&script).unwrap();
+    assert!(text.contains("#SBATCH --array=0-1"), "{text}");
+    assert!(text.contains("#SBATCH --cpus-per-task=1"), "{text}");
+    let syntax = Command::new("bash")
+        .arg("-n")
+        .arg(&script)
+        .status()
+        .unwrap();
+    assert!(syntax.success(), "bash -n {}", script.display());
+    for task in ["0", "1"] {
+        let run = Command::new("bash")
+            .arg(&script)
+            .env("SLURM_ARRAY_TASK_ID", task)
+            .env("QUADPILOT", env!("CARGO_BIN_EXE_quadpilot"))
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "task {task}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    for cell in ["mtrl-s3", "mtrl-s4"] {
+        assert!(
+            dir.join("runs").join(cell).join("eval-16k.jsonl").exists(),
+            "{cell}"
+        );
+    }
+    assert!(
+        !dir.join("RESULTS.md").exists(),
+        "a cell task writes no table"
+    );
+    let bad = Command::new("bash")
+        .arg(&script)
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    let collect = bin()
+        .arg("sweep")
+        .arg(&g)
+        .arg("--collect-only")
+        .output()
+        .unwrap();
+    assert!(collect.status.success(), "{}", String::from_utf8_lossy(&collect.stderr));
+    let results = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    assert!(
+        results.contains("| mtrl | 2 |") && results.contains("2 of 2 cells"),
+        "{results}"
+    );
+}
