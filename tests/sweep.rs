@@ -203,7 +203,11 @@ fn the_slurm_array_script_runs_each_cell_as_its_task() {
         .arg("--collect-only")
         .output()
         .unwrap();
-    assert!(collect.status.success(), "{}", String::from_utf8_lossy(&collect.stderr));
+    assert!(
+        collect.status.success(),
+        "{}",
+        String::from_utf8_lossy(&collect.stderr)
+    );
     let results = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
     assert!(
         results.contains("| mtrl | 2 |") && results.contains("2 of 2 cells"),

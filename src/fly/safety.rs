@@ -85,6 +85,10 @@ pub struct Evidence {
     /// An agile task (racing, stabilize) is flying: `agile_tilt_max_deg` bounds the tilt
     /// instead of `tilt_max_deg`.
     pub agile: bool,
+    /// The vehicle is descending to land or is on the ground disarming: the geofence's floor
+    /// does not apply (the ground is where it goes; an estimate whose height drifted puts
+    /// that ground below the floor, as PX4 SIH's does by ~0.5 m in 20 s).
+    pub landing: bool,
     /// The operator asked for a kill.
     pub operator_kill: bool,
 }
@@ -102,6 +106,7 @@ impl Evidence {
             position: p,
             tilt_rad: 0.0,
             agile: false,
+            landing: false,
             operator_kill: false,
         }
     }
@@ -317,7 +322,13 @@ impl SafetyGate {
             return Some((Authority::Autopilot, Reason::StateNonFinite));
         }
         let p = e.position;
-        let inside = (0..3).all(|i| p[i] >= c.geofence_min_m[i] && p[i] <= c.geofence_max_m[i]);
+        let floor = if e.landing {
+            f64::NEG_INFINITY
+        } else {
+            c.geofence_min_m[2]
+        };
+        let min = [c.geofence_min_m[0], c.geofence_min_m[1], floor];
+        let inside = (0..3).all(|i| p[i] >= min[i] && p[i] <= c.geofence_max_m[i]);
         if !inside {
             return Some((
                 authority_of(c.geofence_action),
@@ -580,6 +591,24 @@ mod tests {
         e.autopilot_age_s = 10.0;
         g.assess(&e);
         assert!(g.reset(&healthy()).unwrap_err().contains("autopilot"));
+    }
+
+    #[test]
+    fn the_geofence_floor_does_not_apply_while_landing_but_its_walls_do() {
+        let g = gate();
+        let mut e = healthy();
+        e.position = Vector3::new(1.0, 1.0, -0.6);
+        assert!(
+            matches!(g.check(&e), Some((_, Reason::Geofence { .. }))),
+            "flying: below the floor"
+        );
+        e.landing = true;
+        assert_eq!(g.check(&e), None, "landing: the ground is where it goes");
+        e.position = Vector3::new(31.0, 1.0, -0.6);
+        assert!(
+            matches!(g.check(&e), Some((_, Reason::Geofence { .. }))),
+            "landing: a wall"
+        );
     }
 
     #[test]

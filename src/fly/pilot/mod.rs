@@ -394,6 +394,7 @@ impl Pilot {
             position: now.state.map_or(Vector3::zeros(), |s| s.p),
             tilt_rad: now.state.map_or(0.0, |s| s.tilt()),
             agile: self.agile_tilt(now.t),
+            landing: matches!(self.phase, Phase::Landing | Phase::Disarming { .. }),
             operator_kill: kill,
         }
     }
@@ -1155,6 +1156,7 @@ impl Pilot {
             position: state.map_or(Vector3::zeros(), |s| s.p),
             tilt_rad: state.map_or(0.0, |s| s.tilt()),
             agile: false,
+            landing: false,
             operator_kill: false,
         };
         match self.s.gate.reset(&e) {
