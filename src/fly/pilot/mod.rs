@@ -442,6 +442,9 @@ impl Pilot {
             stop: kill || self.shutting_down,
             autopilot: *ap,
             link_and_state_ok: now.link_ok && now.fresh,
+            upright: now
+                .state
+                .is_some_and(|s| s.tilt().to_degrees() <= self.s.gate.config().tilt_max_deg),
             report,
             stream_before_mode_s: self.s.cfg.stream_before_mode_s,
             handshake_timeout_s: self.s.cfg.handshake_timeout_s,

@@ -218,6 +218,9 @@ pub struct GroundView {
     pub autopilot: AutopilotStatus,
     /// The autopilot's link is alive and the state is fresh and finite.
     pub link_and_state_ok: bool,
+    /// The vehicle's tilt is within `[safety] tilt_max_deg` (a vehicle lying on its side, or
+    /// an estimator that thinks so, is not armed).
+    pub upright: bool,
     /// The command report that is new this tick.
     pub report: Option<CommandReport>,
     /// `[fly] stream_before_mode_s`.
@@ -373,12 +376,21 @@ fn streaming(v: &GroundView, since: f64) -> GroundStep {
     }
     if !v.link_and_state_ok {
         GroundStep::Lost
+    } else if !v.upright {
+        NOT_UPRIGHT
     } else if v.t - since >= v.stream_before_mode_s && v.autopilot.streams == Readiness::Ready {
         GroundStep::RequestOffboard
     } else {
         GroundStep::Wait
     }
 }
+
+/// The vehicle is tilted past `[safety] tilt_max_deg` before arming: real PX4 SIH left its
+/// vehicle on its side (94-98 deg) after a landing, and the next flight armed and took off.
+const NOT_UPRIGHT: GroundStep = GroundStep::Finish {
+    clean: false,
+    why: "the vehicle is not upright on the ground (tilt over [safety] tilt_max_deg); not arming",
+};
 
 fn offboard(v: &GroundView, since: f64) -> GroundStep {
     if v.stop {
@@ -392,7 +404,9 @@ fn offboard(v: &GroundView, since: f64) -> GroundStep {
             why: "the autopilot refused the offboard mode (its reason is in the log)",
         };
     }
-    if v.autopilot.offboard {
+    if v.autopilot.offboard && !v.upright {
+        NOT_UPRIGHT
+    } else if v.autopilot.offboard {
         GroundStep::Arm
     } else if v.wall - since > v.handshake_timeout_s {
         GroundStep::Finish {
@@ -418,6 +432,7 @@ mod tests {
                 ..AutopilotStatus::UNKNOWN
             },
             link_and_state_ok: true,
+            upright: true,
             report: None,
             stream_before_mode_s: 1.0,
             handshake_timeout_s: 5.0,
@@ -486,6 +501,20 @@ mod tests {
         assert_eq!(h.step(&p, &v), GroundStep::Wait);
         v.link_and_state_ok = false;
         assert_eq!(h.step(&p, &v), GroundStep::Lost);
+    }
+
+    #[test]
+    fn a_vehicle_that_is_not_upright_is_not_armed() {
+        let mut h = Handshake::default();
+        let mut v = view();
+        v.t = 10.5;
+        v.upright = false;
+        let streaming = Phase::Streaming { since: 9.5 };
+        assert_eq!(h.step(&streaming, &v), NOT_UPRIGHT);
+        v.autopilot.offboard = true;
+        assert_eq!(h.step(&Phase::Offboard { since: 9.5 }, &v), NOT_UPRIGHT);
+        v.upright = true;
+        assert_eq!(h.step(&Phase::Offboard { since: 9.5 }, &v), GroundStep::Arm);
     }
 
     #[test]
