@@ -149,3 +149,83 @@ fn training_is_deterministic_for_a_seed() {
     );
     assert!(fa.len() > 1000 && fb.len() > 1000);
 }
+
+/// `[[schedule]]`: a phase's keys take over from its sample count on (the log says so, the
+/// learning rate changes there) and the policy file records the settings and schedule it was
+/// trained with.
+#[test]
+fn a_scheduled_phase_takes_over_and_the_policy_records_it() {
+    let out = std::env::temp_dir().join(format!("quadpilot-sched-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let args = Args {
+        tasks: TaskKind::LEARNED.to_vec(),
+        arch: "mtrl".parse().unwrap(),
+        samples: 4 * 64 * 32,
+        seed: Some(5),
+        out: out.clone(),
+        config: Some(PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/train.toml"
+        ))),
+        config_dir: Some(PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config"
+        ))),
+        resume: false,
+        quiet: true,
+        snapshot_every: None,
+        threads: None,
+    };
+    let mut setup = Setup::load(&args).unwrap();
+    setup.ppo.n_envs = 64;
+    setup.ppo.rollout_steps = 32;
+    setup.ppo.minibatch_size = 512;
+    setup.ppo.lr_schedule = quadpilot::train::ppo_config::LrSchedule::Constant;
+    setup.ppo.schedule = vec![quadpilot::train::ppo_config::SchedulePhase {
+        at: "4096".into(),
+        learning_rate: Some(1e-4),
+        ent_coef: None,
+        clip_coef: None,
+        epochs: Some(2),
+        target_kl: None,
+        log_std_min: None,
+    }];
+    let o = train(&args, &TaskKind::LEARNED, &setup, "test").unwrap();
+    let log = std::fs::read_to_string(out.join("train.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let lr: Vec<(u64, f64, u64)> = lines
+        .iter()
+        .map(|l| {
+            (
+                l["samples"].as_u64().unwrap(),
+                l["learning_rate"].as_f64().unwrap(),
+                l["epochs"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    // The update after 2048 samples is before the phase, the ones after 4096 in it.
+    assert_eq!(
+        (lr[0].1, lr[0].2),
+        (setup.ppo.learning_rate, setup.ppo.epochs as u64),
+        "{lr:?}"
+    );
+    assert!(
+        lr[2..].iter().all(|&(_, r, e)| r == 1e-4 && e <= 2),
+        "{lr:?}"
+    );
+    let vehicle = QuadrotorFile::load_default().unwrap();
+    let policy = OnnxPolicy::load(&o.policy, &Expectations::for_vehicle(&vehicle)).unwrap();
+    let training = policy
+        .metadata()
+        .provenance
+        .training
+        .clone()
+        .expect("recorded");
+    let t: serde_json::Value = serde_json::from_str(&training).unwrap();
+    assert_eq!(t["schedule"][0]["at"], "4096");
+    assert_eq!(t["schedule"][0]["learning_rate"], 1e-4);
+    assert_eq!(t["n_envs"], 64);
+}

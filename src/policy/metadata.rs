@@ -46,6 +46,7 @@
 //! | `quadpilot.provenance.code_revision` | the quadpilot build that trained it |
 //! | `quadpilot.provenance.command_line` | the command that trained it |
 //! | `quadpilot.provenance.created_utc` | RFC 3339 time of export |
+//! | `quadpilot.provenance.training` | optional: the PPO settings and `[[schedule]]` the run trained with (JSON) |
 //!
 //! Action mapping `ctbr-v1` (= [`crate::physics::ActionMap::command`]): each action component is
 //! clamped to [-1, 1]; thrust = (a0 + 1) / 2 * thrust_max_n; rate_i = a_i * body_rate_max_radps[i].
@@ -178,6 +179,9 @@ pub struct Provenance {
     pub command_line: String,
     /// RFC 3339 UTC time of export.
     pub created_utc: String,
+    /// The PPO settings the run trained with, its `[[schedule]]` included, as JSON (optional:
+    /// files written before it was recorded have none).
+    pub training: Option<String>,
 }
 
 impl Provenance {
@@ -190,6 +194,7 @@ impl Provenance {
             code_revision: code_revision(),
             command_line: command_line.to_string(),
             created_utc: rfc3339_utc(std::time::SystemTime::now()),
+            training: None,
         }
     }
 }
@@ -362,6 +367,9 @@ impl PolicyMetadata {
         w.put("provenance.code_revision", p.code_revision.clone());
         w.put("provenance.command_line", p.command_line.clone());
         w.put("provenance.created_utc", p.created_utc.clone());
+        if let Some(t) = &p.training {
+            w.put("provenance.training", t.clone());
+        }
         w.0
     }
 
@@ -642,6 +650,12 @@ impl<'a> Reader<'a> {
             .ok_or_else(|| Problem::MissingKey { key: key(k) })
     }
 
+    /// An optional key: `None` when the file has none.
+    fn opt_str(&self, k: &str) -> Option<&'a str> {
+        self.used.borrow_mut().insert(k.to_string());
+        self.map.get(k).copied()
+    }
+
     fn bad(&self, k: &str, reason: impl Into<String>) -> Problem {
         Problem::BadValue {
             key: key(k),
@@ -738,6 +752,7 @@ impl<'a> Reader<'a> {
             code_revision: self.str("provenance.code_revision")?.to_string(),
             command_line: self.str("provenance.command_line")?.to_string(),
             created_utc: self.str("provenance.created_utc")?.to_string(),
+            training: self.opt_str("provenance.training").map(str::to_string),
         };
         if !ARCH_NAMES.contains(&provenance.architecture.as_str()) {
             return Err(self.bad(

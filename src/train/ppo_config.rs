@@ -4,7 +4,7 @@
 //! training run.
 
 use super::loss::LossCoefs;
-use crate::config::{Checker, Validate};
+use crate::config::{join_key, Checker, Validate};
 use crate::tasks::{TaskKind, N_TASKS};
 use serde::{Deserialize, Serialize};
 
@@ -75,6 +75,52 @@ pub struct PpoConfig {
     /// Every this many updates, fly the deterministic policy (the mean action, as deployed)
     /// on fresh episodes of each task and log its return and crash rate; 0 never.
     pub eval_interval: u64,
+    /// Phases of the run (`[[schedule]]`, optional): from each phase's sample count on, its
+    /// keys replace the ones above. Ascending `at`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<SchedulePhase>,
+}
+
+/// One `[[schedule]]` entry: the keys that change from `at` samples on (the run's total,
+/// resumes included). With the linear schedule a phase's `learning_rate` is the value the
+/// anneal starts from, so the rate at progress p is `learning_rate * (1 - p)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulePhase {
+    /// A sample count such as "100M".
+    pub at: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ent_coef: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip_coef: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_kl: Option<f64>,
+    /// Per task; a task left out keeps its floor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_std_min: Option<PerTaskChange>,
+}
+
+/// Some of the per-task values.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerTaskChange {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub racing: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stabilize: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track: Option<f64>,
+}
+
+impl SchedulePhase {
+    /// The phase's start, samples (0 when `at` does not parse; validation refuses that).
+    pub fn start(&self) -> u64 {
+        crate::config::parse_samples(&self.at).unwrap_or(0)
+    }
 }
 
 impl Validate for PpoConfig {
@@ -124,6 +170,28 @@ impl Validate for PpoConfig {
             1 << 40,
         );
         c.range_u(p, "eval_interval", self.eval_interval, 0, 1 << 40);
+        let mut last = 0;
+        for (i, ph) in self.schedule.iter().enumerate() {
+            let key = format!("schedule[{i}]");
+            match crate::config::parse_samples(&ph.at) {
+                Err(e) => c.fail(p, &format!("{key}.at"), e),
+                Ok(n) if n <= last && i > 0 => c.fail(
+                    p,
+                    &format!("{key}.at"),
+                    format!(
+                        "{:?} is not after the phase before; allowed: ascending",
+                        ph.at
+                    ),
+                ),
+                Ok(n) => {
+                    last = n;
+                    // Each phase's values in the ranges above (the phase applied to the base).
+                    let mut now = self.at(n);
+                    now.schedule.clear();
+                    now.validate(c, &join_key(p, &key));
+                }
+            }
+        }
     }
 }
 
@@ -152,6 +220,43 @@ impl PerTask {
 }
 
 impl PpoConfig {
+    /// The settings in force at `samples`: these with every `[[schedule]]` phase that has
+    /// begun applied in order.
+    pub fn at(&self, samples: u64) -> PpoConfig {
+        let mut c = self.clone();
+        for ph in self.schedule.iter().filter(|ph| ph.start() <= samples) {
+            if let Some(x) = ph.learning_rate {
+                c.learning_rate = x;
+            }
+            if let Some(x) = ph.ent_coef {
+                c.ent_coef = x;
+            }
+            if let Some(x) = ph.clip_coef {
+                c.clip_coef = x;
+            }
+            if let Some(x) = ph.epochs {
+                c.epochs = x;
+            }
+            if let Some(x) = ph.target_kl {
+                c.target_kl = x;
+            }
+            if let Some(f) = ph.log_std_min {
+                c.log_std_min.racing = f.racing.unwrap_or(c.log_std_min.racing);
+                c.log_std_min.stabilize = f.stabilize.unwrap_or(c.log_std_min.stabilize);
+                c.log_std_min.track = f.track.unwrap_or(c.log_std_min.track);
+            }
+        }
+        c
+    }
+
+    /// How many phases have begun at `samples`.
+    pub fn phase_at(&self, samples: u64) -> usize {
+        self.schedule
+            .iter()
+            .filter(|ph| ph.start() <= samples)
+            .count()
+    }
+
     /// Samples per rollout.
     pub fn rollout_size(&self) -> usize {
         self.n_envs * self.rollout_steps
@@ -181,6 +286,78 @@ impl PpoConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn shipped() -> PpoConfig {
+        crate::config::load(&crate::config::default_config_dir().join("train.toml")).unwrap()
+    }
+
+    #[test]
+    fn a_schedule_changes_its_keys_from_its_sample_count_on() {
+        let mut c = shipped();
+        c.schedule = vec![
+            SchedulePhase {
+                at: "100M".into(),
+                learning_rate: Some(1.5e-3),
+                ent_coef: None,
+                clip_coef: None,
+                epochs: None,
+                target_kl: None,
+                log_std_min: Some(PerTaskChange {
+                    racing: None,
+                    stabilize: Some(-1.6),
+                    track: None,
+                }),
+            },
+            SchedulePhase {
+                at: "200M".into(),
+                learning_rate: None,
+                ent_coef: Some(0.01),
+                clip_coef: None,
+                epochs: Some(3),
+                target_kl: None,
+                log_std_min: None,
+            },
+        ];
+        let early = c.at(99_999_999);
+        assert_eq!(
+            (early.learning_rate, early.phase_at(99_999_999)),
+            (c.learning_rate, 0)
+        );
+        let mid = c.at(100_000_000);
+        assert_eq!(mid.learning_rate, 1.5e-3);
+        assert_eq!(mid.log_std_min.stabilize, -1.6);
+        assert_eq!(mid.log_std_min.racing, c.log_std_min.racing);
+        assert_eq!(mid.epochs, c.epochs);
+        let late = c.at(250_000_000);
+        assert_eq!(
+            (late.learning_rate, late.ent_coef, late.epochs),
+            (1.5e-3, 0.01, 3)
+        );
+        assert_eq!(c.phase_at(250_000_000), 2);
+        let mut k = Checker::new();
+        c.validate(&mut k, "");
+        assert!(k.into_result(std::path::Path::new("t.toml")).is_ok());
+        // Out of order, and out of range in a phase: refused by name.
+        c.schedule[1].at = "50M".into();
+        let mut k = Checker::new();
+        c.validate(&mut k, "");
+        assert_eq!(
+            k.into_result(std::path::Path::new("t.toml"))
+                .unwrap_err()
+                .key,
+            "schedule[1].at"
+        );
+        c.schedule[1].at = "300M".into();
+        c.schedule[1].ent_coef = Some(5.0);
+        let mut k = Checker::new();
+        c.validate(&mut k, "");
+        assert_eq!(
+            k.into_result(std::path::Path::new("t.toml"))
+                .unwrap_err()
+                .key,
+            "schedule[1].ent_coef"
+        );
+    }
 
     #[test]
     fn linear_schedule_anneals_to_zero() {

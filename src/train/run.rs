@@ -382,6 +382,7 @@ pub fn train(
     let start = Instant::now();
     let start_samples = run.samples;
     env.observe(&mut step.rows);
+    let mut phase = 0;
     while run.samples < args.samples {
         let t_iter = Instant::now();
         env.set_total_samples(run.samples);
@@ -389,9 +390,19 @@ pub fn train(
         let rollout_s = t_iter.elapsed().as_secs_f64();
         run.learner.values(&step.rows, &mut step.last_values);
         buf.compute_gae(&step.last_values, cfg.gamma, cfg.gae_lambda);
-        let lr = cfg.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
+        let now = cfg.at(run.samples);
+        if now.phase_at(run.samples) != phase {
+            phase = now.phase_at(run.samples);
+            run.learner.floor_log_std(&now.log_std_min.by_index());
+            tracing::info!(
+                "schedule: phase {phase} from {} samples: {}",
+                run.samples,
+                serde_json::to_string(&cfg.schedule[phase - 1]).unwrap_or_default()
+            );
+        }
+        let lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
         let t_update = Instant::now();
-        let diag = ppo_update(&mut run.learner, &buf, cfg, lr, &mut run.rng);
+        let diag = ppo_update(&mut run.learner, &buf, &now, lr, &mut run.rng);
         run.learner.obs_norm.freeze();
         let update_s = t_update.elapsed().as_secs_f64();
         run.iteration += 1;
@@ -633,11 +644,9 @@ fn write_policy(
     path: &Path,
 ) -> crate::Result<()> {
     let net = learner.to_actor_network();
-    let meta = PolicyMetadata::new(
-        &net,
-        &setup.vehicle,
-        Provenance::now(arch.name(), samples, seed, command_line),
-    );
+    let mut provenance = Provenance::now(arch.name(), samples, seed, command_line);
+    provenance.training = Some(serde_json::to_string(&setup.ppo)?);
+    let meta = PolicyMetadata::new(&net, &setup.vehicle, provenance);
     export::write(path, &net, &meta)
 }
 
