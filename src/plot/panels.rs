@@ -45,7 +45,7 @@ pub fn plot_panels(
     }
     ensure_parent(out)?;
     let root =
-        BitMapBackend::new(out, (420 * columns as u32, 300 * rows as u32)).into_drawing_area();
+        BitMapBackend::new(out, (320 * columns as u32, 230 * rows as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(drawing)?;
     let areas: Vec<Area<'_>> = root.split_evenly((rows, columns));
     for (area, p) in areas.iter().zip(panels) {
