@@ -125,6 +125,7 @@ impl BatchSim {
         put(&mut k.dgyro_alpha, c.dgyro_alpha);
         put(&mut k.dgyro_keep, c.dgyro_keep);
         put(&mut k.i_factor_per_rate, c.i_factor_per_rate);
+        put(&mut k.px4_allocation, c.px4_allocation);
         put(&mut k.thrust_response, c.thrust_response);
         for a in 0..3 {
             put(&mut k.inertia[a], c.inertia[a]);

@@ -327,6 +327,9 @@ pub struct Coefficients<R> {
     pub dgyro_keep: R,
     /// The integral's weight falls as `1 - (e * this)^2` (PX4's i_factor; 0 = always 1).
     pub i_factor_per_rate: R,
+    /// 1: PX4's control allocation (sequential desaturation, airmode off) turns thrust and
+    /// torque into motor thrusts; 0: each motor is clipped on its own (the PI's vehicle).
+    pub px4_allocation: R,
     pub thrust_response: R,
 }
 
@@ -363,6 +366,7 @@ impl Coefficients<f64> {
             dgyro_alpha: 1.0,
             dgyro_keep: 0.0,
             i_factor_per_rate: 0.0,
+            px4_allocation: 0.0,
             thrust_response: p.thrust_response,
         };
         match &p.rate_loop {
@@ -391,6 +395,7 @@ impl Coefficients<f64> {
                     dgyro_alpha,
                     dgyro_keep,
                     i_factor_per_rate: 1.0 / PX4_I_FACTOR_RATE,
+                    px4_allocation: 1.0,
                     ..pi
                 }
             }
@@ -423,6 +428,7 @@ impl<R: Real> Coefficients<R> {
             dgyro_alpha: s(c.dgyro_alpha),
             dgyro_keep: s(c.dgyro_keep),
             i_factor_per_rate: s(c.i_factor_per_rate),
+            px4_allocation: s(c.px4_allocation),
             thrust_response: s(c.thrust_response),
         }
     }
@@ -453,6 +459,77 @@ fn mix_with<R: Real>(k: &Coefficients<R>, thrust: R, torque: [R; 3]) -> [R; 4] {
         ((thrust + tx - ty + tz) * quarter).clamp(lo, hi[2]),
         ((thrust - tx + ty + tz) * quarter).clamp(lo, hi[3]),
     ]
+}
+
+/// PX4's gain along `v` that brings the motor thrusts `sp` back inside `[0, hi]` as far as it
+/// can (ControlAllocationSequentialDesaturation::computeDesaturationGain): the most negative
+/// plus the most positive per-motor correction of the saturated motors.
+#[inline(always)]
+fn desaturation_gain<R: Real>(v: [R; 4], sp: [R; 4], hi: [R; 4]) -> R {
+    let zero = R::splat(0.0);
+    let (mut k_min, mut k_max) = (zero, zero);
+    for i in 0..4 {
+        let over = (sp[i] - hi[i]).max(zero);
+        let under = (zero - sp[i]).max(zero);
+        let k = (under - over) / v[i];
+        k_min = k_min.min(k);
+        k_max = k_max.max(k);
+    }
+    k_min + k_max
+}
+
+/// PX4's desaturation along `v` (desaturateActuators): the gain, then half the gain of what
+/// is left; with `reduce_only`, nothing when the first gain would push the other way.
+#[inline(always)]
+fn desaturate<R: Real>(sp: &mut [R; 4], v: [R; 4], hi: [R; 4], reduce_only: bool) {
+    let zero = R::splat(0.0);
+    let g = desaturation_gain(v, *sp, hi);
+    // reduce_only: a gain below 0 leaves sp as it is (both passes).
+    let keep = if reduce_only {
+        g.if_nonneg(R::splat(1.0), zero)
+    } else {
+        R::splat(1.0)
+    };
+    for i in 0..4 {
+        sp[i] = sp[i] + g * keep * v[i];
+    }
+    let g2 = R::splat(0.5) * desaturation_gain(v, *sp, hi) * keep;
+    for i in 0..4 {
+        sp[i] = sp[i] + g2 * v[i];
+    }
+}
+
+/// Motor thrusts from collective `thrust` and body `torque` as PX4's control allocator gives
+/// them with airmode off (MC_AIRMODE 0, its default): roll and pitch mixed with thrust, the
+/// thrust lowered (never raised) until the motors fit, then roll and pitch cut; yaw added
+/// last with 15 % headroom over the top and cut first, the thrust lowered again; the outputs
+/// clipped. The quad-X mix's columns are the directions.
+#[inline(always)]
+fn px4_allocation<R: Real>(k: &Coefficients<R>, thrust: R, torque: [R; 3]) -> [R; 4] {
+    let quarter = R::splat(0.25);
+    let tx = torque[0] * k.inv_lever * quarter;
+    let ty = torque[1] * k.inv_lever * quarter;
+    let tz = torque[2] * k.inv_kappa * quarter;
+    let t = thrust * quarter;
+    let one = R::splat(1.0);
+    let (p, n) = (one, -one);
+    let down = [n, n, n, n];
+    let roll = [n, p, p, n];
+    let pitch = [n, p, n, p];
+    let yaw = [n, n, p, p];
+    let hi = k.motor_max;
+    let mut sp = [t - tx - ty, t + tx + ty, t + tx - ty, t - tx + ty];
+    desaturate(&mut sp, down, hi, true);
+    desaturate(&mut sp, roll, hi, false);
+    desaturate(&mut sp, pitch, hi, false);
+    for i in 0..4 {
+        sp[i] = sp[i] + tz * yaw[i];
+    }
+    let m = R::splat(1.15);
+    desaturate(&mut sp, yaw, [hi[0] * m, hi[1] * m, hi[2] * m, hi[3] * m], false);
+    desaturate(&mut sp, down, hi, true);
+    let lo = R::splat(0.0);
+    [0, 1, 2, 3].map(|i| sp[i].clamp(lo, hi[i]))
 }
 
 /// Collective thrust and body torque that motor thrusts `f` produce.
@@ -629,15 +706,15 @@ fn rate_loop_with<R: Real>(
             k.rate_kp[i] * e + k.rate_ki[i] * x.rate_integral[i] - k.rate_kd[i] * f.accel[i];
         torque[i] = j[i] * alpha + gyro[i] * k.gyro_feedforward;
     }
-    mix_with(
-        k,
+    let (thrust, torque) = (
         cmd.thrust * response,
-        [
-            torque[0] * response,
-            torque[1] * response,
-            torque[2] * response,
-        ],
-    )
+        [torque[0] * response, torque[1] * response, torque[2] * response],
+    );
+    let clipped = mix_with(k, thrust, torque);
+    let px4 = px4_allocation(k, thrust, torque);
+    // Blend by the lane's allocator: exactly `clipped` where it is 0 (the PI's vehicles).
+    let w = k.px4_allocation;
+    [0, 1, 2, 3].map(|i| clipped[i] + w * (px4[i] - clipped[i]))
 }
 
 /// Advance one vehicle by one sub-step (`params.substep`) with RK4.
@@ -719,6 +796,29 @@ pub fn acceleration_with<R: Real>(
 #[cfg(test)]
 mod motor_scale_tests {
     use super::*;
+
+    #[test]
+    fn px4_allocation_gives_up_thrust_to_keep_roll_and_yaw_last() {
+        let p = VehicleParams::paper();
+        let k = Coefficients::of(&p);
+        // Inside the limits both allocations are the plain mix.
+        let easy = px4_allocation(&k, 12.0, [0.1, -0.05, 0.01]);
+        let plain = mix_with(&k, 12.0, [0.1, -0.05, 0.01]);
+        for i in 0..4 {
+            assert!((easy[i] - plain[i]).abs() < 1e-12, "{easy:?} vs {plain:?}");
+        }
+        // Full thrust and a hard roll: clipping loses half the roll torque, PX4 keeps all
+        // of it by lowering the collective thrust.
+        let (t, roll) = (33.0, [0.8, 0.0, 0.0]);
+        let (tc, wc) = wrench_with(&k, mix_with(&k, t, roll));
+        let (tp, wp) = wrench_with(&k, px4_allocation(&k, t, roll));
+        assert!((wp[0] - 0.8).abs() < 1e-9, "PX4 roll {wp:?}");
+        assert!(wc[0] < 0.6, "clipped roll {wc:?}");
+        assert!(tp < tc && tp < t, "thrust {tp} vs clipped {tc}");
+        // Yaw is cut before roll and pitch.
+        let (_, wy) = wrench_with(&k, px4_allocation(&k, 33.0, [0.8, 0.0, 0.3]));
+        assert!((wy[0] - 0.8).abs() < 1e-9 && wy[2] < 0.3, "{wy:?}");
+    }
 
     #[test]
     fn a_weakened_motor_saturates_at_its_scaled_maximum() {

@@ -21,6 +21,8 @@ pub trait Real:
     fn sqrt(self) -> Self;
     fn min(self, other: Self) -> Self;
     fn max(self, other: Self) -> Self;
+    /// Lane by lane: `yes` where `self >= 0`, else `no`.
+    fn if_nonneg(self, yes: Self, no: Self) -> Self;
     #[inline(always)]
     fn clamp(self, lo: Self, hi: Self) -> Self {
         self.max(lo).min(hi)
@@ -43,6 +45,14 @@ impl Real for f64 {
     #[inline(always)]
     fn max(self, other: Self) -> Self {
         f64::max(self, other)
+    }
+    #[inline(always)]
+    fn if_nonneg(self, yes: Self, no: Self) -> Self {
+        if self >= 0.0 {
+            yes
+        } else {
+            no
+        }
     }
 }
 
@@ -122,6 +132,14 @@ impl Real for Lanes {
         let mut out = [0.0; LANES];
         for i in 0..LANES {
             out[i] = self.0[i].max(other.0[i]);
+        }
+        Lanes(out)
+    }
+    #[inline(always)]
+    fn if_nonneg(self, yes: Self, no: Self) -> Self {
+        let mut out = [0.0; LANES];
+        for i in 0..LANES {
+            out[i] = if self.0[i] >= 0.0 { yes.0[i] } else { no.0[i] };
         }
         Lanes(out)
     }
