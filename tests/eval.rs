@@ -303,6 +303,19 @@ fn stabilize_from_an_upside_down_start_recovers() {
     );
 }
 
+/// The JSON lines of a successful run's stdout.
+fn json_lines(out: std::process::Output) -> Vec<serde_json::Value> {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
+        .collect()
+}
+
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_quadpilot"))
 }
@@ -329,16 +342,7 @@ fn eval_json_has_the_spec_keys_per_task() {
         ])
         .output()
         .expect("run quadpilot eval");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    let lines: Vec<serde_json::Value> = text
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
-        .collect();
+    let lines = json_lines(out);
     let names: Vec<&str> = lines.iter().map(|v| v["task"].as_str().unwrap()).collect();
     assert_eq!(names, ["racing", "stabilize", "track", "hover", "land"]);
     let keys = |task: &str| -> &[&str] {
@@ -619,16 +623,7 @@ fn eval_robustness_prints_every_point_of_every_factor() {
         ])
         .output()
         .expect("run quadpilot eval --robustness");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    let lines: Vec<serde_json::Value> = text
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{l:?}: {e}")))
-        .collect();
+    let lines = json_lines(out);
     assert_eq!(lines.len(), 33 * 3, "33 points x racing, stabilize, track");
     for f in [
         "mass",

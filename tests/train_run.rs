@@ -10,16 +10,14 @@ use quadpilot::tasks::TaskKind;
 use quadpilot::train::run::{evaluate_deterministic, new_learner, train, Args, Setup};
 use std::path::PathBuf;
 
-#[test]
-fn stabilize_training_improves_the_evaluated_return() {
-    let out = std::env::temp_dir().join(format!("quadpilot-train-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let args = Args {
-        tasks: vec![TaskKind::Stabilize],
+/// `train` arguments for a run of `samples` on `tasks` into `out`, with the shipped configs.
+fn args(tasks: &[TaskKind], samples: u64, seed: u64, out: &std::path::Path) -> Args {
+    Args {
+        tasks: tasks.to_vec(),
         arch: "mtrl".parse().unwrap(),
-        samples: 400_000,
-        seed: Some(3),
-        out: out.clone(),
+        samples,
+        seed: Some(seed),
+        out: out.to_path_buf(),
         config: Some(PathBuf::from(concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/config/train.toml"
@@ -32,7 +30,14 @@ fn stabilize_training_improves_the_evaluated_return() {
         quiet: true,
         snapshot_every: None,
         threads: None,
-    };
+    }
+}
+
+#[test]
+fn stabilize_training_improves_the_evaluated_return() {
+    let out = std::env::temp_dir().join(format!("quadpilot-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let args = args(&[TaskKind::Stabilize], 400_000, 3, &out);
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.n_envs = 256;
     setup.ppo.rollout_steps = 64;
@@ -112,25 +117,7 @@ fn training_is_deterministic_for_a_seed() {
     let run = |name: &str| {
         let out = std::env::temp_dir().join(format!("quadpilot-det-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&out);
-        let args = Args {
-            tasks: TaskKind::LEARNED.to_vec(),
-            arch: "mtrl".parse().unwrap(),
-            samples: 2 * 64 * 32,
-            seed: Some(9),
-            out: out.clone(),
-            config: Some(PathBuf::from(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/config/train.toml"
-            ))),
-            config_dir: Some(PathBuf::from(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/config"
-            ))),
-            resume: false,
-            quiet: true,
-            snapshot_every: None,
-            threads: None,
-        };
+        let args = args(&TaskKind::LEARNED, 2 * 64 * 32, 9, &out);
         let mut setup = Setup::load(&args).unwrap();
         setup.ppo.n_envs = 64;
         setup.ppo.rollout_steps = 32;
@@ -157,25 +144,7 @@ fn training_is_deterministic_for_a_seed() {
 fn a_scheduled_phase_takes_over_and_the_policy_records_it() {
     let out = std::env::temp_dir().join(format!("quadpilot-sched-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let args = Args {
-        tasks: TaskKind::LEARNED.to_vec(),
-        arch: "mtrl".parse().unwrap(),
-        samples: 4 * 64 * 32,
-        seed: Some(5),
-        out: out.clone(),
-        config: Some(PathBuf::from(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/config/train.toml"
-        ))),
-        config_dir: Some(PathBuf::from(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/config"
-        ))),
-        resume: false,
-        quiet: true,
-        snapshot_every: None,
-        threads: None,
-    };
+    let args = args(&TaskKind::LEARNED, 4 * 64 * 32, 5, &out);
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.n_envs = 64;
     setup.ppo.rollout_steps = 32;

@@ -526,7 +526,12 @@ fn px4_allocation<R: Real>(k: &Coefficients<R>, thrust: R, torque: [R; 3]) -> [R
         sp[i] = sp[i] + tz * yaw[i];
     }
     let m = R::splat(1.15);
-    desaturate(&mut sp, yaw, [hi[0] * m, hi[1] * m, hi[2] * m, hi[3] * m], false);
+    desaturate(
+        &mut sp,
+        yaw,
+        [hi[0] * m, hi[1] * m, hi[2] * m, hi[3] * m],
+        false,
+    );
     desaturate(&mut sp, down, hi, true);
     let lo = R::splat(0.0);
     [0, 1, 2, 3].map(|i| sp[i].clamp(lo, hi[i]))
@@ -708,7 +713,11 @@ fn rate_loop_with<R: Real>(
     }
     let (thrust, torque) = (
         cmd.thrust * response,
-        [torque[0] * response, torque[1] * response, torque[2] * response],
+        [
+            torque[0] * response,
+            torque[1] * response,
+            torque[2] * response,
+        ],
     );
     let clipped = mix_with(k, thrust, torque);
     let px4 = px4_allocation(k, thrust, torque);
