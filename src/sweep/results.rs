@@ -200,6 +200,7 @@ pub fn splice(text: &str, name: &str, body: &str) -> String {
 
 /// Write the section (and, with plots, the figure) for `r`.
 pub fn write(grid: &Grid, grid_file: &Path, r: &Report) -> crate::Result<()> {
+    #[cfg_attr(not(feature = "plot"), allow(unused_mut))]
     let mut body = section(grid, &grid_file.display().to_string(), r);
     #[cfg(feature = "plot")]
     if let Some(rel) = figure(grid)? {
@@ -281,6 +282,7 @@ fn mean_curves(
 }
 
 /// `path` relative to `base` when it lies under it, else as given.
+#[cfg(feature = "plot")]
 fn relative(path: &Path, base: &Path) -> String {
     path.strip_prefix(base)
         .unwrap_or(path)
