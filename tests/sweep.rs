@@ -152,6 +152,7 @@ fn the_slurm_array_script_runs_each_cell_as_its_task() {
         .arg(&g)
         .arg("--emit-slurm")
         .arg(&script)
+        .args(["--jobs", "2"])
         .output()
         .expect("emit");
     assert!(
@@ -160,7 +161,7 @@ fn the_slurm_array_script_runs_each_cell_as_its_task() {
         String::from_utf8_lossy(&out.stderr)
     );
     let text = std::fs::read_to_string(&script).unwrap();
-    assert!(text.contains("#SBATCH --array=0-1"), "{text}");
+    assert!(text.contains("#SBATCH --array=0-1%2"), "{text}");
     assert!(text.contains("#SBATCH --cpus-per-task=1"), "{text}");
     let syntax = Command::new("bash")
         .arg("-n")

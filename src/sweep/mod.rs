@@ -39,7 +39,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     let grid = grid::Grid::load(&args.grid)?;
     let exe = std::env::current_exe().context("finding the quadpilot binary")?;
     if let Some(out) = &args.emit_slurm {
-        let script = slurm::script(&grid, &args.grid, &exe);
+        let script = slurm::script(&grid, &args.grid, &exe, args.jobs);
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
         }

@@ -1,7 +1,7 @@
 //! The grid as a Slurm array job: one array task per cell, each running
 //! `quadpilot sweep GRID --cell ARCH:SEED` (the same resumable train-then-eval steps as a
-//! local sweep, so a requeued or failed task picks up where it was), at most `jobs` at once
-//! is Slurm's `%` throttle. After the array: `quadpilot sweep GRID --collect-only` writes the
+//! local sweep, so a requeued or failed task picks up where it was), at most `--jobs` at once
+//! (the array's `%` throttle). After the array: `quadpilot sweep GRID --collect-only` writes the
 //! table and figure. Outside Slurm the script runs one cell per `SLURM_ARRAY_TASK_ID` given in
 //! the environment (how the tests run it).
 
@@ -14,11 +14,13 @@ fn quote(s: &str) -> String {
 }
 
 /// The sbatch script of `grid` (read from `grid_file`), calling `exe`.
-pub fn script(grid: &Grid, grid_file: &Path, exe: &Path) -> String {
+pub fn script(grid: &Grid, grid_file: &Path, exe: &Path, jobs: u64) -> String {
     let cells = grid.cells();
     let workdir = std::env::current_dir()
         .map(|d| d.display().to_string())
         .unwrap_or_else(|_| ".".into());
+    // Slurm opens the log before the script runs, relative to where sbatch was called.
+    let log_dir = std::path::Path::new(&workdir).join(&grid.out);
     let list: Vec<String> = cells
         .iter()
         .map(|c| quote(&format!("{}:{}", c.arch, c.seed)))
@@ -30,7 +32,7 @@ pub fn script(grid: &Grid, grid_file: &Path, exe: &Path) -> String {
 # {out_raw} must exist: Slurm opens the logs before the script runs); after the
 # array has run: `quadpilot sweep {grid_file} --collect-only` (table and figure).
 #SBATCH --job-name=quadpilot-{name}
-#SBATCH --array=0-{last}
+#SBATCH --array=0-{last}%{jobs}
 #SBATCH --cpus-per-task={threads}
 #SBATCH --ntasks=1
 #SBATCH --output={out_raw}/slurm-%A_%a.log
@@ -52,7 +54,8 @@ exec "$QUADPILOT" sweep {grid_q} --cell "${{CELLS[$TASK]}}"
         last = cells.len().saturating_sub(1),
         threads = grid.threads,
         out = quote(&grid.out.display().to_string()),
-        out_raw = grid.out.display(),
+        out_raw = log_dir.display(),
+        jobs = jobs.max(1),
         workdir = quote(&workdir),
         exe = quote(&exe.display().to_string()),
         cells = list.join(" "),
