@@ -14,8 +14,10 @@ use super::QuadState;
 #[derive(Debug, Clone)]
 pub struct BatchSim {
     pub params: VehicleParams,
-    /// Each vehicle's own parameters (what [`BatchSim::quad_state`] reads).
+    /// Each vehicle's own parameters and their coefficients (what [`BatchSim::quad_state`]
+    /// reads, every vehicle every control step: built once per [`BatchSim::set_vehicle`]).
     vehicles: Vec<VehicleParams>,
+    vehicle_coefficients: Vec<Coefficients<f64>>,
     coefficients: Vec<Coefficients<Lanes>>,
     groups: Vec<RigidBody<Lanes>>,
     commands: Vec<Command<Lanes>>,
@@ -42,12 +44,14 @@ impl BatchSim {
             thrust: Lanes([params.hover_thrust(); LANES]),
             rates: [Lanes([0.0; LANES]); 3],
         };
-        let k = Coefficients::<Lanes>::splat(&Coefficients::of(&params));
+        let k1 = Coefficients::of(&params);
+        let k = Coefficients::<Lanes>::splat(&k1);
         Self {
             groups: vec![RigidBody::<Lanes>::at_rest([0.0; 3], hover); groups_n],
             commands: vec![zero; groups_n],
             coefficients: vec![k; groups_n],
             vehicles: vec![params.clone(); len],
+            vehicle_coefficients: vec![k1; len],
             params,
             len,
             threads,
@@ -139,6 +143,7 @@ impl BatchSim {
             put(&mut k.motor_max[m], c.motor_max[m]);
         }
         self.vehicles[i] = p.clone();
+        self.vehicle_coefficients[i] = c;
         Ok(())
     }
 
@@ -173,7 +178,8 @@ impl BatchSim {
 
     /// The controller-facing state of vehicle `i` at time `t`.
     pub fn quad_state(&self, i: usize, t: f64) -> QuadState {
-        self.get(i).quad_state(&self.vehicles[i], t)
+        self.get(i)
+            .quad_state_with(&self.vehicles[i], &self.vehicle_coefficients[i], t)
     }
 
     /// Advance every vehicle by `substeps` sub-steps under its command.

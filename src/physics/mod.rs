@@ -75,7 +75,17 @@ impl QuadState {
 impl RigidBody<f64> {
     /// The controller-facing view of this body at time `t`.
     pub fn quad_state(&self, params: &VehicleParams, t: f64) -> QuadState {
-        let a = model::acceleration(params, self);
+        self.quad_state_with(params, &model::Coefficients::of(params), t)
+    }
+
+    /// [`Self::quad_state`] with the vehicle's coefficients at hand (the batch keeps them).
+    pub fn quad_state_with(
+        &self,
+        params: &VehicleParams,
+        k: &model::Coefficients<f64>,
+        t: f64,
+    ) -> QuadState {
+        let a = model::acceleration_with(params, k, self);
         QuadState {
             t,
             p: Vector3::from(self.p),

@@ -96,6 +96,7 @@ pub fn uncontrolled_lowest_height(params: &VehicleParams, s: &QuadState, horizon
     let mut coarse = params.clone();
     coarse.substep = (horizon / CHECK_STEPS as f64).max(params.substep);
     let mut body = initial_body(s, &coarse);
+    let k = model::Coefficients::of(&coarse);
     let act = Actuation::Rates(Command {
         thrust: params.hover_thrust(),
         rates: [0.0; 3],
@@ -103,7 +104,7 @@ pub fn uncontrolled_lowest_height(params: &VehicleParams, s: &QuadState, horizon
     let n = (horizon / coarse.substep).round() as usize;
     let mut lowest = body.p[2];
     for _ in 0..n {
-        model::substep(&coarse, &mut body, &act);
+        model::substep_with(&coarse, &k, &mut body, &act);
         lowest = lowest.min(body.p[2]);
     }
     lowest
