@@ -50,10 +50,12 @@ fn single(c: &mut Criterion) {
     });
     let mut g = c.benchmark_group("physics");
     g.throughput(Throughput::Elements(SUBSTEPS as u64));
+    // The vehicle's coefficients built once, as `Quadrotor::advance` does.
+    let k = model::Coefficients::of(&quad.params);
     g.bench_function("single_vehicle_f64", |b| {
         b.iter(|| {
             for _ in 0..SUBSTEPS {
-                model::substep(&quad.params, black_box(&mut quad.body), &act);
+                model::substep_with(&quad.params, &k, black_box(&mut quad.body), &act);
             }
         })
     });
