@@ -151,7 +151,7 @@ fn main() {
         Command::Train(_) => Err(quadpilot::not_in_this_build("quadpilot train", "train")),
         #[cfg(not(feature = "train"))]
         Command::Export(_) => Err(quadpilot::not_in_this_build("quadpilot export", "train")),
-        Command::Eval(a) => eval::run(a),
+        Command::Eval(a) => quadpilot::program::eval(a),
         Command::Ctl(a) => quadpilot::program::ctl(a),
         #[cfg(feature = "plot")]
         Command::Plot(a) => plot::run(a),

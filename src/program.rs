@@ -112,6 +112,26 @@ pub fn fly(args: crate::fly::Args) -> crate::Result<()> {
     crate::fly::run(args, loaded)
 }
 
+/// `quadpilot eval`; with `--robustness --hover-estimate` it flies the daemon's thrust curve
+/// and hover-throttle estimate from the program file next to the eval's configs (`--config
+/// DIR`, else the config directory).
+pub fn eval(args: crate::eval::Args) -> crate::Result<()> {
+    let daemon = if args.hover_estimate {
+        let path = match &args.config {
+            Some(dir) => dir.join("quadpilot.toml"),
+            None => program_path(None),
+        };
+        let program = ProgramFile::load(&path)?;
+        Some(crate::eval::DaemonCurve {
+            curve: program.link.thrust_curve,
+            estimate: program.fly.hover_estimate,
+        })
+    } else {
+        None
+    };
+    crate::eval::run(args, daemon)
+}
+
 /// `quadpilot sitl` (the emulator) with the program file's `[sitl]` section.
 pub fn sitl(args: crate::sitl::Args) -> crate::Result<()> {
     let program = ProgramFile::load_resolved(&program_path(args.config.as_deref()))?;

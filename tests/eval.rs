@@ -501,6 +501,7 @@ fn another_track_file_flies() {
         tasks: Arc::new(tasks),
         link: EvalSetup::PERFECT_LINK,
         plant: s.plant,
+        thrust: s.thrust,
     };
     let mut ctrl = ClassicalController::new(c, &s.vehicle);
     let mut trace = FlightTrace::new("racing", None);
@@ -580,7 +581,7 @@ fn a_mismatched_plant_degrades_the_classical_controller_and_nominal_is_the_proto
         pick(Factor::HoverThrottle, 1.0),
         pick(Factor::HoverThrottle, 1.3),
     ];
-    let rows = run_sweep(&s, &[&make], &points, 6, 1, 2).expect("sweep");
+    let rows = run_sweep(&s, &[&make], &points, 6, 1, 2, None).expect("sweep");
     assert_eq!(rows.len(), 2);
     let stab = |i: usize| {
         rows[i]
@@ -604,6 +605,83 @@ fn a_mismatched_plant_degrades_the_classical_controller_and_nominal_is_the_proto
         later || heavy.success_rate < nominal.success_rate,
         "nominal {nominal:?}\nunder-powered {heavy:?}"
     );
+}
+
+/// `eval --robustness --hover-estimate`: the daemon's hover-throttle estimate (the same code
+/// `fly` runs) learns each varied vehicle during the calibration hover, and the curve it
+/// calibrates gives the classical controller back what the mismatch took: at 1.3 x the
+/// configured hover throttle it brakes into a hover again. On the nominal vehicle the estimate
+/// stays at the configured value.
+#[test]
+fn the_daemons_hover_estimate_learns_the_varied_vehicle_and_undoes_its_thrust_error() {
+    use eval::robustness::{run_sweep, DaemonThrust, Factor, SweepPoint};
+    use quadpilot::program::ProgramFile;
+    let (s, c) = setup();
+    let program = ProgramFile::load_default().expect("config/quadpilot.toml");
+    let daemon = DaemonThrust {
+        curve: program.link.thrust_curve,
+        estimate: program.fly.hover_estimate,
+        classical: c.clone(),
+    };
+    let configured = daemon.curve.hover_throttle;
+    let make = || -> quadpilot::Result<Box<dyn quadpilot::control::Controller>> {
+        let mut k = ClassicalController::new(c.clone(), &s.vehicle);
+        k.set_mode(quadpilot::control::ClassicalMode::FollowTask);
+        Ok(Box::new(k))
+    };
+    let all = eval::robustness::sweep_points(s.vehicle.control_dt());
+    let pick = |f: Factor, v: f64| -> SweepPoint {
+        *all.iter()
+            .find(|p| p.factor == f && p.value == v)
+            .expect("point")
+    };
+    let points = [
+        pick(Factor::HoverThrottle, 1.0),
+        pick(Factor::HoverThrottle, 1.3),
+        pick(Factor::Mass, 0.8),
+    ];
+    let bare = run_sweep(&s, &[&make], &points, 6, 1, 2, None).expect("sweep");
+    let flown = run_sweep(&s, &[&make], &points, 6, 1, 2, Some(&daemon)).expect("sweep");
+    let expected = [configured, 1.3 * configured, 0.8 * configured];
+    for (row, want) in flown.iter().zip(expected) {
+        let got = row.hover_estimate.expect("an estimate per point");
+        assert!(
+            (got - want).abs() < 0.02 * want,
+            "{:?}: estimated {got}, the vehicle hovers at {want}",
+            row.point
+        );
+    }
+    assert!(bare.iter().all(|r| r.hover_estimate.is_none()));
+    let stab = |rows: &[eval::robustness::SweepRow], i: usize| {
+        rows[i]
+            .metrics
+            .iter()
+            .find(|m| m.task == EvalTask::Stabilize)
+            .cloned()
+            .expect("stabilize metrics")
+    };
+    assert!(
+        stab(&bare, 1).success_rate < 1.0,
+        "without the estimate the under-powered vehicle misses its hover: {:?}",
+        stab(&bare, 1)
+    );
+    assert_eq!(
+        stab(&flown, 1).success_rate,
+        1.0,
+        "with it, it hovers: {:?}",
+        stab(&flown, 1)
+    );
+}
+
+#[test]
+fn hover_estimate_is_a_robustness_option() {
+    let out = bin()
+        .args(["eval", "--controller", "classical", "--hover-estimate"])
+        .output()
+        .expect("run quadpilot eval");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--robustness"), "{err}");
 }
 
 #[test]

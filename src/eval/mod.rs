@@ -91,6 +91,12 @@ pub struct Args {
     /// classical controller. With --plot DIR the figure goes to DIR/robustness.png.
     #[arg(long)]
     pub robustness: bool,
+    /// With --robustness: fly each point as `quadpilot fly` does, through the daemon's thrust
+    /// curve (`[link.thrust_curve]`) re-calibrated by its in-flight hover-throttle estimate
+    /// (`[fly.hover_estimate]`) during a 10 s hover on the varied vehicle before the episodes.
+    /// Reads quadpilot.toml from the --config directory (default: the config directory).
+    #[arg(long, requires = "robustness")]
+    pub hover_estimate: bool,
     /// Worker threads of --robustness (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -130,12 +136,21 @@ pub fn load_setup(
             tasks: Arc::new(tasks),
             link: EvalSetup::PERFECT_LINK,
             plant: crate::physics::Variation::NOMINAL,
+            thrust: None,
         },
         classical,
     ))
 }
 
-pub fn run(args: Args) -> crate::Result<()> {
+/// `[link.thrust_curve]` and `[fly.hover_estimate]` of the program file, for `--hover-estimate`
+/// (read by `program::eval`, which owns the file).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DaemonCurve {
+    pub curve: crate::link::thrust_curve::ThrustCurveConfig,
+    pub estimate: crate::link::hover_throttle::HoverEstimateConfig,
+}
+
+pub fn run(args: Args, daemon: Option<DaemonCurve>) -> crate::Result<()> {
     if args.plot.is_some() && !cfg!(feature = "plot") {
         return Err(crate::not_in_this_build("eval --plot", "plot"));
     }
@@ -161,7 +176,7 @@ pub fn run(args: Args) -> crate::Result<()> {
     }
     let (mut setup, classical_cfg) = load_setup(args.config.as_deref(), args.track.as_deref())?;
     if args.robustness {
-        return run_robustness(&args, &setup, &classical_cfg);
+        return run_robustness(&args, &setup, &classical_cfg, daemon);
     }
     if args.link_delay_steps > 0 || args.link_loss > 0.0 {
         setup.link = EvalSetup::degraded_link(args.link_delay_steps, args.link_loss);
@@ -240,6 +255,7 @@ fn run_robustness(
     args: &Args,
     setup: &EvalSetup,
     classical: &ClassicalConfig,
+    daemon: Option<DaemonCurve>,
 ) -> crate::Result<()> {
     if !args.task.is_empty()
         || args.csv.is_some()
@@ -274,7 +290,26 @@ fn run_robustness(
         args.threads
     };
     let points = robustness::sweep_points(setup.vehicle.control_dt());
-    let rows = robustness::run_sweep(setup, &makers, &points, args.episodes, args.seed, threads)?;
+    let daemon = match (args.hover_estimate, daemon) {
+        (false, _) => None,
+        (true, Some(d)) => Some(robustness::DaemonThrust {
+            curve: d.curve,
+            estimate: d.estimate,
+            classical: classical.clone(),
+        }),
+        (true, None) => {
+            bail!("--hover-estimate: no [link.thrust_curve] / [fly.hover_estimate] given")
+        }
+    };
+    let rows = robustness::run_sweep(
+        setup,
+        &makers,
+        &points,
+        args.episodes,
+        args.seed,
+        threads,
+        daemon.as_ref(),
+    )?;
     match args.format {
         Format::Json => {
             for v in robustness::json_lines(&rows) {

@@ -17,6 +17,8 @@
 //! - land: vertical speed at touchdown (first step at z ≤ ground); success = below the limit.
 
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
+use crate::link::hover_throttle::HoverThrottle;
+use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::sensors::SensorModel;
 use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile, Variation};
 use crate::tasks::channel::CommandChannel;
@@ -136,6 +138,81 @@ pub struct EvalSetup {
     /// How the flown vehicle differs from `vehicle`, which the controller believes
     /// ([`Variation::NOMINAL`] for the paper's protocol; `eval --robustness` sweeps it).
     pub plant: Variation,
+    /// How the controller's newtons reach the vehicle's mixer: `None` as commanded (the paper's
+    /// protocol); `Some` through the daemon's thrust curve and the autopilot's
+    /// (`eval --robustness --hover-estimate`).
+    pub thrust: Option<FlownThrust>,
+}
+
+/// The daemon's way from newtons to the vehicle: it turns the controller's newtons into a
+/// throttle on its own curve (`[link.thrust_curve]`, re-calibrated in flight by
+/// [`HoverThrottle`]), and the autopilot turns that throttle back into newtons on the curve the
+/// vehicle was set up with (the same config; the plant's [`Variation::hover_throttle`] is what
+/// that setup got wrong). Equal curves pass the newtons through, up to the curve's range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlownThrust {
+    /// The curve the vehicle's autopilot was set up with.
+    pub configured: ThrustCurve,
+    /// The curve the daemon flies.
+    pub calibrated: ThrustCurve,
+}
+
+impl FlownThrust {
+    /// Newtons the autopilot asks of the motors for `newtons` commanded.
+    pub fn thrust(&self, newtons: f64) -> f64 {
+        self.configured.thrust(self.calibrated.throttle(newtons))
+    }
+}
+
+/// Seconds of the hover that calibrates the thrust curve before a robustness point's episodes:
+/// about 12 time constants of the shipped estimator (0.8 s), what the daemon's takeoff and
+/// hover give it before a task starts.
+pub const CALIBRATION_HOVER_S: f64 = 10.0;
+
+/// Hover the classical controller (the daemon's fallback) at rest 2 m above the ground for
+/// [`CALIBRATION_HOVER_S`] while `estimate` learns the plant's hover throttle from the throttle
+/// sent and the state the sensor model reports, as the daemon's airborne ticks do; the curve
+/// the estimate calibrates is flown from the next step. Returns the estimator after the hover.
+pub fn calibrate_hover_throttle(
+    setup: &EvalSetup,
+    ctrl: &mut ClassicalController,
+    configured: ThrustCurve,
+    mut estimate: HoverThrottle,
+    seed: u64,
+) -> HoverThrottle {
+    let ground = setup.tasks.file.termination.ground_z_m;
+    let target = Vector3::new(0.0, 0.0, ground + 2.0);
+    let mut cal = setup.clone();
+    cal.thrust = Some(FlownThrust {
+        configured,
+        calibrated: estimate.curve(),
+    });
+    let (mut sim, mut s) = Sim::new(&cal, &QuadState::at_rest(target), seed);
+    let ctx = TaskContext::Stabilize { z_d: target.z };
+    ctrl.set_mode(ClassicalMode::Hover(Some(target)));
+    let mut a_prev = ctrl.hover_action();
+    let steps = (CALIBRATION_HOVER_S / sim.dt).round() as usize;
+    for _ in 0..steps {
+        let seen = sim.seen(&s);
+        let a = ctrl.act(&ControlInput {
+            state: &seen,
+            task: &ctx,
+            a_prev,
+        });
+        let throttle = estimate.curve().throttle(sim.map.command(&a).thrust);
+        s = sim.step(&a);
+        a_prev = a;
+        let seen = sim.seen(&s);
+        if estimate.update(throttle, &seen, ground, sim.dt) {
+            if let Some(t) = &mut sim.thrust {
+                t.calibrated = estimate.curve();
+            }
+        }
+        if !s.is_finite() || s.p.z <= ground {
+            break;
+        }
+    }
+    estimate
 }
 
 impl EvalSetup {
@@ -164,6 +241,7 @@ struct Sim {
     quad: Quadrotor,
     sensors: SensorModel,
     map: ActionMap,
+    thrust: Option<FlownThrust>,
     dt: f64,
 }
 
@@ -179,6 +257,7 @@ impl Sim {
             quad,
             sensors: SensorModel::new(vehicle.sensors.clone(), seed),
             map: vehicle.action_map(),
+            thrust: setup.thrust,
             dt: vehicle.control_dt(),
         };
         (sim, s)
@@ -189,7 +268,11 @@ impl Sim {
     }
 
     fn step(&mut self, a: &[f32; 4]) -> QuadState {
-        self.quad.step(&self.map.command(a), self.dt);
+        let mut cmd = self.map.command(a);
+        if let Some(t) = &self.thrust {
+            cmd.thrust = t.thrust(cmd.thrust);
+        }
+        self.quad.step(&cmd, self.dt);
         self.quad.state()
     }
 }

@@ -4,9 +4,20 @@
 //! place of the emulator's PI, the motor time constant, control latency and drag. Each point is
 //! the paper's protocol (`evaluate_learned`, the same starts for every controller) on a plant
 //! changed by a [`Variation`] while the controller still believes the configured vehicle.
+//!
+//! With [`DaemonThrust`] (`--hover-estimate`) each point flies as `quadpilot fly` flies it:
+//! the daemon's in-flight hover-throttle estimate (`link::hover_throttle`, the same code) first
+//! calibrates its thrust curve on the varied vehicle during a hover of the classical controller
+//! ([`super::protocol::calibrate_hover_throttle`]), as the daemon's takeoff and hover do before a
+//! task; every episode of the point then flies through that curve, held (the daemon holds it
+//! while racing, and keeps learning in the other tasks: holding it is the harder case).
 
-use super::protocol::{evaluate_learned, EvalSetup, EvalTask, TaskMetrics};
-use crate::control::Controller;
+use super::protocol::{
+    calibrate_hover_throttle, evaluate_learned, EvalSetup, EvalTask, FlownThrust, TaskMetrics,
+};
+use crate::control::{ClassicalConfig, ClassicalController, Controller};
+use crate::link::hover_throttle::{HoverEstimateConfig, HoverThrottle};
+use crate::link::thrust_curve::{ThrustCurve, ThrustCurveConfig};
 use crate::physics::{Px4RateGains, Variation};
 use crate::tasks::TaskKind;
 use serde_json::{json, Value};
@@ -111,12 +122,48 @@ pub fn sweep_points(control_dt: f64) -> Vec<SweepPoint> {
     out
 }
 
+/// What `--hover-estimate` flies: the daemon's thrust curve (`[link.thrust_curve]`), its
+/// in-flight estimate (`[fly.hover_estimate]`), and the classical controller that hovers while
+/// the estimate learns.
+#[derive(Debug, Clone)]
+pub struct DaemonThrust {
+    pub curve: ThrustCurveConfig,
+    pub estimate: HoverEstimateConfig,
+    pub classical: ClassicalConfig,
+}
+
+impl DaemonThrust {
+    /// The curve the daemon flies on `setup.plant` after the calibration hover, and the hover
+    /// throttle it estimated.
+    pub fn calibrate(&self, setup: &EvalSetup, seed: u64) -> (FlownThrust, f64) {
+        let params = setup.vehicle.params();
+        let configured = ThrustCurve::from_config(&self.curve, params.hover_thrust());
+        let mut hover = ClassicalController::new(self.classical.clone(), &setup.vehicle);
+        let estimate = calibrate_hover_throttle(
+            setup,
+            &mut hover,
+            configured,
+            HoverThrottle::for_vehicle(self.estimate, &self.curve, &params),
+            seed,
+        );
+        (
+            FlownThrust {
+                configured,
+                calibrated: estimate.curve(),
+            },
+            estimate.estimate(),
+        )
+    }
+}
+
 /// One controller at one point: its racing, stabilize and track metrics.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SweepRow {
     pub point: SweepPoint,
     pub controller: String,
     pub metrics: Vec<TaskMetrics>,
+    /// With [`DaemonThrust`]: the hover throttle the calibration hover estimated.
+    pub hover_estimate: Option<f64>,
 }
 
 impl SweepRow {
@@ -129,7 +176,8 @@ impl SweepRow {
 pub type ControllerFactory<'a> = dyn Fn() -> crate::Result<Box<dyn Controller>> + Sync + 'a;
 
 /// Evaluate each controller `make` gives at every point, `episodes` per task, the points shared
-/// out over `threads` workers. Rows come back in point order, controllers in `makers` order.
+/// out over `threads` workers; with `daemon`, through the thrust curve its estimate calibrates
+/// on each point's plant. Rows come back in point order, controllers in `makers` order.
 pub fn run_sweep(
     base: &EvalSetup,
     makers: &[&ControllerFactory<'_>],
@@ -137,6 +185,7 @@ pub fn run_sweep(
     episodes: usize,
     seed: u64,
     threads: usize,
+    daemon: Option<&DaemonThrust>,
 ) -> crate::Result<Vec<SweepRow>> {
     let jobs: Vec<(usize, usize)> = (0..points.len())
         .flat_map(|p| (0..makers.len()).map(move |c| (p, c)))
@@ -158,6 +207,11 @@ pub fn run_sweep(
             let point = points[p];
             let mut setup = base.clone();
             setup.plant = point.plant;
+            let hover_estimate = daemon.map(|d| {
+                let (thrust, estimate) = d.calibrate(&setup, seed);
+                setup.thrust = Some(thrust);
+                estimate
+            });
             if point.delay_steps > 0 {
                 setup.link = EvalSetup::degraded_link(point.delay_steps, 0.0);
             }
@@ -169,6 +223,7 @@ pub fn run_sweep(
                 point,
                 controller: ctrl.name(),
                 metrics,
+                hover_estimate,
             };
             if let Ok(mut r) = results.lock() {
                 r.push((j, row));
@@ -216,6 +271,10 @@ pub fn table(rows: &[SweepRow]) -> String {
         "t_full[s]",
         "e_v[m/s]"
     );
+    let estimated = rows.iter().any(|r| r.hover_estimate.is_some());
+    if estimated {
+        s.insert_str(s.len() - 1, &format!(" {:>9}", "hover_est"));
+    }
     for r in rows {
         let race = r.task(EvalTask::Racing);
         let stab = r.task(EvalTask::Stabilize);
@@ -237,6 +296,9 @@ pub fn table(rows: &[SweepRow]) -> String {
             cell(stab.and_then(|m| m.t_full_s), 2),
             cell(track.and_then(|m| m.velocity_error_mps), 2),
         ));
+        if estimated {
+            s.insert_str(s.len() - 1, &format!(" {:>9}", cell(r.hover_estimate, 3)));
+        }
     }
     s
 }
@@ -250,6 +312,9 @@ pub fn json_lines(rows: &[SweepRow]) -> Vec<Value> {
             if let Value::Object(o) = &mut v {
                 o.insert("factor".into(), json!(r.point.factor.name()));
                 o.insert("value".into(), json!(r.point.value));
+                if let Some(u) = r.hover_estimate {
+                    o.insert("hover_throttle_estimate".into(), json!(u));
+                }
             }
             out.push(v);
         }

@@ -96,7 +96,7 @@ pub struct FlyConfig {
     pub log_capacity: usize,
     pub mocap: MocapConfig,
     /// `[fly.hover_estimate]`: the hover throttle estimated in flight.
-    pub hover_estimate: super::hover_throttle::HoverEstimateConfig,
+    pub hover_estimate: crate::link::hover_throttle::HoverEstimateConfig,
     pub fault_injection: FaultInjection,
 }
 
@@ -160,7 +160,7 @@ impl Default for FlyConfig {
                 cutoff_hz: 15.0,
                 derivatives: Derivatives::Differentiate,
             },
-            hover_estimate: super::hover_throttle::HoverEstimateConfig {
+            hover_estimate: crate::link::hover_throttle::HoverEstimateConfig {
                 enabled: true,
                 time_constant_s: 1.5,
                 range: [0.6, 1.6],

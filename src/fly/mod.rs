@@ -22,7 +22,6 @@ pub mod clock;
 pub mod commander;
 pub mod config;
 pub mod control_loop;
-pub mod hover_throttle;
 pub mod io;
 pub mod metrics;
 pub mod pilot;
@@ -552,23 +551,15 @@ fn pilot_setup(
     let thrust = &l.program.link.thrust_curve;
     let mut fallback = ClassicalController::new(l.classical.clone(), &l.vehicle);
     fallback.set_mode(ClassicalMode::Hover(None));
-    let vertical_drag_per_kg = if params.drag {
-        params.drag_coefficients[2] / params.mass
-    } else {
-        0.0
-    };
     PilotSetup {
         cfg: f.clone(),
         profile,
         map: l.vehicle.action_map(),
         curve: ThrustCurve::from_config(thrust, params.hover_thrust()),
-        hover: hover_throttle::HoverThrottle::new(
+        hover: crate::link::hover_throttle::HoverThrottle::for_vehicle(
             f.hover_estimate,
-            thrust.hover_throttle,
-            thrust.model_factor,
-            params.hover_thrust(),
-            params.gravity,
-            vertical_drag_per_kg,
+            thrust,
+            &params,
         ),
         gate: SafetyGate::new(l.program.safety.clone()),
         task_controller,

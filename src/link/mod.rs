@@ -6,6 +6,8 @@
 //! - [`mavlink`]: messages <-> domain types, pure functions, one file per idea (modes,
 //!   setpoint, state, commands, status).
 //! - [`thrust_curve`]: normalised throttle <-> newtons, calibrated by hover throttle.
+//! - [`hover_throttle`]: the in-flight estimate of that hover throttle (the daemon flies it;
+//!   `eval --robustness --hover-estimate` flies the same code).
 //! - [`signing`]: MAVLink 2 message signing: the key file, signing and judging frames.
 //! - [`params`]: the parameter protocol's value encodings (PX4, ArduPilot) and name field.
 //! - [`streams`]: the state streams the daemon asks the autopilot for, and their measured rates.
@@ -15,6 +17,7 @@
 
 pub mod codec;
 pub mod connection;
+pub mod hover_throttle;
 pub mod mavlink;
 pub mod params;
 pub mod signing;

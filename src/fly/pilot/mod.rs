@@ -27,12 +27,12 @@ pub use phase::{AckOutcome, AutopilotCommand, CommandReport, Phase, Request, ARM
 pub use task_runner::{context_for, LINEUP_DISTANCE_M};
 
 use super::config::{ControllerKind, FlyConfig};
-use super::hover_throttle::HoverThrottle;
 use super::metrics::FlightMetrics;
 use super::profile::{AutopilotStatus, Profile};
 use super::safety::{Authority, Evidence, Reason, SafetyGate, Verdict};
 use crate::control::{ClassicalController, ClassicalMode, ControlInput, Controller};
 use crate::flightlog::{TickRecord, TickSender};
+use crate::link::hover_throttle::HoverThrottle;
 use crate::link::mavlink::modes::AutopilotKind;
 use crate::link::mavlink::setpoint::attitude_target_wire;
 use crate::link::thrust_curve::ThrustCurve;

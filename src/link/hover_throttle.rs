@@ -91,6 +91,28 @@ impl HoverThrottle {
         }
     }
 
+    /// The estimator the daemon flies for `vehicle` (the configured one) with its thrust curve
+    /// `curve`: the one constructor of `fly` and `eval --robustness --hover-estimate`.
+    pub fn for_vehicle(
+        cfg: HoverEstimateConfig,
+        curve: &crate::link::thrust_curve::ThrustCurveConfig,
+        vehicle: &crate::physics::VehicleParams,
+    ) -> Self {
+        let drag_z_per_kg = if vehicle.drag {
+            vehicle.drag_coefficients[2] / vehicle.mass
+        } else {
+            0.0
+        };
+        Self::new(
+            cfg,
+            curve.hover_throttle,
+            curve.model_factor,
+            vehicle.hover_thrust(),
+            vehicle.gravity,
+            drag_z_per_kg,
+        )
+    }
+
     pub fn configured(&self) -> f64 {
         self.configured
     }
