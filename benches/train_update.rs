@@ -7,6 +7,12 @@
 //! FLOP rate: the shared notes count 1.235 MFLOP of matrix products per sample for the update
 //! step and 0.267 MFLOP for the actor forward; GFLOP/s = samples/s x that / 1e9 (printed at the
 //! end of each benchmark group).
+//!
+//! The ceiling those rates are measured against (`dense ceiling` below): the three products of
+//! the engine's widest layer (256 -> 256, a dense layer's forward, weight gradient and input
+//! gradient) on chunks of the engine's 512 rows, one chunk per thread on both threads, with
+//! nothing else between them. No elementwise pass, no gather, no loss: what the matrix
+//! products alone reach on this machine, so the update step's GFLOP/s reads as a share of it.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use quadpilot::policy::network::{pack_input, ACTION_DIM, INPUT_WIDTH, SHARED_OBS};
@@ -145,5 +151,80 @@ fn actor_forward(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, update_step, actor_forward);
+/// The three products of a 256 -> 256 dense layer on a chunk of `CHUNK_ROWS` rows, on each of
+/// `THREADS` threads at once.
+fn dense_ceiling(c: &mut Criterion) {
+    use quadpilot::train::engine::CHUNK_ROWS;
+    use quadpilot::train::matmul::{forward, input_grad, weight_grad, View, ViewMut};
+    const W: usize = 256;
+    struct Lane {
+        x: Vec<f32>,
+        y: Vec<f32>,
+        dz: Vec<f32>,
+        dx: Vec<f32>,
+        weight: Vec<f32>,
+        dweight: Vec<f32>,
+    }
+    let mut rng = Rng::new(3);
+    let mut fill = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.normal() as f32).collect() };
+    let mut lanes: Vec<Lane> = (0..THREADS)
+        .map(|_| Lane {
+            x: fill(CHUNK_ROWS * W),
+            y: vec![0.0; CHUNK_ROWS * W],
+            dz: fill(CHUNK_ROWS * W),
+            dx: vec![0.0; CHUNK_ROWS * W],
+            weight: fill(W * W),
+            dweight: vec![0.0; W * W],
+        })
+        .collect();
+    let one = |l: &mut Lane| {
+        forward(
+            ViewMut::new(&mut l.y, CHUNK_ROWS, W),
+            View::new(&l.x, CHUNK_ROWS, W),
+            &l.weight,
+            W,
+        );
+        weight_grad(
+            &mut l.dweight,
+            View::new(&l.dz, CHUNK_ROWS, W),
+            View::new(&l.x, CHUNK_ROWS, W),
+        );
+        input_grad(
+            ViewMut::new(&mut l.dx, CHUNK_ROWS, W),
+            View::new(&l.dz, CHUNK_ROWS, W),
+            &l.weight,
+            W,
+            0,
+            false,
+        );
+    };
+    // 16 chunks per thread per call, so thread start-up is a small part of each call.
+    let mut step = || {
+        std::thread::scope(|s| {
+            for l in lanes.iter_mut() {
+                s.spawn(move || {
+                    for _ in 0..16 {
+                        one(black_box(l));
+                    }
+                });
+            }
+        })
+    };
+    let rows = THREADS * 16 * CHUNK_ROWS;
+    // 3 products x 2 FLOP per multiply-add x W x W per row.
+    let mflop = 3.0 * 2.0 * (W * W) as f64 / 1e6;
+    report(
+        "dense ceiling, 256 -> 256 forward + both gradients, 512-row chunks, 2 threads",
+        rows,
+        mflop,
+        &mut step,
+    );
+    let mut g = c.benchmark_group("train");
+    g.throughput(Throughput::Elements(rows as u64));
+    g.sample_size(20);
+    g.bench_function("dense_ceiling_256_2_threads", |b| b.iter(&mut step));
+    g.finish();
+}
+
+criterion_group!(benches, update_step, actor_forward, dense_ceiling);
 criterion_main!(benches);
