@@ -974,3 +974,50 @@ fn vec_env_flies_each_episode_of_the_named_tasks_on_a_drawn_vehicle() {
     plain.reset_all();
     assert!((0..6).all(|i| *plain.vehicle(i) == nominal));
 }
+
+#[test]
+fn a_calibrated_thrust_gives_a_drawn_vehicle_the_nominal_acceleration_per_newton() {
+    // `[randomisation] thrust_calibrated`: the daemon's converged hover-throttle estimate
+    // scales the newtons by mass x hover throttle, so a vehicle 25 % heavier than configured
+    // answers a command as the configured one does; without it, it falls behind. The three
+    // batches start alike (the draws have their own stream, the starts theirs).
+    let with = |share: f64, calibrated: bool| {
+        let mut cfg = tasks();
+        let r = &mut cfg.file.randomisation;
+        (r.tasks, r.share, r.thrust_calibrated) = (vec![TaskKind::Track], share, calibrated);
+        (r.mass, r.hover_throttle) = ([1.25, 1.25], [1.0, 1.0]);
+        (r.rate_bandwidth, r.motor_tau, r.drag) = ([1.0, 1.0], [1.0, 1.0], [1.0, 1.0]);
+        r.px4_rate_loop_share = 0.0;
+        VecEnv::new(&cfg, &vehicle(), &[TaskKind::Track], 4, 9, 1)
+    };
+    let (mut nominal, mut plain, mut calibrated) =
+        (with(0.0, false), with(1.0, false), with(1.0, true));
+    let map = vehicle().action_map();
+    let hover = vehicle().params().hover_thrust();
+    let climb = map.action(&quadpilot::physics::Command {
+        thrust: 1.3 * hover,
+        rates: [0.0; 3],
+    });
+    let mut out = StepOut::new(4);
+    for i in 0..4 {
+        assert_eq!(nominal.state(i).v, calibrated.state(i).v, "the same start");
+    }
+    for _ in 0..10 {
+        for env in [&mut nominal, &mut plain, &mut calibrated] {
+            env.step(&[climb; 4], &mut out);
+        }
+    }
+    for i in 0..4 {
+        let vz = |e: &VecEnv| e.state(i).v.z;
+        let behind = (vz(&plain) - vz(&nominal)).abs();
+        let off = (vz(&calibrated) - vz(&nominal)).abs();
+        assert!(
+            behind > 0.1,
+            "env {i}: the heavy vehicle falls behind ({behind} m/s)"
+        );
+        assert!(
+            off < 0.1 * behind,
+            "env {i}: calibrated {off} m/s off the nominal vehicle, uncalibrated {behind}"
+        );
+    }
+}

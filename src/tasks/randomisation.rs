@@ -29,6 +29,12 @@ pub struct RandomisationConfig {
     /// Share of the drawn vehicles whose rate loop is PX4's PID (PX4's defaults, MC_*RATE_K
     /// the drawn bandwidth) instead of the configured PI.
     pub px4_rate_loop_share: f64,
+    /// Fly the drawn vehicle as `quadpilot fly` flies it: through the thrust curve the
+    /// daemon's in-flight hover-throttle estimate calibrates on it (converged), so the
+    /// policy's newtons reach the motors scaled by mass x hover throttle, up to the motors'
+    /// maximum. Mass and hover throttle then change the thrust headroom and the torque, not
+    /// the acceleration per newton (docs/DESIGN.md §15, "As flown").
+    pub thrust_calibrated: bool,
 }
 
 impl RandomisationConfig {
@@ -43,6 +49,18 @@ impl RandomisationConfig {
             motor_tau: [1.0, 1.0],
             drag: [1.0, 1.0],
             px4_rate_loop_share: 0.0,
+            thrust_calibrated: false,
+        }
+    }
+
+    /// The factor on the commanded newtons of a drawn vehicle `v` (1 unless
+    /// `thrust_calibrated`): the converged estimate's curve asks mass x hover throttle of the
+    /// configured one.
+    pub fn thrust_gain(&self, v: &Variation) -> f64 {
+        if self.thrust_calibrated {
+            v.mass * v.hover_throttle
+        } else {
+            1.0
         }
     }
 }
@@ -140,6 +158,7 @@ mod tests {
             motor_tau: [0.5, 2.0],
             drag: [0.0, 3.0],
             px4_rate_loop_share: 0.5,
+            thrust_calibrated: false,
         }
     }
 

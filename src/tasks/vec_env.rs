@@ -88,6 +88,10 @@ pub struct VecEnv {
     channels: Vec<CommandChannel>,
     /// Each environment's vehicle draws (`[randomisation]`).
     draws: Vec<VehicleDraw>,
+    /// Each environment's factor on the commanded newtons (`[randomisation]
+    /// thrust_calibrated`; 1 otherwise).
+    thrust_gain: Vec<f64>,
+    randomisation: super::randomisation::RandomisationConfig,
     /// The configured vehicle the draws vary.
     base: VehicleParams,
 }
@@ -132,13 +136,16 @@ impl VecEnv {
         let mut states = Vec::with_capacity(n_envs);
         let mut channels = Vec::with_capacity(n_envs);
         let mut draws = Vec::with_capacity(n_envs);
+        let mut thrust_gain = Vec::with_capacity(n_envs);
         for (i, env) in envs.iter_mut().enumerate() {
             let mut draw = VehicleDraw::new(
                 &cfg.file.randomisation,
                 env.kind(),
                 derive_seed(seed ^ DRAW_SEED, i as u64),
             );
-            let vehicle = draw.draw().apply(&params);
+            let variation = draw.draw();
+            thrust_gain.push(cfg.file.randomisation.thrust_gain(&variation));
+            let vehicle = variation.apply(&params);
             sim.set_vehicle(i, &vehicle)
                 .expect("a variation keeps the batch's switches");
             draws.push(draw);
@@ -170,6 +177,8 @@ impl VecEnv {
             pending_reset: vec![false; n_envs],
             channels,
             draws,
+            thrust_gain,
+            randomisation: cfg.file.randomisation.clone(),
             base: params,
         }
     }
@@ -265,7 +274,12 @@ impl VecEnv {
         assert_eq!(out.rewards.len(), n, "StepOut sized for this VecEnv");
         for (i, a) in actions.iter().enumerate() {
             let flown = self.channels[i].transmit(a);
-            self.sim.set_command(i, &self.map.command(&flown));
+            let mut cmd = self.map.command(&flown);
+            let gain = self.thrust_gain[i];
+            if gain != 1.0 {
+                cmd.thrust = (cmd.thrust * gain).min(self.map.thrust_max);
+            }
+            self.sim.set_command(i, &cmd);
         }
         self.sim.advance(self.substeps);
         out.finished.clear();
@@ -354,7 +368,9 @@ impl VecEnv {
 
     /// A fresh episode in environment `i`, written into the simulator.
     fn reset_one(&mut self, i: usize) {
-        let vehicle = self.draws[i].draw().apply(&self.base);
+        let variation = self.draws[i].draw();
+        self.thrust_gain[i] = self.randomisation.thrust_gain(&variation);
+        let vehicle = variation.apply(&self.base);
         self.sim
             .set_vehicle(i, &vehicle)
             .expect("a variation keeps the batch's switches");
