@@ -28,6 +28,8 @@ fn full_loop(c: &mut Criterion) {
         quiet: true,
         snapshot_every: None,
         threads: None,
+        init_policy: None,
+        critic_warmup: 0,
     };
     let mut setup = Setup::load(&args).unwrap();
     setup.ppo.checkpoint_interval = 0;

@@ -30,6 +30,8 @@ fn args(tasks: &[TaskKind], samples: u64, seed: u64, out: &std::path::Path) -> A
         quiet: true,
         snapshot_every: None,
         threads: None,
+        init_policy: None,
+        critic_warmup: 0,
     }
 }
 
@@ -197,4 +199,69 @@ fn a_scheduled_phase_takes_over_and_the_policy_records_it() {
     assert_eq!(t["schedule"][0]["at"], "4096");
     assert_eq!(t["schedule"][0]["learning_rate"], 1e-4);
     assert_eq!(t["n_envs"], 64);
+}
+
+/// `--init-policy`: a run starts from the shipped policy's actor and normalisers. With the
+/// critic warm-up covering the whole run, the policy it writes flies exactly as the file it
+/// started from (the actor and normalisers held, only the critics learned); after the
+/// warm-up the policy moves. A file of another architecture is refused with both names.
+#[test]
+fn init_policy_starts_from_the_file_and_the_warm_up_holds_it() {
+    let shipped = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/policies/mtrl.onnx"));
+    let vehicle = QuadrotorFile::load_default().unwrap();
+    let expect = Expectations::for_vehicle(&vehicle);
+    let run = |warmup: u64, tag: &str| {
+        let out = std::env::temp_dir().join(format!("quadpilot-init-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut args = args(&TaskKind::LEARNED, 2 * 64 * 32, 7, &out);
+        args.init_policy = Some(shipped.clone());
+        args.critic_warmup = warmup;
+        let mut setup = Setup::load(&args).unwrap();
+        setup.ppo.n_envs = 64;
+        setup.ppo.rollout_steps = 32;
+        setup.ppo.minibatch_size = 512;
+        setup.ppo.init_log_std = -3.0;
+        let o = train(&args, &TaskKind::LEARNED, &setup, "test").unwrap();
+        OnnxPolicy::load(&o.policy, &expect).unwrap()
+    };
+    let mut original = OnnxPolicy::load(&shipped, &expect).unwrap();
+    let mut held = run(u64::MAX / 2, "held");
+    let mut moved = run(0, "moved");
+    let mut rng = quadpilot::train::init::Rng::new(3);
+    let (mut same, mut differ) = (0.0f32, 0.0f32);
+    for i in 0..64 {
+        let task = i % 3;
+        let d = TaskKind::LEARNED[task].obs_dim();
+        let obs: Vec<f32> = (0..19 + d).map(|_| rng.normal() as f32).collect();
+        let mut row = [0.0f32; INPUT_WIDTH];
+        pack_input(task, &obs, &mut row);
+        let a = original.act(&row).unwrap();
+        let b = held.act(&row).unwrap();
+        let c = moved.act(&row).unwrap();
+        for j in 0..4 {
+            same = same.max((a[j] - b[j]).abs());
+            differ = differ.max((a[j] - c[j]).abs());
+        }
+    }
+    assert!(
+        same < 1e-6,
+        "held through the warm-up, yet {same} off the file"
+    );
+    assert!(
+        differ > 1e-4,
+        "without a warm-up the policy learns ({differ})"
+    );
+
+    let out = std::env::temp_dir().join(format!("quadpilot-init-arch-{}", std::process::id()));
+    let mut args = args(&TaskKind::LEARNED, 64 * 32, 7, &out);
+    args.arch = "single".parse().unwrap();
+    args.init_policy = Some(shipped);
+    let setup = Setup::load(&args).unwrap();
+    let err = format!(
+        "{:#}",
+        train(&args, &TaskKind::LEARNED, &setup, "test")
+            .err()
+            .unwrap()
+    );
+    assert!(err.contains("mtrl") && err.contains("single"), "{err}");
 }

@@ -11,6 +11,7 @@
 pub mod controller;
 mod error;
 pub mod export;
+pub mod import;
 mod loader;
 pub mod metadata;
 pub mod network;

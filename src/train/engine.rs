@@ -87,6 +87,9 @@ pub struct Learner {
     order: Vec<u32>,
     /// Means of the last `sample_actions` (kept to avoid allocating per step).
     means: Vec<f32>,
+    /// While true, [`Learner::apply_gradient`] moves only the critics (`train --init-policy`'s
+    /// critic warm-up): the policy's gradient is zeroed before the clip and Adam.
+    pub actor_frozen: bool,
 }
 
 impl std::fmt::Debug for Learner {
@@ -162,6 +165,7 @@ impl Learner {
             groups,
             order: Vec::new(),
             means: Vec::new(),
+            actor_frozen: false,
         })
     }
 
@@ -396,6 +400,11 @@ impl Learner {
     /// learning rate `lr`. Returns the gradient norm before clipping; a non-finite norm skips
     /// the step (the parameters stay as they were) so one bad batch cannot destroy the run.
     pub fn apply_gradient(&mut self, lr: f32, max_grad_norm: f32) -> f64 {
+        if self.actor_frozen {
+            for r in self.net.actor_ranges() {
+                self.grad[r].fill(0.0);
+            }
+        }
         let norm = clip_global_norm(&mut self.grad, max_grad_norm);
         if norm.is_finite() {
             self.adam.update(&mut self.net.params, &self.grad, lr);

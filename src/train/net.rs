@@ -541,6 +541,98 @@ impl ActorCritic {
         backward_per_task(&self.params, nets, &ws.x, &mut ws.actor, seg, grad);
     }
 
+    /// Take the actor of `net` (a policy file's, `train --init-policy`): every actor layer's
+    /// weights and biases, which must have this architecture's shapes and activations. The
+    /// critics and the log-std keep what they have. The inverse of [`Self::to_actor_network`].
+    pub fn load_actor(&mut self, net: &ActorNetwork) -> Result<(), String> {
+        let l = &self.layout;
+        let mut pairs: Vec<(&MlpSpec, &network::Mlp, String)> = Vec::new();
+        let named = |what: &str, k: usize| format!("{what} {}", TaskKind::LEARNED[k].name());
+        match (&net.arch, self.arch) {
+            (
+                ActorArch::Mtrl {
+                    shared,
+                    task,
+                    actor,
+                },
+                Arch::Mtrl,
+            )
+            | (
+                ActorArch::Separate {
+                    shared,
+                    task,
+                    actor,
+                },
+                Arch::Separate,
+            ) => {
+                let s = l
+                    .shared
+                    .as_ref()
+                    .ok_or("no shared encoder in this layout")?;
+                pairs.push((s, shared, "shared encoder".into()));
+                for (k, (spec, m)) in l.task.iter().zip(task).enumerate() {
+                    pairs.push((spec, m, named("task encoder", k)));
+                }
+                pairs.push((&l.actor[0], actor, "actor".into()));
+            }
+            (ActorArch::Actor { encoders, actor }, Arch::Actor) => {
+                for (k, (spec, m)) in l.task.iter().zip(encoders).enumerate() {
+                    pairs.push((spec, m, named("encoder", k)));
+                }
+                pairs.push((&l.actor[0], actor, "actor".into()));
+            }
+            (ActorArch::Single { actors }, Arch::Single) => {
+                for (k, (spec, m)) in l.actor.iter().zip(actors).enumerate() {
+                    pairs.push((spec, m, named("actor", k)));
+                }
+            }
+            (a, b) => {
+                return Err(format!(
+                    "the file's architecture is {}, this run's {}",
+                    a.name(),
+                    b.name()
+                ))
+            }
+        }
+        let mut writes: Vec<(usize, &[f32])> = Vec::new();
+        for (spec, m, what) in &pairs {
+            if spec.layers.len() != m.layers.len() {
+                return Err(format!(
+                    "{what}: {} layers in the file, {} here",
+                    m.layers.len(),
+                    spec.layers.len()
+                ));
+            }
+            for (i, (ls, lm)) in spec.layers.iter().zip(&m.layers).enumerate() {
+                if (ls.inputs, ls.outputs, ls.activation) != (lm.inputs, lm.outputs, lm.activation)
+                {
+                    return Err(format!(
+                        "{what} layer {i}: {}->{} {:?} in the file, {}->{} {:?} here",
+                        lm.inputs, lm.outputs, lm.activation, ls.inputs, ls.outputs, ls.activation
+                    ));
+                }
+                writes.push((ls.weight, &lm.weight));
+                writes.push((ls.bias, &lm.bias));
+            }
+        }
+        for (at, values) in writes {
+            self.params[at..at + values.len()].copy_from_slice(values);
+        }
+        Ok(())
+    }
+
+    /// The parameter ranges of the policy (encoders, actor, log-std), apart from the critics.
+    pub fn actor_ranges(&self) -> [Range<usize>; 2] {
+        let critic_start = self
+            .layout
+            .critic
+            .iter()
+            .flat_map(|m| m.layers.iter().map(|l| l.weight.min(l.bias)))
+            .min()
+            .unwrap_or(self.layout.log_std);
+        [0..critic_start, self.layout.log_std..self.layout.len]
+    }
+
     /// The deployable actor (means only) with the given frozen observation normalisers.
     pub fn to_actor_network(&self, norm: &ObsNormalizer) -> ActorNetwork {
         let p = &self.params;

@@ -179,6 +179,50 @@ impl ObsNormalizer {
         }
     }
 
+    /// Start from a policy file's normalisers (`train --init-policy`): running statistics
+    /// whose mean and variance reproduce `shared` and `tasks` (variance `1 / inv_std^2 - eps`),
+    /// weighted as `count` samples so the new run's observations move them as they would have
+    /// moved the old run's, and frozen at once. Refuses widths that do not fit.
+    pub fn seed_from(
+        &mut self,
+        shared: &Normalizer,
+        tasks: &[Normalizer],
+        count: f64,
+    ) -> Result<(), String> {
+        let fit = |r: &mut RunningMeanStd, n: &Normalizer, what: &str| -> Result<(), String> {
+            if n.mean.len() != r.len() || n.inv_std.len() != r.len() {
+                return Err(format!(
+                    "{what} normaliser is {} wide, this build's {}",
+                    n.mean.len(),
+                    r.len()
+                ));
+            }
+            for j in 0..r.len() {
+                let s = n.inv_std[j] as f64;
+                if !(s > 0.0 && s.is_finite()) {
+                    return Err(format!("{what} normaliser column {j}: inverse std {s}"));
+                }
+                r.mean[j] = n.mean[j] as f64;
+                r.var[j] = (1.0 / (s * s) - VAR_EPS).max(0.0);
+            }
+            r.count = count.max(1.0);
+            Ok(())
+        };
+        if tasks.len() != self.tasks.len() {
+            return Err(format!(
+                "{} task normalisers, this build has {}",
+                tasks.len(),
+                self.tasks.len()
+            ));
+        }
+        fit(&mut self.shared, shared, "the shared")?;
+        for (k, (r, n)) in self.tasks.iter_mut().zip(tasks).enumerate() {
+            fit(r, n, TaskKind::LEARNED[k].name())?;
+        }
+        self.freeze();
+        Ok(())
+    }
+
     /// Copy the running statistics into the normalisers the networks use.
     pub fn freeze(&mut self) {
         if !self.enabled {

@@ -65,6 +65,18 @@ pub struct Args {
     /// same run at any count up to 8). 1 ..= 256.
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
     pub threads: Option<u64>,
+    /// Start from this policy file's actor and observation normalisers (a quadpilot ONNX file
+    /// of the same architecture, checked as `fly` checks it) instead of a fresh
+    /// initialisation: fine-tuning, e.g. for another vehicle or with randomisation. Critics
+    /// and log-std start fresh (train.toml `init_log_std`); see --critic-warmup.
+    #[arg(long, value_name = "FILE", conflicts_with = "resume")]
+    pub init_policy: Option<PathBuf>,
+    /// With --init-policy: for the first this many samples only the critics learn (the
+    /// policy's gradient is zeroed), so the first policy updates follow a critic that has
+    /// seen the policy fly. E.g. 2M.
+    #[arg(long, value_parser = parse_samples, value_name = "SAMPLES", default_value = "0",
+          requires = "init_policy")]
+    pub critic_warmup: u64,
 }
 
 pub use crate::config::parse_samples;
@@ -272,8 +284,12 @@ impl RunState {
     fn start(args: &Args, setup: &Setup, checkpoint: &Path) -> crate::Result<Self> {
         let cfg = &setup.ppo;
         if !args.resume {
+            let mut learner = new_learner(args.arch, setup)?;
+            if let Some(path) = &args.init_policy {
+                init_from_policy(&mut learner, path, setup)?;
+            }
             return Ok(Self {
-                learner: new_learner(args.arch, setup)?,
+                learner,
                 // shuffling and exploration noise get their own stream, apart from initialisation
                 rng: Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
                 scaler: RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs),
@@ -384,6 +400,16 @@ pub fn train(
     env.observe(&mut step.rows);
     let mut phase = 0;
     while run.samples < args.samples {
+        // --critic-warmup: the policy (and its observation normalisers) held while the
+        // critics learn it.
+        let frozen = args.init_policy.is_some() && run.samples < args.critic_warmup;
+        if run.learner.actor_frozen && !frozen {
+            tracing::info!(
+                "critic warm-up over at {} samples: the policy learns",
+                run.samples
+            );
+        }
+        run.learner.actor_frozen = frozen;
         let t_iter = Instant::now();
         env.set_total_samples(run.samples);
         let stats = collect_rollout(&mut run, &mut env, &mut buf, &mut step, cfg.rollout_steps);
@@ -474,7 +500,9 @@ fn collect_rollout(
     let mut stats = [TaskStats::default(); N_TASKS];
     for t in 0..steps {
         let base = t * n;
-        run.learner.obs_norm.observe(&step.rows);
+        if !run.learner.actor_frozen {
+            run.learner.obs_norm.observe(&step.rows);
+        }
         run.learner.sample_actions(
             &step.rows,
             &mut run.rng,
@@ -631,6 +659,39 @@ pub fn new_learner(arch: Arch, setup: &Setup) -> crate::Result<Learner> {
         .net
         .set_mean_action(setup.vehicle.action_map().action(&hover));
     Ok(learner)
+}
+
+/// `--init-policy`: the file's actor and normalisers into a fresh learner.
+fn init_from_policy(learner: &mut Learner, path: &Path, setup: &Setup) -> crate::Result<()> {
+    let expected = crate::policy::Expectations::for_vehicle(&setup.vehicle);
+    let (net, meta) = crate::policy::import::read_actor_network(path, &expected)?;
+    let at = |e: String| anyhow::anyhow!("--init-policy {}: {e}", path.display());
+    learner.net.load_actor(&net).map_err(at)?;
+    if learner.obs_norm.enabled {
+        learner
+            .obs_norm
+            .seed_from(
+                &net.shared_norm,
+                &net.task_norm,
+                meta.provenance.samples as f64,
+            )
+            .map_err(at)?;
+    } else {
+        let identity = |n: &crate::policy::network::Normalizer| {
+            n.mean.iter().all(|&m| m == 0.0) && n.inv_std.iter().all(|&s| s == 1.0)
+        };
+        if !identity(&net.shared_norm) || !net.task_norm.iter().all(identity) {
+            return Err(at(
+                "the file normalises its observations and train.toml has norm_obs = false".into(),
+            ));
+        }
+    }
+    tracing::info!(
+        policy = %path.display(),
+        samples = meta.provenance.samples,
+        "actor and observation normalisers taken from the policy file"
+    );
+    Ok(())
 }
 
 /// The learner's deployable actor, with its provenance, as a policy file at `path`.
