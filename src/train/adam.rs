@@ -31,6 +31,13 @@ impl Adam {
         }
     }
 
+    /// Forget the moments and the step count: the next step is a first step again.
+    pub fn reset(&mut self) {
+        self.m.fill(0.0);
+        self.v.fill(0.0);
+        self.step = 0;
+    }
+
     /// One bias-corrected Adam step on `params` with gradient `grad` and learning rate `lr`.
     pub fn update(&mut self, params: &mut [f32], grad: &[f32], lr: f32) {
         assert_eq!(params.len(), self.m.len(), "adam: parameter count");

@@ -404,9 +404,16 @@ pub fn train(
         // critics learn it.
         let frozen = args.init_policy.is_some() && run.samples < args.critic_warmup;
         if run.learner.actor_frozen && !frozen {
+            // The policy's Adam moments are zero after the warm-up while the step count is
+            // not: bias correction would then make its first step lr x 3.2 x sign(gradient)
+            // on every weight at once (a KL of 0.23 that crashed 98 % of the races). A fresh
+            // optimiser instead, and the learning rate ramped up again (below).
+            run.learner.adam.reset();
             tracing::info!(
-                "critic warm-up over at {} samples: the policy learns",
-                run.samples
+                "critic warm-up over at {} samples: the policy learns (optimiser restarted, \
+                 learning rate ramped up over the next {} samples)",
+                run.samples,
+                args.critic_warmup
             );
         }
         run.learner.actor_frozen = frozen;
@@ -426,7 +433,12 @@ pub fn train(
                 serde_json::to_string(&cfg.schedule[phase - 1]).unwrap_or_default()
             );
         }
-        let lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
+        let mut lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
+        if args.init_policy.is_some() && args.critic_warmup > 0 {
+            // After the critic warm-up, the rate ramps from 0 over as many samples again.
+            let since = run.samples.saturating_sub(args.critic_warmup) as f64;
+            lr *= (since / args.critic_warmup as f64).min(1.0);
+        }
         let t_update = Instant::now();
         let diag = ppo_update(&mut run.learner, &buf, &now, lr, &mut run.rng);
         run.learner.obs_norm.freeze();
