@@ -434,8 +434,9 @@ pub fn train(
             );
         }
         let mut lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
-        if args.init_policy.is_some() && args.critic_warmup > 0 {
-            // After the critic warm-up, the rate ramps from 0 over as many samples again.
+        if args.init_policy.is_some() && args.critic_warmup > 0 && !run.learner.actor_frozen {
+            // After the critic warm-up (the critics learn at the full rate during it), the
+            // rate ramps from 0 over as many samples again.
             let since = run.samples.saturating_sub(args.critic_warmup) as f64;
             lr *= (since / args.critic_warmup as f64).min(1.0);
         }
