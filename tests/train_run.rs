@@ -252,6 +252,42 @@ fn init_policy_starts_from_the_file_and_the_warm_up_holds_it() {
         "without a warm-up the policy learns ({differ})"
     );
 
+    // The critics learn at the full rate through the warm-up; then the optimiser restarts and
+    // the policy's rate ramps from 0 over as many samples again.
+    let out = std::env::temp_dir().join(format!("quadpilot-init-ramp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut a = args(&TaskKind::LEARNED, 5 * 64 * 32, 7, &out);
+    a.init_policy = Some(shipped.clone());
+    a.critic_warmup = 2 * 64 * 32;
+    let mut setup = Setup::load(&a).unwrap();
+    (
+        setup.ppo.n_envs,
+        setup.ppo.rollout_steps,
+        setup.ppo.minibatch_size,
+    ) = (64, 32, 512);
+    setup.ppo.lr_schedule = quadpilot::train::ppo_config::LrSchedule::Constant;
+    train(&a, &TaskKind::LEARNED, &setup, "test").unwrap();
+    let lr: Vec<f64> = std::fs::read_to_string(out.join("train.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["learning_rate"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    let full = setup.ppo.learning_rate;
+    assert_eq!(lr.len(), 5, "{lr:?}");
+    assert!(
+        lr[..2].iter().all(|&r| (r - full).abs() < 1e-12),
+        "warm-up at the full rate: {lr:?}"
+    );
+    assert_eq!(lr[2], 0.0, "the ramp starts at 0: {lr:?}");
+    assert!(
+        (lr[3] - 0.5 * full).abs() < 1e-12 && (lr[4] - full).abs() < 1e-12,
+        "{lr:?}"
+    );
+
     let out = std::env::temp_dir().join(format!("quadpilot-init-arch-{}", std::process::id()));
     let mut args = args(&TaskKind::LEARNED, 64 * 32, 7, &out);
     args.arch = "single".parse().unwrap();

@@ -402,7 +402,8 @@ pub fn train(
     while run.samples < args.samples {
         // --critic-warmup: the policy (and its observation normalisers) held while the
         // critics learn it.
-        let frozen = args.init_policy.is_some() && run.samples < args.critic_warmup;
+        let iteration_start = run.samples;
+        let frozen = args.init_policy.is_some() && iteration_start < args.critic_warmup;
         if run.learner.actor_frozen && !frozen {
             // The policy's Adam moments are zero after the warm-up while the step count is
             // not: bias correction would then make its first step lr x 3.2 x sign(gradient)
@@ -437,7 +438,7 @@ pub fn train(
         if args.init_policy.is_some() && args.critic_warmup > 0 && !run.learner.actor_frozen {
             // After the critic warm-up (the critics learn at the full rate during it), the
             // rate ramps from 0 over as many samples again.
-            let since = run.samples.saturating_sub(args.critic_warmup) as f64;
+            let since = iteration_start.saturating_sub(args.critic_warmup) as f64;
             lr *= (since / args.critic_warmup as f64).min(1.0);
         }
         let t_update = Instant::now();
