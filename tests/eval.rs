@@ -558,39 +558,51 @@ fn eval_runs_an_onnx_policy_through_the_production_loader() {
     assert!(err.contains("mass"), "{err}");
 }
 
+/// The classical controller following the task (as `eval --controller classical` runs it).
+fn following_classical(c: &ClassicalConfig, s: &EvalSetup) -> Box<dyn Controller> {
+    let mut k = ClassicalController::new(c.clone(), &s.vehicle);
+    k.set_mode(ClassicalMode::FollowTask);
+    Box::new(k)
+}
+
+/// A sweep row's stabilize metrics.
+fn stabilize_of(row: &eval::robustness::SweepRow) -> eval::TaskMetrics {
+    row.metrics
+        .iter()
+        .find(|m| m.task == EvalTask::Stabilize)
+        .cloned()
+        .expect("stabilize metrics")
+}
+
+/// The robustness sweep's point of factor `f` at `value`.
+fn sweep_point(
+    s: &EvalSetup,
+    f: eval::robustness::Factor,
+    value: f64,
+) -> eval::robustness::SweepPoint {
+    *eval::robustness::sweep_points(s.vehicle.control_dt())
+        .iter()
+        .find(|p| p.factor == f && p.value == value)
+        .expect("point")
+}
+
 /// `eval --robustness`: the plant changes under a controller that still believes the config.
 /// The classical controller's hover thrust is the configured vehicle's, so a vehicle that needs
 /// 30 % more throttle than configured sinks when braking, and its stabilize takes longer than
 /// on the nominal vehicle; the nominal point is the plain protocol's result exactly.
 #[test]
 fn a_mismatched_plant_degrades_the_classical_controller_and_nominal_is_the_protocol() {
-    use eval::robustness::{run_sweep, Factor, SweepPoint};
+    use eval::robustness::{run_sweep, Factor};
     let (s, c) = setup();
-    let make = || -> quadpilot::Result<Box<dyn quadpilot::control::Controller>> {
-        let mut k = ClassicalController::new(c.clone(), &s.vehicle);
-        k.set_mode(quadpilot::control::ClassicalMode::FollowTask);
-        Ok(Box::new(k))
-    };
-    let all = eval::robustness::sweep_points(s.vehicle.control_dt());
-    let pick = |f: Factor, v: f64| -> SweepPoint {
-        *all.iter()
-            .find(|p| p.factor == f && p.value == v)
-            .expect("point")
-    };
+    let make = || Ok(following_classical(&c, &s));
+    let pick = |f: Factor, v: f64| sweep_point(&s, f, v);
     let points = [
         pick(Factor::HoverThrottle, 1.0),
         pick(Factor::HoverThrottle, 1.3),
     ];
     let rows = run_sweep(&s, &[&make], &points, 6, 1, 2, None).expect("sweep");
     assert_eq!(rows.len(), 2);
-    let stab = |i: usize| {
-        rows[i]
-            .metrics
-            .iter()
-            .find(|m| m.task == EvalTask::Stabilize)
-            .cloned()
-            .expect("stabilize metrics")
-    };
+    let stab = |i: usize| stabilize_of(&rows[i]);
     let mut ctrl = ClassicalController::new(c.clone(), &s.vehicle);
     ctrl.set_mode(quadpilot::control::ClassicalMode::FollowTask);
     let plain = eval::evaluate_learned(&s, &mut ctrl, TaskKind::Stabilize, 6, 1, None);
@@ -614,7 +626,7 @@ fn a_mismatched_plant_degrades_the_classical_controller_and_nominal_is_the_proto
 /// stays at the configured value.
 #[test]
 fn the_daemons_hover_estimate_learns_the_varied_vehicle_and_undoes_its_thrust_error() {
-    use eval::robustness::{run_sweep, DaemonThrust, Factor, SweepPoint};
+    use eval::robustness::{run_sweep, DaemonThrust, Factor};
     use quadpilot::program::ProgramFile;
     let (s, c) = setup();
     let program = ProgramFile::load_default().expect("config/quadpilot.toml");
@@ -624,17 +636,8 @@ fn the_daemons_hover_estimate_learns_the_varied_vehicle_and_undoes_its_thrust_er
         classical: c.clone(),
     };
     let configured = daemon.curve.hover_throttle;
-    let make = || -> quadpilot::Result<Box<dyn quadpilot::control::Controller>> {
-        let mut k = ClassicalController::new(c.clone(), &s.vehicle);
-        k.set_mode(quadpilot::control::ClassicalMode::FollowTask);
-        Ok(Box::new(k))
-    };
-    let all = eval::robustness::sweep_points(s.vehicle.control_dt());
-    let pick = |f: Factor, v: f64| -> SweepPoint {
-        *all.iter()
-            .find(|p| p.factor == f && p.value == v)
-            .expect("point")
-    };
+    let make = || Ok(following_classical(&c, &s));
+    let pick = |f: Factor, v: f64| sweep_point(&s, f, v);
     let points = [
         pick(Factor::HoverThrottle, 1.0),
         pick(Factor::HoverThrottle, 1.3),
@@ -652,14 +655,7 @@ fn the_daemons_hover_estimate_learns_the_varied_vehicle_and_undoes_its_thrust_er
         );
     }
     assert!(bare.iter().all(|r| r.hover_estimate.is_none()));
-    let stab = |rows: &[eval::robustness::SweepRow], i: usize| {
-        rows[i]
-            .metrics
-            .iter()
-            .find(|m| m.task == EvalTask::Stabilize)
-            .cloned()
-            .expect("stabilize metrics")
-    };
+    let stab = |rows: &[eval::robustness::SweepRow], i: usize| stabilize_of(&rows[i]);
     assert!(
         stab(&bare, 1).success_rate < 1.0,
         "without the estimate the under-powered vehicle misses its hover: {:?}",
