@@ -267,6 +267,14 @@ fn init_policy_starts_from_the_file_and_the_warm_up_holds_it() {
     ) = (64, 32, 512);
     setup.ppo.lr_schedule = quadpilot::train::ppo_config::LrSchedule::Constant;
     train(&a, &TaskKind::LEARNED, &setup, "test").unwrap();
+    let log = std::fs::read_to_string(out.join("train.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    let level = first["tasks"]["stabilize"]["curriculum"].as_f64().unwrap();
+    assert!(
+        level >= 19.9,
+        "the curricula continue from the file's 245M samples (their maxima, 20 m/s), not from \
+         their first level (2 m/s): {level}"
+    );
     let lr: Vec<f64> = std::fs::read_to_string(out.join("train.jsonl"))
         .unwrap()
         .lines()

@@ -277,6 +277,9 @@ struct RunState {
     samples: u64,
     /// PPO updates done so far.
     iteration: u64,
+    /// Samples the curricula count before this run's (`--init-policy`: the file's, so they
+    /// continue where the policy's own run left them).
+    curriculum_offset: u64,
 }
 
 impl RunState {
@@ -285,9 +288,10 @@ impl RunState {
         let cfg = &setup.ppo;
         if !args.resume {
             let mut learner = new_learner(args.arch, setup)?;
-            if let Some(path) = &args.init_policy {
-                init_from_policy(&mut learner, path, setup)?;
-            }
+            let curriculum_offset = match &args.init_policy {
+                Some(path) => init_from_policy(&mut learner, path, setup)?,
+                None => 0,
+            };
             return Ok(Self {
                 learner,
                 // shuffling and exploration noise get their own stream, apart from initialisation
@@ -295,6 +299,7 @@ impl RunState {
                 scaler: RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs),
                 samples: 0,
                 iteration: 0,
+                curriculum_offset,
             });
         }
         let ck = Checkpoint::load(checkpoint)
@@ -312,20 +317,21 @@ impl RunState {
             scaler,
             samples: ck.extra["samples"].as_u64().unwrap_or(0),
             iteration: ck.extra["iteration"].as_u64().unwrap_or(0),
+            curriculum_offset: ck.extra["curriculum_offset"].as_u64().unwrap_or(0),
         })
     }
 
     fn save_checkpoint(&self, seed: u64, command_line: &str, path: &Path) -> crate::Result<()> {
-        save_checkpoint(
-            &self.learner,
-            &self.scaler,
-            &self.rng,
-            self.samples,
-            self.iteration,
-            seed,
-            command_line,
-            path,
-        )
+        let mut extra = json!({
+            "samples": self.samples,
+            "iteration": self.iteration,
+            "seed": seed,
+            "command_line": command_line,
+        });
+        if self.curriculum_offset > 0 {
+            extra["curriculum_offset"] = json!(self.curriculum_offset);
+        }
+        save_checkpoint(&self.learner, &self.scaler, &self.rng, extra, path)
     }
 }
 
@@ -419,7 +425,7 @@ pub fn train(
         }
         run.learner.actor_frozen = frozen;
         let t_iter = Instant::now();
-        env.set_total_samples(run.samples);
+        env.set_total_samples(run.curriculum_offset + run.samples);
         let stats = collect_rollout(&mut run, &mut env, &mut buf, &mut step, cfg.rollout_steps);
         let rollout_s = t_iter.elapsed().as_secs_f64();
         run.learner.values(&step.rows, &mut step.last_values);
@@ -675,8 +681,9 @@ pub fn new_learner(arch: Arch, setup: &Setup) -> crate::Result<Learner> {
     Ok(learner)
 }
 
-/// `--init-policy`: the file's actor and normalisers into a fresh learner.
-fn init_from_policy(learner: &mut Learner, path: &Path, setup: &Setup) -> crate::Result<()> {
+/// `--init-policy`: the file's actor and normalisers into a fresh learner; returns the
+/// samples the file was trained on (where the curricula continue).
+fn init_from_policy(learner: &mut Learner, path: &Path, setup: &Setup) -> crate::Result<u64> {
     let expected = crate::policy::Expectations::for_vehicle(&setup.vehicle);
     let (net, meta) = crate::policy::import::read_actor_network(path, &expected)?;
     let at = |e: String| anyhow::anyhow!("--init-policy {}: {e}", path.display());
@@ -703,9 +710,10 @@ fn init_from_policy(learner: &mut Learner, path: &Path, setup: &Setup) -> crate:
     tracing::info!(
         policy = %path.display(),
         samples = meta.provenance.samples,
-        "actor and observation normalisers taken from the policy file"
+        "actor and observation normalisers taken from the policy file; the curricula continue \
+         from its samples"
     );
-    Ok(())
+    Ok(meta.provenance.samples)
 }
 
 /// The learner's deployable actor, with its provenance, as a policy file at `path`.
@@ -725,24 +733,16 @@ fn write_policy(
     export::write(path, &net, &meta)
 }
 
-#[allow(clippy::too_many_arguments)]
 fn save_checkpoint(
     learner: &Learner,
     scaler: &RewardScaler,
     rng: &Rng,
-    samples: u64,
-    iteration: u64,
-    seed: u64,
-    command_line: &str,
+    extra: serde_json::Value,
     path: &Path,
 ) -> crate::Result<()> {
     let tmp = path.with_extension("bin.tmp");
     learner
-        .checkpoint(
-            Some(scaler),
-            Some(rng),
-            json!({"samples": samples, "iteration": iteration, "seed": seed, "command_line": command_line}),
-        )
+        .checkpoint(Some(scaler), Some(rng), extra)
         .save(&tmp)?;
     std::fs::rename(&tmp, path)?;
     Ok(())
