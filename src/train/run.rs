@@ -392,12 +392,7 @@ pub fn train(
         cfg.seed.wrapping_add(run.iteration),
         cfg.threads,
     );
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(args.resume)
-        .write(true)
-        .truncate(!args.resume)
-        .open(args.out.join("train.jsonl"))?;
+    let mut log = open_train_log(args)?;
     let mut buf = RolloutBuffer::new(n, cfg.rollout_steps);
     let mut step = StepBuffers::new(n);
     let progress = progress_bar(args, run.samples);
@@ -406,24 +401,8 @@ pub fn train(
     env.observe(&mut step.rows);
     let mut phase = 0;
     while run.samples < args.samples {
-        // --critic-warmup: the policy (and its observation normalisers) held while the
-        // critics learn it.
         let iteration_start = run.samples;
-        let frozen = args.init_policy.is_some() && iteration_start < args.critic_warmup;
-        if run.learner.actor_frozen && !frozen {
-            // The policy's Adam moments are zero after the warm-up while the step count is
-            // not: bias correction would then make its first step lr x 3.2 x sign(gradient)
-            // on every weight at once (a KL of 0.23 that crashed 98 % of the races). A fresh
-            // optimiser instead, and the learning rate ramped up again (below).
-            run.learner.adam.reset();
-            tracing::info!(
-                "critic warm-up over at {} samples: the policy learns (optimiser restarted, \
-                 learning rate ramped up over the next {} samples)",
-                run.samples,
-                args.critic_warmup
-            );
-        }
-        run.learner.actor_frozen = frozen;
+        hold_policy_for_critic_warmup(&mut run, args);
         let t_iter = Instant::now();
         env.set_total_samples(run.curriculum_offset + run.samples);
         let stats = collect_rollout(&mut run, &mut env, &mut buf, &mut step, cfg.rollout_steps);
@@ -440,13 +419,8 @@ pub fn train(
                 serde_json::to_string(&cfg.schedule[phase - 1]).unwrap_or_default()
             );
         }
-        let mut lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0));
-        if args.init_policy.is_some() && args.critic_warmup > 0 && !run.learner.actor_frozen {
-            // After the critic warm-up (the critics learn at the full rate during it), the
-            // rate ramps from 0 over as many samples again.
-            let since = iteration_start.saturating_sub(args.critic_warmup) as f64;
-            lr *= (since / args.critic_warmup as f64).min(1.0);
-        }
+        let lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0))
+            * policy_rate_ramp(&run, args, iteration_start);
         let t_update = Instant::now();
         let diag = ppo_update(&mut run.learner, &buf, &now, lr, &mut run.rng);
         run.learner.obs_norm.freeze();
@@ -489,6 +463,48 @@ pub fn train(
         policy,
         learner: run.learner,
     })
+}
+
+/// `--out`'s train.jsonl, appended to on `--resume`.
+fn open_train_log(args: &Args) -> std::io::Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(args.resume)
+        .write(true)
+        .truncate(!args.resume)
+        .open(args.out.join("train.jsonl"))
+}
+
+/// `--critic-warmup`: the policy (and its observation normalisers) held while the critics
+/// learn it, from an `--init-policy` file's first sample to the warm-up's last.
+fn hold_policy_for_critic_warmup(run: &mut RunState, args: &Args) {
+    let frozen = args.init_policy.is_some() && run.samples < args.critic_warmup;
+    if run.learner.actor_frozen && !frozen {
+        // The policy's Adam moments are zero after the warm-up while the step count is not:
+        // bias correction would then make its first step lr x 3.2 x sign(gradient) on every
+        // weight at once (a KL of 0.23 that crashed 98 % of the races). A fresh optimiser
+        // instead, and the learning rate ramped up again (`policy_rate_ramp`).
+        run.learner.adam.reset();
+        tracing::info!(
+            "critic warm-up over at {} samples: the policy learns (optimiser restarted, \
+             learning rate ramped up over the next {} samples)",
+            run.samples,
+            args.critic_warmup
+        );
+    }
+    run.learner.actor_frozen = frozen;
+}
+
+/// The learning rate's factor for the iteration that started at `iteration_start`: after
+/// the critic warm-up (the critics learn at the full rate during it) it ramps from 0 over as
+/// many samples again; 1 otherwise.
+fn policy_rate_ramp(run: &RunState, args: &Args, iteration_start: u64) -> f64 {
+    if args.init_policy.is_some() && args.critic_warmup > 0 && !run.learner.actor_frozen {
+        let since = iteration_start.saturating_sub(args.critic_warmup) as f64;
+        (since / args.critic_warmup as f64).min(1.0)
+    } else {
+        1.0
+    }
 }
 
 /// The progress bar on stderr (hidden with `--quiet`), starting at `samples`.
