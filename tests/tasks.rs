@@ -1021,3 +1021,39 @@ fn a_calibrated_thrust_gives_a_drawn_vehicle_the_nominal_acceleration_per_newton
         );
     }
 }
+
+#[test]
+fn vec_env_widens_its_draws_and_link_with_the_run_samples() {
+    // `widen_over`: a run's first episodes fly the configured vehicle over the shortest delay
+    // with no loss; once widened, the full ranges. A stabilize-only batch on a drawn vehicle
+    // and a degraded link in every episode.
+    let mut cfg = tasks();
+    let r = &mut cfg.file.randomisation;
+    (r.tasks, r.share, r.px4_rate_loop_share) = (vec![TaskKind::Stabilize], 1.0, 0.0);
+    r.widen_over = Some("10M".into());
+    let l = &mut cfg.file.training_link;
+    (l.tasks, l.share, l.delay_steps, l.hold_probability) =
+        (vec![TaskKind::Stabilize], 1.0, [1, 4], 0.2);
+    l.widen_over = Some("10M".into());
+    let nominal = vehicle().params();
+    let mut env = VecEnv::new(&cfg, &vehicle(), &[TaskKind::Stabilize], 8, 5, 1);
+    for _ in 0..3 {
+        for i in 0..8 {
+            assert_eq!(*env.vehicle(i), nominal, "env {i} starts on the config");
+            let ch = env.channel(i);
+            assert_eq!((ch.delay_steps(), ch.hold_probability()), (1, 0.0));
+        }
+        env.reset_all();
+    }
+    env.set_run_samples(10_000_000);
+    env.reset_all();
+    let drawn = (0..8).filter(|&i| *env.vehicle(i) != nominal).count();
+    assert_eq!(drawn, 8, "widened, every episode draws");
+    assert!((0..8).all(|i| env.channel(i).hold_probability() == 0.2));
+    let mut longest = 0;
+    for _ in 0..20 {
+        env.reset_all();
+        longest = longest.max((0..8).map(|i| env.channel(i).delay_steps()).max().unwrap());
+    }
+    assert_eq!(longest, 4);
+}

@@ -222,6 +222,7 @@ impl EvalSetup {
         share: 0.0,
         delay_steps: [0, 0],
         hold_probability: 0.0,
+        widen_over: None,
     };
 
     /// Every episode's setpoints arrive `delay_steps` control steps late and each is lost with
@@ -232,6 +233,7 @@ impl EvalSetup {
             share: 1.0,
             delay_steps: [delay_steps, delay_steps],
             hold_probability: loss,
+            widen_over: None,
         }
     }
 }

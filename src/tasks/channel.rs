@@ -35,6 +35,12 @@ pub struct TrainingLinkConfig {
     pub share: f64,
     pub delay_steps: [u32; 2],
     pub hold_probability: f64,
+    /// The degradation grows from `delay_steps[0]` and no loss to the above over this run's
+    /// first this many samples (as `[randomisation] widen_over`): at a fraction s of it the
+    /// delay is drawn up to `delay_steps[0] + round(s (high - low))` and a setpoint is lost
+    /// with s x `hold_probability`. Absent: as configured from the start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub widen_over: Option<String>,
 }
 
 /// The training link's delay and lost setpoints.
@@ -56,6 +62,9 @@ impl Validate for TrainingLinkConfig {
             );
         }
         c.range(p, "hold_probability", self.hold_probability, 0.0, 0.9);
+        if let Some(Err(e)) = self.widen_over.as_deref().map(crate::config::parse_samples) {
+            c.fail(p, "widen_over", e);
+        }
     }
 }
 
@@ -66,6 +75,9 @@ pub struct CommandChannel {
     share: f64,
     delay_range: [u32; 2],
     loss: f64,
+    widen_over: Option<String>,
+    /// How far the degradation has grown (1: as configured).
+    widening: f64,
     rng: StdRng,
     sent: [[f32; 4]; RING],
     head: usize,
@@ -86,6 +98,8 @@ impl CommandChannel {
             },
             delay_range: cfg.delay_steps,
             loss: cfg.hold_probability,
+            widen_over: cfg.widen_over.clone(),
+            widening: super::randomisation::widening(cfg.widen_over.as_deref(), 0),
             rng: StdRng::seed_from_u64(seed),
             sent: [[0.0; 4]; RING],
             head: 0,
@@ -93,6 +107,11 @@ impl CommandChannel {
             delay: 0,
             hold_probability: 0.0,
         }
+    }
+
+    /// The widening at `run_samples` of this run (`widen_over`).
+    pub fn set_run_samples(&mut self, run_samples: u64) {
+        self.widening = super::randomisation::widening(self.widen_over.as_deref(), run_samples);
     }
 
     /// A new episode starting on `a_reset` (what the vehicle flies before the first action
@@ -103,9 +122,14 @@ impl CommandChannel {
         self.applied = *a_reset;
         let degraded = self.share > 0.0 && self.rng.random::<f64>() < self.share;
         if degraded {
-            let [lo, hi] = self.delay_range;
+            let [lo, mut hi] = self.delay_range;
+            let mut loss = self.loss;
+            if self.widening < 1.0 {
+                hi = lo + (self.widening * (hi - lo) as f64).round() as u32;
+                loss *= self.widening;
+            }
             self.delay = self.rng.random_range(lo..=hi).min(MAX_DELAY_STEPS) as usize;
-            self.hold_probability = self.loss;
+            self.hold_probability = loss;
         } else {
             self.delay = 0;
             self.hold_probability = 0.0;
@@ -145,7 +169,30 @@ mod tests {
             share,
             delay_steps: delay,
             hold_probability: hold,
+            widen_over: None,
         }
+    }
+
+    #[test]
+    fn a_widening_link_grows_from_the_shortest_delay_and_no_loss() {
+        let mut c = cfg(1.0, [1, 5], 0.2);
+        c.widen_over = Some("8M".into());
+        let mut ch = CommandChannel::new(&c, TaskKind::Racing, 5);
+        let longest = |ch: &mut CommandChannel| {
+            (0..400)
+                .map(|_| {
+                    ch.reset(&[0.0; 4]);
+                    (ch.delay_steps(), ch.hold_probability())
+                })
+                .fold((0, 0.0f64), |(d, h), (d1, h1)| (d.max(d1), h.max(h1)))
+        };
+        assert_eq!(longest(&mut ch), (1, 0.0));
+        ch.set_run_samples(4_000_000);
+        let (d, h) = longest(&mut ch);
+        assert_eq!(d, 3);
+        assert!((h - 0.1).abs() < 1e-12, "{h}");
+        ch.set_run_samples(9_000_000);
+        assert_eq!(longest(&mut ch), (5, 0.2));
     }
 
     #[test]

@@ -35,6 +35,24 @@ pub struct RandomisationConfig {
     /// maximum. Mass and hover throttle then change the thrust headroom and the torque, not
     /// the acceleration per newton (docs/DESIGN.md §15, "As flown").
     pub thrust_calibrated: bool,
+    /// The ranges widen from the configured vehicle to the ones above over this run's first
+    /// this many samples (a sample count such as "20M"; this run's own samples, not those of
+    /// an `--init-policy` file): at a fraction s of it a linear factor is 1 + s (u - 1) and a
+    /// log-uniform one u^s, u drawn from the full range. Absent: full from the start. A
+    /// policy fine-tuned from one trained on the configured vehicle meets the envelope's far
+    /// corners gradually instead of at once (docs/DESIGN.md §15).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub widen_over: Option<String>,
+}
+
+/// How far a range that widens over `widen_over` samples has widened at `run_samples`: 0 at
+/// the start, 1 from `widen_over` on (and always 1 without one, or for a count that does not
+/// parse: validation refuses that).
+pub fn widening(widen_over: Option<&str>, run_samples: u64) -> f64 {
+    match widen_over.map(crate::config::parse_samples) {
+        Some(Ok(n)) => (run_samples as f64 / n as f64).min(1.0),
+        _ => 1.0,
+    }
 }
 
 impl RandomisationConfig {
@@ -50,6 +68,7 @@ impl RandomisationConfig {
             drag: [1.0, 1.0],
             px4_rate_loop_share: 0.0,
             thrust_calibrated: false,
+            widen_over: None,
         }
     }
 
@@ -69,6 +88,9 @@ impl Validate for RandomisationConfig {
     fn validate(&self, c: &mut Checker, p: &str) {
         c.range(p, "share", self.share, 0.0, 1.0);
         c.range(p, "px4_rate_loop_share", self.px4_rate_loop_share, 0.0, 1.0);
+        if let Some(Err(e)) = self.widen_over.as_deref().map(crate::config::parse_samples) {
+            c.fail(p, "widen_over", e);
+        }
         let ranges: [(&str, [f64; 2], f64, f64); 5] = [
             ("mass", self.mass, 0.5, 2.0),
             ("hover_throttle", self.hover_throttle, 0.5, 2.0),
@@ -96,6 +118,8 @@ pub struct VehicleDraw {
     cfg: RandomisationConfig,
     /// This environment's chance of a drawn vehicle (0 when `tasks` does not name its task).
     share: f64,
+    /// How far the ranges have widened (1: the full ranges).
+    widening: f64,
     rng: StdRng,
 }
 
@@ -107,9 +131,15 @@ impl VehicleDraw {
             } else {
                 0.0
             },
+            widening: widening(cfg.widen_over.as_deref(), 0),
             cfg: cfg.clone(),
             rng: StdRng::seed_from_u64(seed),
         }
+    }
+
+    /// The widening at `run_samples` of this run (`widen_over`).
+    pub fn set_run_samples(&mut self, run_samples: u64) {
+        self.widening = widening(self.cfg.widen_over.as_deref(), run_samples);
     }
 
     /// The vehicle of the next episode. An environment whose draws are off takes nothing from
@@ -133,6 +163,21 @@ impl VehicleDraw {
         let bw = uniform([c.rate_bandwidth[0].ln(), c.rate_bandwidth[1].ln()]).exp();
         let tau = uniform([c.motor_tau[0].ln(), c.motor_tau[1].ln()]).exp();
         let px4 = c.px4_rate_loop_share > 0.0 && rng.random::<f64>() < c.px4_rate_loop_share;
+        // Narrowed about the configured vehicle while widening (the same draws from the
+        // stream either way, so the full ranges fly exactly as without `widen_over`).
+        let s = self.widening;
+        let (mass, hover_throttle, drag, bw, tau) = if s < 1.0 {
+            let lin = |u: f64| 1.0 + s * (u - 1.0);
+            (
+                lin(mass),
+                lin(hover_throttle),
+                lin(drag),
+                bw.powf(s),
+                tau.powf(s),
+            )
+        } else {
+            (mass, hover_throttle, drag, bw, tau)
+        };
         Variation {
             mass,
             hover_throttle,
@@ -159,6 +204,7 @@ mod tests {
             drag: [0.0, 3.0],
             px4_rate_loop_share: 0.5,
             thrust_calibrated: false,
+            widen_over: None,
         }
     }
 
@@ -183,6 +229,62 @@ mod tests {
             (slow / varied.len() as f64 - 0.5).abs() < 0.06,
             "log-uniform about 1"
         );
+    }
+
+    #[test]
+    fn widening_ranges_grow_from_the_configured_vehicle_to_the_full_ones() {
+        let mut c = on();
+        c.widen_over = Some("10M".into());
+        let spread = |d: &mut VehicleDraw| {
+            let varied: Vec<Variation> = (0..2000)
+                .map(|_| d.draw())
+                .filter(|v| !v.is_nominal())
+                .collect();
+            // The largest departure from the configured vehicle.
+            let ext =
+                |f: fn(&Variation) -> f64| varied.iter().map(|v| f(v).abs()).fold(0.0, f64::max);
+            (
+                ext(|v| v.mass - 1.0),
+                ext(|v| v.drag - 1.0),
+                ext(|v| v.motor_tau.ln()),
+                varied.len(),
+            )
+        };
+        let mut d = VehicleDraw::new(&c, TaskKind::Stabilize, 7);
+        // At the start: the configured vehicle, whatever the draw says (PX4's loop aside).
+        let (m0, d0, t0, _) = spread(&mut d);
+        assert!(m0 < 1e-12 && d0 < 1e-12 && t0 < 1e-12, "{m0} {d0} {t0}");
+        d.set_run_samples(5_000_000);
+        let (m, dr, t, _) = spread(&mut d);
+        assert!(
+            (0.09..=0.1 + 1e-9).contains(&m),
+            "half way mass within +-0.1: {m}"
+        );
+        assert!(
+            (0.9..=1.0 + 1e-9).contains(&dr),
+            "half way drag within [0.5, 2]: {dr}"
+        );
+        assert!(
+            t <= 0.5 * 2f64.ln() + 1e-9 && t > 0.3,
+            "half way tau within 2^+-0.5: {t}"
+        );
+        d.set_run_samples(30_000_000);
+        let (m, _, _, _) = spread(&mut d);
+        assert!(m > 0.19, "full range after widen_over: {m}");
+        // Widened, the draws are exactly those of the same config without widen_over.
+        let mut full = VehicleDraw::new(&on(), TaskKind::Stabilize, 9);
+        let mut late = VehicleDraw::new(&c, TaskKind::Stabilize, 9);
+        late.set_run_samples(10_000_000);
+        for _ in 0..50 {
+            assert_eq!(format!("{:?}", full.draw()), format!("{:?}", late.draw()));
+        }
+        c.widen_over = Some("soon".into());
+        let mut k = Checker::new();
+        c.validate(&mut k, "randomisation");
+        let e = k
+            .into_result(std::path::Path::new("tasks.toml"))
+            .unwrap_err();
+        assert_eq!(e.key, "randomisation.widen_over");
     }
 
     #[test]

@@ -235,6 +235,18 @@ impl VecEnv {
         }
     }
 
+    /// This run's own samples so far (not an `--init-policy` file's): how far the
+    /// `[randomisation]` ranges and the `[training_link]` degradation have widened
+    /// (`widen_over`).
+    pub fn set_run_samples(&mut self, run_samples: u64) {
+        for d in &mut self.draws {
+            d.set_run_samples(run_samples);
+        }
+        for ch in &mut self.channels {
+            ch.set_run_samples(run_samples);
+        }
+    }
+
     /// The curriculum level of `task` now: stabilize's initial-speed limit and track's
     /// reference-speed limit per horizontal axis, m/s; racing (no curriculum) 0; NaN when no
     /// environment runs `task`.

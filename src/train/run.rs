@@ -405,6 +405,7 @@ pub fn train(
         hold_policy_for_critic_warmup(&mut run, args);
         let t_iter = Instant::now();
         env.set_total_samples(run.curriculum_offset + run.samples);
+        env.set_run_samples(run.samples);
         let stats = collect_rollout(&mut run, &mut env, &mut buf, &mut step, cfg.rollout_steps);
         let rollout_s = t_iter.elapsed().as_secs_f64();
         run.learner.values(&step.rows, &mut step.last_values);
