@@ -365,10 +365,27 @@ pub fn parse_samples(s: &str) -> Result<u64, String> {
     Ok(n.round() as u64)
 }
 
+/// A sample count that may be none: `0`, or what [`parse_samples`] takes.
+pub fn parse_samples_or_zero(s: &str) -> Result<u64, String> {
+    if s.trim() == "0" {
+        return Ok(0);
+    }
+    parse_samples(s).map_err(|e| format!("{e}, or 0"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use serde::Deserialize;
+
+    #[test]
+    fn a_sample_count_or_zero() {
+        assert_eq!(parse_samples_or_zero("0"), Ok(0));
+        assert_eq!(parse_samples_or_zero("2M"), Ok(2_000_000));
+        assert!(parse_samples("0").is_err());
+        let e = parse_samples_or_zero("-1").unwrap_err();
+        assert!(e.contains("or 0"), "{e}");
+    }
 
     #[derive(Debug, Deserialize)]
     #[serde(deny_unknown_fields)]

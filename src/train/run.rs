@@ -73,8 +73,9 @@ pub struct Args {
     pub init_policy: Option<PathBuf>,
     /// With --init-policy: for the first this many samples only the critics learn (the
     /// policy's gradient is zeroed), so the first policy updates follow a critic that has
-    /// seen the policy fly. E.g. 2M.
-    #[arg(long, value_parser = parse_samples, value_name = "SAMPLES", default_value = "0",
+    /// seen the policy fly. E.g. 2M; 0 (the default): none.
+    #[arg(long, value_parser = crate::config::parse_samples_or_zero, value_name = "SAMPLES",
+          default_value = "0",
           requires = "init_policy")]
     pub critic_warmup: u64,
 }
