@@ -279,12 +279,7 @@ mod tests {
             assert_eq!(format!("{:?}", full.draw()), format!("{:?}", late.draw()));
         }
         c.widen_over = Some("soon".into());
-        let mut k = Checker::new();
-        c.validate(&mut k, "randomisation");
-        let e = k
-            .into_result(std::path::Path::new("tasks.toml"))
-            .unwrap_err();
-        assert_eq!(e.key, "randomisation.widen_over");
+        assert_eq!(refused_key(&c), "randomisation.widen_over");
     }
 
     #[test]
@@ -299,11 +294,15 @@ mod tests {
     fn a_reversed_range_is_refused_by_name() {
         let mut c = on();
         c.motor_tau = [2.0, 0.5];
+        assert_eq!(refused_key(&c), "randomisation.motor_tau");
+    }
+
+    /// The key validation names for a config it refuses.
+    fn refused_key(c: &RandomisationConfig) -> String {
         let mut k = Checker::new();
         c.validate(&mut k, "randomisation");
-        let e = k
-            .into_result(std::path::Path::new("tasks.toml"))
-            .unwrap_err();
-        assert_eq!(e.key, "randomisation.motor_tau");
+        k.into_result(std::path::Path::new("tasks.toml"))
+            .unwrap_err()
+            .key
     }
 }
