@@ -164,6 +164,35 @@ impl FlownThrust {
     }
 }
 
+/// The classical controller holding `target` (its hover mode) in an evaluation [`Sim`], one
+/// control step at a time: the hover task's episodes and the thrust calibration's hover.
+struct HoverHold {
+    ctx: TaskContext,
+    a_prev: [f32; 4],
+}
+
+impl HoverHold {
+    fn start(ctrl: &mut ClassicalController, target: Vector3<f64>) -> Self {
+        ctrl.set_mode(ClassicalMode::Hover(Some(target)));
+        Self {
+            ctx: TaskContext::Stabilize { z_d: target.z },
+            a_prev: ctrl.hover_action(),
+        }
+    }
+
+    /// The action for state `s`, as the sensor model shows it.
+    fn act(&mut self, ctrl: &mut ClassicalController, sim: &mut Sim, s: &QuadState) -> [f32; 4] {
+        let seen = sim.seen(s);
+        let a = ctrl.act(&ControlInput {
+            state: &seen,
+            task: &self.ctx,
+            a_prev: self.a_prev,
+        });
+        self.a_prev = a;
+        a
+    }
+}
+
 /// Seconds of the hover that calibrates the thrust curve before a robustness point's episodes:
 /// about 12 time constants of the shipped estimator (0.8 s), what the daemon's takeoff and
 /// hover give it before a task starts.
@@ -188,20 +217,12 @@ pub fn calibrate_hover_throttle(
         calibrated: estimate.curve(),
     });
     let (mut sim, mut s) = Sim::new(&cal, &QuadState::at_rest(target), seed);
-    let ctx = TaskContext::Stabilize { z_d: target.z };
-    ctrl.set_mode(ClassicalMode::Hover(Some(target)));
-    let mut a_prev = ctrl.hover_action();
+    let mut hold = HoverHold::start(ctrl, target);
     let steps = (CALIBRATION_HOVER_S / sim.dt).round() as usize;
     for _ in 0..steps {
-        let seen = sim.seen(&s);
-        let a = ctrl.act(&ControlInput {
-            state: &seen,
-            task: &ctx,
-            a_prev,
-        });
+        let a = hold.act(ctrl, &mut sim, &s);
         let throttle = estimate.curve().throttle(sim.map.command(&a).thrust);
         s = sim.step(&a);
-        a_prev = a;
         let seen = sim.seen(&s);
         if estimate.update(throttle, &seen, ground, sim.dt) {
             if let Some(t) = &mut sim.thrust {
@@ -555,23 +576,15 @@ pub fn evaluate_hover(
         let ep_seed = derive_seed(task_seed, ep as u64);
         let mut rng = StdRng::seed_from_u64(ep_seed);
         let target = scenario_start(&mut rng, c.start_xy_m, c.start_z_range_m);
-        let ctx = TaskContext::Stabilize { z_d: target.z };
         let (mut sim, mut s) =
             Sim::new(setup, &QuadState::at_rest(target), derive_seed(ep_seed, 1));
-        ctrl.set_mode(ClassicalMode::Hover(Some(target)));
-        let mut a_prev = ctrl.hover_action();
+        let mut hold = HoverHold::start(ctrl, target);
         let mut err: f64 = 0.0;
         let mut crashed = false;
         let record = records(&trace, ep);
         for _ in 0..steps {
-            let seen = sim.seen(&s);
-            let a = ctrl.act(&ControlInput {
-                state: &seen,
-                task: &ctx,
-                a_prev,
-            });
+            let a = hold.act(ctrl, &mut sim, &s);
             s = sim.step(&a);
-            a_prev = a;
             err = err.max((s.p - target).norm());
             if record {
                 if let Some(tr) = trace.as_deref_mut() {
