@@ -70,6 +70,11 @@ fn thread_named(name: &str) -> Option<i32> {
 /// Hover in the task phase (a track task with a zero reference) and count the control
 /// thread's allocations over `seconds` of flight time: (allocations, ticks).
 fn count_in_flight(test: &str, controller: &str, seconds: f64) -> (u64, u64) {
+    // One flight at a time: the control thread is found by its name and counted through one
+    // global, so two tests flying at once could count each other's thread (seen once: the
+    // policy test counted the classical flight's 0 allocations).
+    static ONE_FLIGHT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = ONE_FLIGHT.lock().unwrap_or_else(|e| e.into_inner());
     let f = Flight::new(test);
     f.set("fly.controller", &format!("\"{controller}\""))
         .set("fly.task", "\"track\"")
