@@ -118,7 +118,7 @@ fn update_step(c: &mut Criterion) {
         };
         black_box(learner.loss_and_grad(&batch, &idx, &coefs, true));
         // A tiny learning rate keeps the network (and so the work) the same across iterations.
-        black_box(learner.apply_gradient(1e-9, cfg.max_grad_norm as f32));
+        black_box(learner.apply_gradient(1e-9.into(), cfg.max_grad_norm as f32));
     };
     report(
         "ppo update step, mtrl, minibatch 8192, 2 threads",

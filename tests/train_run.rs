@@ -252,8 +252,8 @@ fn init_policy_starts_from_the_file_and_the_warm_up_holds_it() {
         "without a warm-up the policy learns ({differ})"
     );
 
-    // The critics learn at the full rate through the warm-up; then the optimiser restarts and
-    // the policy's rate ramps from 0 over as many samples again.
+    // The critics learn at the full rate through the warm-up and after it; the optimiser
+    // restarts and the policy's rate ramps from 0 over as many samples again.
     let out = std::env::temp_dir().join(format!("quadpilot-init-ramp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let mut a = args(&TaskKind::LEARNED, 5 * 64 * 32, 7, &out);
@@ -294,6 +294,18 @@ fn init_policy_starts_from_the_file_and_the_warm_up_holds_it() {
     assert!(
         (lr[3] - 0.5 * full).abs() < 1e-12 && (lr[4] - full).abs() < 1e-12,
         "{lr:?}"
+    );
+    // The critics' rate does not ramp: it is logged where it differs from the policy's.
+    let critic: Vec<Option<f64>> = log
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["critic_learning_rate"].as_f64()
+        })
+        .collect();
+    assert_eq!(
+        critic,
+        [None, None, Some(full), Some(full), None],
+        "{critic:?}"
     );
 
     let out = std::env::temp_dir().join(format!("quadpilot-init-arch-{}", std::process::id()));

@@ -40,20 +40,42 @@ impl Adam {
 
     /// One bias-corrected Adam step on `params` with gradient `grad` and learning rate `lr`.
     pub fn update(&mut self, params: &mut [f32], grad: &[f32], lr: f32) {
+        let all = 0..params.len();
+        self.update_parts(params, grad, &[(all, lr)]);
+    }
+
+    /// One Adam step (one step count) with a learning rate per range of the parameters;
+    /// a parameter in no range keeps its value and moments. With one rate over every range
+    /// the arithmetic is [`Adam::update`]'s, element for element.
+    pub fn update_parts(
+        &mut self,
+        params: &mut [f32],
+        grad: &[f32],
+        parts: &[(std::ops::Range<usize>, f32)],
+    ) {
         assert_eq!(params.len(), self.m.len(), "adam: parameter count");
         assert_eq!(grad.len(), self.m.len(), "adam: gradient count");
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - (self.beta1 as f64).powi(t);
         let bc2 = 1.0 - (self.beta2 as f64).powi(t);
-        let c = AdamCoefs {
-            beta1: self.beta1,
-            beta2: self.beta2,
-            step_size: (lr as f64 / bc1) as f32,
-            inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
-            eps: self.eps,
-        };
-        adam_kernel(params, grad, &mut self.m, &mut self.v, &c);
+        for (r, lr) in parts {
+            let c = AdamCoefs {
+                beta1: self.beta1,
+                beta2: self.beta2,
+                step_size: (*lr as f64 / bc1) as f32,
+                inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
+                eps: self.eps,
+            };
+            let r = r.clone();
+            adam_kernel(
+                &mut params[r.clone()],
+                &grad[r.clone()],
+                &mut self.m[r.clone()],
+                &mut self.v[r],
+                &c,
+            );
+        }
     }
 }
 
@@ -114,6 +136,44 @@ mod tests {
         let mut g2 = vec![3.0f32, 4.0, 12.0];
         clip_global_norm(&mut g2, 100.0);
         assert_eq!(g2, vec![3.0, 4.0, 12.0]);
+    }
+
+    #[test]
+    fn a_rate_per_part_is_one_adam_per_part() {
+        let grads = [
+            [0.5f32, -4.0, 2.0, 0.1],
+            [0.3, 1.0, -2.0, 0.0],
+            [-0.2, 0.5, 0.7, 3.0],
+        ];
+        let (mut one, mut two) = (
+            Adam::new(4, 0.9, 0.999, 1e-8),
+            Adam::new(4, 0.9, 0.999, 1e-8),
+        );
+        let (mut p1, mut p2) = (vec![1.0f32, -2.0, 0.5, 0.0], vec![1.0f32, -2.0, 0.5, 0.0]);
+        for g in &grads {
+            one.update(&mut p1, g, 0.01);
+            two.update_parts(&mut p2, g, &[(0..1, 0.01), (1..4, 0.01)]);
+        }
+        assert_eq!(
+            p1, p2,
+            "one rate cut into parts is the single update, bit for bit"
+        );
+        // Two rates: each part moves as an Adam of its own rate would move it.
+        let (mut slow, mut fast) = (
+            Adam::new(4, 0.9, 0.999, 1e-8),
+            Adam::new(4, 0.9, 0.999, 1e-8),
+        );
+        let (mut ps, mut pf) = (vec![1.0f32, -2.0, 0.5, 0.0], vec![1.0f32, -2.0, 0.5, 0.0]);
+        let mut split = Adam::new(4, 0.9, 0.999, 1e-8);
+        let mut p = vec![1.0f32, -2.0, 0.5, 0.0];
+        for g in &grads {
+            slow.update(&mut ps, g, 1e-4);
+            fast.update(&mut pf, g, 1e-2);
+            split.update_parts(&mut p, g, &[(0..2, 1e-4), (2..4, 1e-2)]);
+        }
+        assert_eq!(&p[..2], &ps[..2]);
+        assert_eq!(&p[2..], &pf[2..]);
+        assert_ne!(ps, pf);
     }
 
     #[test]

@@ -396,20 +396,44 @@ impl Learner {
         })
     }
 
-    /// Clip [`Learner::grad`] to global norm `max_grad_norm` and take one Adam step with
-    /// learning rate `lr`. Returns the gradient norm before clipping; a non-finite norm skips
-    /// the step (the parameters stay as they were) so one bad batch cannot destroy the run.
-    pub fn apply_gradient(&mut self, lr: f32, max_grad_norm: f32) -> f64 {
+    /// Clip [`Learner::grad`] to global norm `max_grad_norm` and take one Adam step, the
+    /// policy's parameters (actor, log-std) at `lr.policy`, the critics' at `lr.critic`.
+    /// Returns the gradient norm before clipping; a non-finite norm skips the step (the
+    /// parameters stay as they were) so one bad batch cannot destroy the run.
+    pub fn apply_gradient(&mut self, lr: Rates, max_grad_norm: f32) -> f64 {
+        let actor = self.net.actor_ranges();
         if self.actor_frozen {
-            for r in self.net.actor_ranges() {
+            for r in actor.clone() {
                 self.grad[r].fill(0.0);
             }
         }
         let norm = clip_global_norm(&mut self.grad, max_grad_norm);
         if norm.is_finite() {
-            self.adam.update(&mut self.net.params, &self.grad, lr);
+            let [head, log_std] = actor;
+            let (policy, critic) = (lr.policy as f32, lr.critic as f32);
+            let critics = head.end..log_std.start;
+            let parts = [(head, policy), (critics, critic), (log_std, policy)];
+            self.adam
+                .update_parts(&mut self.net.params, &self.grad, &parts);
         }
         norm
+    }
+}
+
+/// The learning rates of one update: the policy's (actor and log-std) and the critics'.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rates {
+    pub policy: f64,
+    pub critic: f64,
+}
+
+impl From<f64> for Rates {
+    /// One rate for everything.
+    fn from(lr: f64) -> Self {
+        Rates {
+            policy: lr,
+            critic: lr,
+        }
     }
 }
 

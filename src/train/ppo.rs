@@ -11,6 +11,7 @@
 pub use super::loss::{sample_loss, LossCoefs, LossSums, Sample, SampleGrad, SampleTerms};
 pub use super::ppo_config::{LrSchedule, PerTask, PpoConfig};
 
+pub use super::engine::Rates;
 use super::engine::{Batch, Learner};
 use super::init::Rng;
 use super::normalize::task_of_row;
@@ -196,7 +197,10 @@ pub struct Diagnostics {
     /// Per task (one-hot order), `1 - Var(R - V) / Var(R)` of the rollout's values against
     /// its returns; NaN for a task without samples or with constant returns.
     pub explained_variance: [f64; N_TASKS],
+    /// The policy's rate.
     pub learning_rate: f64,
+    /// The critics' rate.
+    pub critic_learning_rate: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     /// Epochs completed (fewer than configured when `target_kl` stopped the update).
@@ -233,15 +237,17 @@ pub fn explained_variance(buf: &RolloutBuffer) -> [f64; N_TASKS] {
 
 /// One PPO update from a filled rollout buffer (GAE already computed): `cfg.epochs` passes,
 /// each over the rollout shuffled by `rng` and cut into minibatches of `cfg.minibatch_size`;
-/// per minibatch: loss and gradient, global-norm clip, Adam step at learning rate `lr`. Stops
+/// per minibatch: loss and gradient, global-norm clip, Adam step at the rates `lr` (one
+/// `f64` for policy and critics alike, or [`Rates`]). Stops
 /// after an epoch whose mean approximate KL exceeds `cfg.target_kl` (when set).
 pub fn ppo_update(
     learner: &mut Learner,
     buf: &RolloutBuffer,
     cfg: &PpoConfig,
-    lr: f64,
+    lr: impl Into<Rates>,
     rng: &mut Rng,
 ) -> Diagnostics {
+    let lr: Rates = lr.into();
     let n = buf.len();
     let mb = cfg.minibatch_size.clamp(1, n.max(1));
     let tasks: Vec<u8> = (0..n).map(|i| buf.task(i) as u8).collect();
@@ -259,7 +265,7 @@ pub fn ppo_update(
                 coefs.adv_norm = advantage_moments(&buf.advantages, &tasks, mb_idx);
             }
             let sums = learner.loss_and_grad(&batch, mb_idx, &coefs, true);
-            let norm = learner.apply_gradient(lr as f32, cfg.max_grad_norm as f32);
+            let norm = learner.apply_gradient(lr, cfg.max_grad_norm as f32);
             learner.floor_log_std(&log_std_min);
             if norm.is_finite() {
                 grad_norm += norm;
@@ -284,7 +290,8 @@ pub fn ppo_update(
         approx_kl: total.approx_kl / s,
         clip_fraction: total.clipped as f64 / s,
         explained_variance: explained_variance(buf),
-        learning_rate: lr,
+        learning_rate: lr.policy,
+        critic_learning_rate: lr.critic,
         grad_norm: grad_norm / (minibatches - skipped).max(1) as f64,
         epochs,
         minibatches,

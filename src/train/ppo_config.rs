@@ -37,6 +37,11 @@ pub struct PpoConfig {
     pub minibatch_size: usize,
     /// Adam learning rate (at the start of the run for the linear schedule).
     pub learning_rate: f64,
+    /// The critics' Adam rate, on the same schedule (optional; without it the critics learn
+    /// at `learning_rate`, one rate for everything as CleanRL). Set for a fine-tune: a fresh
+    /// critic must fit a converged policy's returns while its policy moves little.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic_learning_rate: Option<f64>,
     /// Learning-rate schedule.
     pub lr_schedule: LrSchedule,
     /// Discount factor.
@@ -148,6 +153,9 @@ impl Validate for PpoConfig {
             );
         }
         c.range(p, "learning_rate", self.learning_rate, 1e-9, 1.0);
+        if let Some(x) = self.critic_learning_rate {
+            c.range(p, "critic_learning_rate", x, 1e-9, 1.0);
+        }
         c.range(p, "gamma", self.gamma, 0.0, 1.0);
         c.range(p, "gae_lambda", self.gae_lambda, 0.0, 1.0);
         c.range(p, "clip_coef", self.clip_coef, 1e-6, 10.0);
@@ -271,6 +279,16 @@ impl PpoConfig {
         }
     }
 
+    /// The critics' rate for the update that starts after `progress`: `critic_learning_rate`
+    /// (or `learning_rate`) on the same schedule.
+    pub fn critic_learning_rate_at(&self, progress: f64) -> f64 {
+        let base = self.critic_learning_rate.unwrap_or(self.learning_rate);
+        match self.lr_schedule {
+            LrSchedule::Constant => base,
+            LrSchedule::Linear => base * (1.0 - progress.clamp(0.0, 1.0)),
+        }
+    }
+
     /// The loss coefficients of the update.
     pub fn loss_coefs(&self) -> LossCoefs {
         LossCoefs {
@@ -369,5 +387,18 @@ mod tests {
         assert_eq!(cfg.learning_rate_at(0.0), cfg.learning_rate);
         assert!((cfg.learning_rate_at(0.75) - 0.25 * cfg.learning_rate).abs() < 1e-15);
         assert_eq!(cfg.learning_rate_at(1.0), 0.0);
+        // The critics follow the policy's rate unless they have their own, on the schedule.
+        assert_eq!(
+            cfg.critic_learning_rate_at(0.75),
+            cfg.learning_rate_at(0.75)
+        );
+        cfg.critic_learning_rate = Some(1e-3);
+        assert!((cfg.critic_learning_rate_at(0.75) - 2.5e-4).abs() < 1e-15);
+        assert_eq!(cfg.critic_learning_rate_at(1.0), 0.0);
+        cfg.critic_learning_rate = Some(2.0);
+        let mut k = Checker::new();
+        cfg.validate(&mut k, "");
+        let e = k.into_result(std::path::Path::new("t.toml")).unwrap_err();
+        assert_eq!(e.key, "critic_learning_rate");
     }
 }

@@ -6,7 +6,7 @@
 //! `policy.onnx` (the deployable actor) and `command.txt` (the exact command line).
 
 use super::checkpoint::Checkpoint;
-use super::engine::Learner;
+use super::engine::{Learner, Rates};
 use super::init::Rng;
 use super::net::Arch;
 use super::normalize::RewardScaler;
@@ -421,8 +421,11 @@ pub fn train(
                 serde_json::to_string(&cfg.schedule[phase - 1]).unwrap_or_default()
             );
         }
-        let lr = now.learning_rate_at((run.samples as f64 / args.samples as f64).min(1.0))
-            * policy_rate_ramp(&run, args, iteration_start);
+        let done = (run.samples as f64 / args.samples as f64).min(1.0);
+        let lr = Rates {
+            policy: now.learning_rate_at(done) * policy_rate_ramp(&run, args, iteration_start),
+            critic: now.critic_learning_rate_at(done),
+        };
         let t_update = Instant::now();
         let diag = ppo_update(&mut run.learner, &buf, &now, lr, &mut run.rng);
         run.learner.obs_norm.freeze();
@@ -497,9 +500,9 @@ fn hold_policy_for_critic_warmup(run: &mut RunState, args: &Args) {
     run.learner.actor_frozen = frozen;
 }
 
-/// The learning rate's factor for the iteration that started at `iteration_start`: after
-/// the critic warm-up (the critics learn at the full rate during it) it ramps from 0 over as
-/// many samples again; 1 otherwise.
+/// The policy's learning-rate factor for the iteration that started at `iteration_start`:
+/// after the critic warm-up it ramps from 0 over as many samples again; 1 otherwise. The
+/// critics' rate never ramps (they learn through the warm-up and on at their full rate).
 fn policy_rate_ramp(run: &RunState, args: &Args, iteration_start: u64) -> f64 {
     if args.init_policy.is_some() && args.critic_warmup > 0 && !run.learner.actor_frozen {
         let since = iteration_start.saturating_sub(args.critic_warmup) as f64;
@@ -794,7 +797,7 @@ fn log_line(
             }),
         );
     }
-    json!({
+    let mut line = json!({
         "iteration": iteration,
         "samples": samples,
         "sps": sps,
@@ -810,7 +813,13 @@ fn log_line(
         "epochs": d.epochs,
         "skipped_steps": d.skipped_steps,
         "tasks": per_task,
-    })
+    });
+    // Only where the critics' rate differs (critic_learning_rate, the fine-tune's ramp), so
+    // a plain run's log is what it was.
+    if d.critic_learning_rate != d.learning_rate {
+        line["critic_learning_rate"] = json!(d.critic_learning_rate);
+    }
+    line
 }
 
 fn finite(x: f64) -> Option<f64> {
