@@ -462,6 +462,13 @@ fn experiment_train_configs_load_and_differ_only_where_documented() {
     let side: PpoConfig = config::load(&dir.join("explore/train-lr2.5e-3.toml")).unwrap();
     expect.learning_rate = 2.5e-3;
     assert_eq!(side, expect);
+    let robust: PpoConfig = config::load(&dir.join("robust/train.toml")).unwrap();
+    let mut expect = shipped.clone();
+    (expect.n_envs, expect.rollout_steps, expect.minibatch_size) = (128, 512, 16384);
+    (expect.learning_rate, expect.critic_learning_rate) = (1e-5, Some(3e-4));
+    (expect.target_kl, expect.init_log_std) = (0.01, -3.0);
+    expect.log_std_min.stabilize = -1.6;
+    assert_eq!(robust, expect);
 }
 
 #[test]
