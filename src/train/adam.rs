@@ -67,14 +67,8 @@ impl Adam {
                 inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
                 eps: self.eps,
             };
-            let r = r.clone();
-            adam_kernel(
-                &mut params[r.clone()],
-                &grad[r.clone()],
-                &mut self.m[r.clone()],
-                &mut self.v[r],
-                &c,
-            );
+            let (p, g) = (&mut params[r.clone()], &grad[r.clone()]);
+            adam_kernel(p, g, &mut self.m[r.clone()], &mut self.v[r.clone()], &c);
         }
     }
 }

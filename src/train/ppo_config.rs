@@ -273,16 +273,18 @@ impl PpoConfig {
     /// Learning rate for the update that starts after `progress` (0 at the first update, the
     /// fraction of the run's updates already done).
     pub fn learning_rate_at(&self, progress: f64) -> f64 {
-        match self.lr_schedule {
-            LrSchedule::Constant => self.learning_rate,
-            LrSchedule::Linear => self.learning_rate * (1.0 - progress.clamp(0.0, 1.0)),
-        }
+        self.scheduled(self.learning_rate, progress)
     }
 
     /// The critics' rate for the update that starts after `progress`: `critic_learning_rate`
     /// (or `learning_rate`) on the same schedule.
     pub fn critic_learning_rate_at(&self, progress: f64) -> f64 {
         let base = self.critic_learning_rate.unwrap_or(self.learning_rate);
+        self.scheduled(base, progress)
+    }
+
+    /// A rate that starts at `base`, after `progress` of the run under `lr_schedule`.
+    fn scheduled(&self, base: f64, progress: f64) -> f64 {
         match self.lr_schedule {
             LrSchedule::Constant => base,
             LrSchedule::Linear => base * (1.0 - progress.clamp(0.0, 1.0)),
