@@ -43,6 +43,14 @@ pub struct RandomisationConfig {
     /// corners gradually instead of at once (docs/DESIGN.md §15).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub widen_over: Option<String>,
+    /// Each drawn vehicle departs from the configured one in one factor only (mass, hover
+    /// throttle, rate bandwidth, motor time constant or drag, picked uniformly among those
+    /// whose range is not `[1, 1]`; the rate loop is still PX4's in `px4_rate_loop_share` of
+    /// them), as `eval --robustness` sweeps the envelope. false (the default): every factor is
+    /// drawn at once, and the far corners compound (0.8 x mass with 0.7 x hover throttle and
+    /// half the bandwidth).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub one_factor: bool,
 }
 
 /// How far a range that widens over `widen_over` samples has widened at `run_samples`: 0 at
@@ -69,6 +77,7 @@ impl RandomisationConfig {
             px4_rate_loop_share: 0.0,
             thrust_calibrated: false,
             widen_over: None,
+            one_factor: false,
         }
     }
 
@@ -178,6 +187,30 @@ impl VehicleDraw {
         } else {
             (mass, hover_throttle, drag, bw, tau)
         };
+        // One factor kept, the others nominal: the pick is one more draw after the same ones,
+        // so the factors' values are those the joint draw would have had.
+        let (mass, hover_throttle, drag, bw, tau) = if c.one_factor {
+            let varied = [c.mass, c.hover_throttle, c.drag, c.rate_bandwidth, c.motor_tau]
+                .map(|r| r != [1.0, 1.0]);
+            let n = varied.iter().filter(|v| **v).count();
+            let pick = if n == 0 { 0 } else { rng.random_range(0..n) };
+            let k = varied
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| **v)
+                .nth(pick)
+                .map_or(usize::MAX, |(i, _)| i);
+            let keep = |i: usize, x: f64, nominal: f64| if i == k { x } else { nominal };
+            (
+                keep(0, mass, 1.0),
+                keep(1, hover_throttle, 1.0),
+                keep(2, drag, 1.0),
+                keep(3, bw, 1.0),
+                keep(4, tau, 1.0),
+            )
+        } else {
+            (mass, hover_throttle, drag, bw, tau)
+        };
         Variation {
             mass,
             hover_throttle,
@@ -205,7 +238,48 @@ mod tests {
             px4_rate_loop_share: 0.5,
             thrust_calibrated: false,
             widen_over: None,
+            one_factor: false,
         }
+    }
+
+    #[test]
+    fn one_factor_draws_move_one_factor_each_and_every_factor_in_turn() {
+        let mut c = on();
+        c.one_factor = true;
+        let mut d = VehicleDraw::new(&c, TaskKind::Stabilize, 11);
+        let mut moved = [0usize; 5];
+        let mut varied = 0;
+        for _ in 0..5000 {
+            let v = d.draw();
+            let off = [
+                v.mass != 1.0,
+                v.hover_throttle != 1.0,
+                v.drag != 1.0,
+                v.rate_bandwidth != 1.0,
+                v.motor_tau != 1.0,
+            ];
+            let n = off.iter().filter(|o| **o).count();
+            assert!(n <= 1, "more than one factor moved: {v:?}");
+            if n == 1 || v.px4_rate_loop.is_some() {
+                varied += 1;
+            }
+            for (m, o) in moved.iter_mut().zip(off) {
+                *m += o as usize;
+            }
+        }
+        assert!((varied as f64 / 5000.0 - 0.5).abs() < 0.04, "share {varied}");
+        // About a fifth of the drawn vehicles each.
+        for m in moved {
+            assert!((m as f64 / varied as f64 - 0.2).abs() < 0.04, "{moved:?}");
+        }
+        // A range of [1, 1] is never picked.
+        c.drag = [1.0, 1.0];
+        let mut d = VehicleDraw::new(&c, TaskKind::Stabilize, 11);
+        let picks: Vec<Variation> = (0..2000).map(|_| d.draw()).collect();
+        assert!(picks.iter().all(|v| v.drag == 1.0));
+        let mass = picks.iter().filter(|v| v.mass != 1.0).count() as f64;
+        let drawn = picks.iter().filter(|v| !v.is_nominal()).count() as f64;
+        assert!((mass / drawn - 0.25).abs() < 0.05, "{mass} of {drawn}");
     }
 
     #[test]
