@@ -403,6 +403,77 @@ fn px4_rate_loop_follows_a_roll_rate_step() {
     eprintln!("90 % of a 3 rad/s roll step: PX4 {t_px4:.3} s, PI {t_pi:?} s; after 0.2 s within {dev_px4:.3} / {dev_pi:.3} rad/s");
 }
 
+/// PX4 runs its rate PID at IMU_GYRO_RATEMAX, not at the emulator's 1 kHz sub-step: the motor
+/// commands change only when the loop runs (every 4th sub-step at 250 Hz; 2 or 3 apart, 400
+/// a second, at PX4's default 400 Hz) and hold in between; at 1 kHz or above, and at 0, it
+/// runs every sub-step. A slower loop still follows the step, later and with more overshoot.
+#[test]
+fn px4_rate_loop_runs_at_imu_gyro_ratemax_and_holds_between() {
+    let pi = paper();
+    let at = |hz: f64| {
+        Variation {
+            px4_rate_loop: Some(Px4RateGains {
+                loop_rate_hz: hz,
+                ..Px4RateGains::DEFAULTS
+            }),
+            ..Variation::NOMINAL
+        }
+        .apply(&pi)
+    };
+    let cmd = Command {
+        thrust: pi.hover_thrust(),
+        rates: [3.0, 0.0, 0.0],
+    };
+    // The sub-steps at which the loop ran over 1 s (its phase restarts there); the roll rate's
+    // peak; the trajectory. Between runs the motor commands must not move.
+    let fly = |p: &VehicleParams| {
+        let mut q = Quadrotor::hovering_at(p.clone(), [0.0, 0.0, 10.0]);
+        let mut runs = Vec::new();
+        let mut peak = 0.0f64;
+        let mut trace = Vec::new();
+        for step in 0..1000 {
+            let (phase, held) = (q.body.rate_filter.phase, q.body.rate_filter.held);
+            q.advance(&Actuation::Rates(cmd), 1);
+            let f = q.body.rate_filter;
+            if f.phase <= phase {
+                runs.push(step);
+            } else {
+                assert_eq!(f.held, held, "step {step}: the motors hold between runs");
+            }
+            peak = peak.max(q.body.w[0]);
+            trace.push(q.body);
+        }
+        (runs, peak, trace)
+    };
+    let (c250, peak250, _) = fly(&at(250.0));
+    assert_eq!(c250.len(), 250, "250 runs in 1 s");
+    assert!(
+        c250.windows(2).all(|w| w[1] - w[0] == 4),
+        "250 Hz: every 4th sub-step"
+    );
+    let (c400, peak400, _) = fly(&at(400.0));
+    let gaps: std::collections::BTreeSet<usize> =
+        c400.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        gaps.iter().all(|g| [2, 3].contains(g)),
+        "400 Hz: 2 or 3 sub-steps apart, {gaps:?}"
+    );
+    assert!((399..=401).contains(&c400.len()), "{} runs", c400.len());
+    let (c1k, peak1k, t1k) = fly(&at(1000.0));
+    let (_, _, t0) = fly(&at(0.0));
+    let (_, _, t8k) = fly(&at(8000.0));
+    assert_eq!(c1k.len(), 1000, "1 kHz: every sub-step");
+    assert_eq!(t1k, t0, "0 Hz runs the loop every sub-step, as 1 kHz does");
+    assert_eq!(t1k, t8k, "above the sub-step's rate: every sub-step");
+    // Each follows the step; the slower the loop, the larger the overshoot.
+    assert!(peak1k > 2.7 && peak400 > 2.7 && peak250 > 2.7);
+    assert!(
+        peak250 > peak1k,
+        "250 Hz overshoots more: {peak250} vs {peak1k}"
+    );
+    eprintln!("roll-rate peak of a 3 rad/s step: 1 kHz {peak1k:.3}, 400 Hz {peak400:.3}, 250 Hz {peak250:.3}");
+}
+
 #[derive(serde::Deserialize)]
 struct Reference {
     mass_kg: f64,

@@ -1018,7 +1018,8 @@ fn parameters_read_list_and_set_change_the_failsafe() {
 }
 
 /// `--rate-loop px4`: PX4's rate gains are parameters of the emulated PX4 (REAL32, PX4's
-/// defaults), a PARAM_SET takes within PX4's ranges, and the banner names the loop flown.
+/// defaults; IMU_GYRO_RATEMAX INT32), a PARAM_SET takes within PX4's ranges and types, and the
+/// banner names the loop flown.
 #[test]
 fn px4_rate_gains_are_parameters_of_the_emulated_px4() {
     let sitl = Sitl::start("rate_pid", &["--rate-loop", "px4"]);
@@ -1038,9 +1039,22 @@ fn px4_rate_gains_are_parameters_of_the_emulated_px4() {
     assert_eq!(v.param_value, 0.5);
     let v = l.set_param("MC_ROLLRATE_P", 9.0, real).expect("answered");
     assert_eq!(v.param_value, 0.15, "outside PX4's range: not taken");
+    // IMU_GYRO_RATEMAX, the rate the PID runs at: INT32 as in PX4, bytewise.
+    let int = MavParamType::MAV_PARAM_TYPE_INT32;
+    let v = l.read_param("IMU_GYRO_RATEMAX", -1).expect("IMU_GYRO_RATEMAX");
+    assert_eq!((v.param_value.to_bits(), v.param_type), (400, int));
+    let v = l
+        .set_param("IMU_GYRO_RATEMAX", f32::from_bits(250), int)
+        .expect("answered");
+    assert_eq!(v.param_value.to_bits(), 250, "SIH's rate, taken");
+    let v = l
+        .set_param("IMU_GYRO_RATEMAX", f32::from_bits(9000), int)
+        .expect("answered");
+    assert_eq!(v.param_value.to_bits(), 250, "above PX4's 8000 Hz: not taken");
     let banner = sitl.banner.join("\n");
     assert!(
-        banner.contains("rate loop: PX4 PID, MC_ROLLRATE_P 0.15"),
+        banner.contains("rate loop: PX4 PID, MC_ROLLRATE_P 0.15")
+            && banner.contains("IMU_GYRO_RATEMAX 400 Hz"),
         "{banner}"
     );
 }

@@ -90,6 +90,8 @@ impl BatchSim {
                 rates: a3(&g.rate_filter.rates),
                 last: a3(&g.rate_filter.last),
                 accel: a3(&g.rate_filter.accel),
+                held: a4(&g.rate_filter.held),
+                phase: lane_get(&g.rate_filter.phase, l),
             },
         }
     }
@@ -131,6 +133,8 @@ impl BatchSim {
         put(&mut k.i_factor_per_rate, c.i_factor_per_rate);
         put(&mut k.px4_allocation, c.px4_allocation);
         put(&mut k.thrust_response, c.thrust_response);
+        put(&mut k.loop_h, c.loop_h);
+        put(&mut k.inv_loop_h, c.inv_loop_h);
         for a in 0..3 {
             put(&mut k.inertia[a], c.inertia[a]);
             put(&mut k.drag[a], c.drag[a]);
@@ -163,7 +167,9 @@ impl BatchSim {
         for k in 0..4 {
             g.q[k].0[l] = b.q[k];
             g.motors[k].0[l] = b.motors[k];
+            g.rate_filter.held[k].0[l] = b.rate_filter.held[k];
         }
+        g.rate_filter.phase.0[l] = b.rate_filter.phase;
     }
 
     /// Set the flight-controller command of vehicle `i` for the next [`Self::advance`].

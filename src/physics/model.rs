@@ -89,12 +89,17 @@ pub struct Px4RateGains {
     pub gyro_cutoff_hz: f64,
     /// IMU_DGYRO_CUTOFF: low-pass on the differentiated rates of the D term, Hz (0 = none).
     pub dgyro_cutoff_hz: f64,
+    /// IMU_GYRO_RATEMAX: how often the PID runs, Hz (PX4 runs its rate controller on each
+    /// published gyro sample). The motors hold its output in between; the gyro's low-pass runs
+    /// at the sub-step (the sensor's rate), the D term's derivative and filter and the integral
+    /// at this rate. 0, or a rate at or above the sub-step's, runs it every sub-step.
+    pub loop_rate_hz: f64,
 }
 
 impl Px4RateGains {
     /// PX4's defaults (main, mc_rate_control_params.yaml and imu_gyro_parameters.yaml):
     /// roll and pitch P 0.15, I 0.2, D 0.003, yaw P 0.2, I 0.1, D 0; K 1, integral limits 0.3;
-    /// gyro cut-off 40 Hz, D-term cut-off 20 Hz.
+    /// gyro cut-off 40 Hz, D-term cut-off 20 Hz; the loop at IMU_GYRO_RATEMAX's 400 Hz.
     pub const DEFAULTS: Self = Self {
         axes: [
             Px4AxisGains {
@@ -121,6 +126,7 @@ impl Px4RateGains {
         ],
         gyro_cutoff_hz: 40.0,
         dgyro_cutoff_hz: 20.0,
+        loop_rate_hz: 400.0,
     };
 }
 
@@ -212,16 +218,26 @@ pub struct RateFilter<R> {
     pub rates: [R; 3],
     pub last: [R; 3],
     pub accel: [R; 3],
+    /// The motor commands of the loop's last run, held until the next.
+    pub held: [R; 4],
+    /// Seconds since the loop last ran, less its period's remainder; [`RateFilter::DUE`] runs
+    /// it at the next sub-step.
+    pub phase: R,
 }
 
 impl<R: Real> RateFilter<R> {
+    /// A phase that runs the loop at the next sub-step, whatever its period.
+    pub const DUE: f64 = 1e9;
+
     /// Settled on body rates `w` (no angular acceleration): what a vehicle has after holding
-    /// `w` for a while; a body placed anywhere starts so.
+    /// `w` for a while; a body placed anywhere starts so, its loop due at the first sub-step.
     pub fn settled(w: [R; 3]) -> Self {
         Self {
             rates: w,
             last: w,
             accel: [R::splat(0.0); 3],
+            held: [R::splat(0.0); 4],
+            phase: R::splat(Self::DUE),
         }
     }
 }
@@ -331,6 +347,9 @@ pub struct Coefficients<R> {
     /// torque into motor thrusts; 0: each motor is clipped on its own (the PI's vehicle).
     pub px4_allocation: R,
     pub thrust_response: R,
+    /// Seconds between the rate loop's runs (the sub-step for the PI) and its inverse.
+    pub loop_h: R,
+    pub inv_loop_h: R,
 }
 
 /// First-order low-pass at `hz` sampled every `h` s: (alpha, keep); 0 Hz = no filter.
@@ -368,6 +387,8 @@ impl Coefficients<f64> {
             i_factor_per_rate: 0.0,
             px4_allocation: 0.0,
             thrust_response: p.thrust_response,
+            loop_h: p.substep,
+            inv_loop_h: 1.0 / p.substep,
         };
         match &p.rate_loop {
             RateLoopKind::Pi => pi,
@@ -376,8 +397,13 @@ impl Coefficients<f64> {
                 let per_axis = |f: &dyn Fn(&Px4AxisGains) -> f64| {
                     [0, 1, 2].map(|i| f(&g.axes[i]) * authority[i] / p.inertia[i])
                 };
+                let loop_h = if g.loop_rate_hz > 0.0 {
+                    (1.0 / g.loop_rate_hz).max(p.substep)
+                } else {
+                    p.substep
+                };
                 let (gyro_alpha, gyro_keep) = low_pass(g.gyro_cutoff_hz, p.substep);
-                let (dgyro_alpha, dgyro_keep) = low_pass(g.dgyro_cutoff_hz, p.substep);
+                let (dgyro_alpha, dgyro_keep) = low_pass(g.dgyro_cutoff_hz, loop_h);
                 Self {
                     rate_kp: per_axis(&|a| a.k * a.p),
                     rate_ki: per_axis(&|a| a.k * a.i),
@@ -396,6 +422,8 @@ impl Coefficients<f64> {
                     dgyro_keep,
                     i_factor_per_rate: 1.0 / PX4_I_FACTOR_RATE,
                     px4_allocation: 1.0,
+                    loop_h,
+                    inv_loop_h: 1.0 / loop_h,
                     ..pi
                 }
             }
@@ -430,6 +458,8 @@ impl<R: Real> Coefficients<R> {
             i_factor_per_rate: s(c.i_factor_per_rate),
             px4_allocation: s(c.px4_allocation),
             thrust_response: s(c.thrust_response),
+            loop_h: s(c.loop_h),
+            inv_loop_h: s(c.inv_loop_h),
         }
     }
 }
@@ -690,23 +720,37 @@ fn rate_loop_with<R: Real>(
         return mix_with(k, cmd.thrust * response, [zero; 3]);
     }
     let h = R::splat(params.substep);
-    let inv_h = R::splat(1.0 / params.substep);
     let j = k.inertia;
     let jw = [j[0] * x.w[0], j[1] * x.w[1], j[2] * x.w[2]];
     let gyro = cross(x.w, jw);
     let f = &mut x.rate_filter;
+    // Does the loop run at this sub-step (every one for the PI; PX4's at IMU_GYRO_RATEMAX)?
+    // `due` >= 0 where it does; the states below advance only there (selected, not blended,
+    // so a loop that runs every sub-step computes exactly what it did without the hold).
+    f.phase = f.phase + h;
+    let due = f.phase - k.loop_h + R::splat(0.5 * params.substep);
+    let ran = |new: R, old: R| due.if_nonneg(new, old);
+    // After a run the phase keeps the period's remainder (within half a sub-step, so a
+    // period of 2.5 sub-steps runs 2, 3, 2, 3 apart); after `DUE` it starts from 0.
+    let rest = f.phase - k.loop_h;
+    let rest = (rest - k.loop_h).if_nonneg(zero, rest);
+    f.phase = due.if_nonneg(rest, f.phase);
     let mut torque = [zero; 3];
     for i in 0..3 {
         let w = x.w[i];
+        // The gyro's low-pass at the sensor's rate.
         f.rates[i] = f.rates[i] * k.gyro_keep + w * k.gyro_alpha;
-        let accel = (w - f.last[i]) * inv_h;
-        f.accel[i] = f.accel[i] * k.dgyro_keep + accel * k.dgyro_alpha;
-        f.last[i] = w;
+        let accel = (w - f.last[i]) * k.inv_loop_h;
+        f.accel[i] = ran(f.accel[i] * k.dgyro_keep + accel * k.dgyro_alpha, f.accel[i]);
+        f.last[i] = ran(w, f.last[i]);
         let e = cmd.rates[i] - f.rates[i];
         let scaled = e * k.i_factor_per_rate;
         let i_factor = (one - scaled * scaled).max(zero);
         let lim = k.rate_int_lim[i];
-        x.rate_integral[i] = (x.rate_integral[i] + i_factor * e * h).clamp(-lim, lim);
+        x.rate_integral[i] = ran(
+            (x.rate_integral[i] + i_factor * e * k.loop_h).clamp(-lim, lim),
+            x.rate_integral[i],
+        );
         let alpha =
             k.rate_kp[i] * e + k.rate_ki[i] * x.rate_integral[i] - k.rate_kd[i] * f.accel[i];
         torque[i] = j[i] * alpha + gyro[i] * k.gyro_feedforward;
@@ -723,7 +767,10 @@ fn rate_loop_with<R: Real>(
     let px4 = px4_allocation(k, thrust, torque);
     // Blend by the lane's allocator: exactly `clipped` where it is 0 (the PI's vehicles).
     let w = k.px4_allocation;
-    [0, 1, 2, 3].map(|i| clipped[i] + w * (px4[i] - clipped[i]))
+    let out = [0, 1, 2, 3].map(|i| clipped[i] + w * (px4[i] - clipped[i]));
+    let f = &mut x.rate_filter;
+    f.held = [0, 1, 2, 3].map(|i| ran(out[i], f.held[i]));
+    f.held
 }
 
 /// Advance one vehicle by one sub-step (`params.substep`) with RK4.

@@ -398,14 +398,15 @@ fn print_banner(
             writeln!(
                 o,
                 "rate loop: PX4 PID, MC_ROLLRATE_P {} I {} D {} K {}, MC_YAWRATE_P {} I {}, \
-                 IMU_GYRO_CUTOFF {} Hz",
+                 IMU_GYRO_CUTOFF {} Hz, IMU_GYRO_RATEMAX {} Hz",
                 g.mc_rollrate_p,
                 g.mc_rollrate_i,
                 g.mc_rollrate_d,
                 g.mc_rollrate_k,
                 g.mc_yawrate_p,
                 g.mc_yawrate_i,
-                g.imu_gyro_cutoff
+                g.imu_gyro_cutoff,
+                g.imu_gyro_ratemax
             )?
         }
     }

@@ -24,7 +24,7 @@
 //! `param_count` is its length, not PX4's ~980 or ArduPilot's ~1350.
 //!
 //! PX4's rate-controller gains (MC_ROLLRATE_P ... MC_YR_INT_LIM, IMU_GYRO_CUTOFF,
-//! IMU_DGYRO_CUTOFF, REAL32) read and write `[sitl.px4.rate_pid]`, which the emulated vehicle
+//! IMU_DGYRO_CUTOFF, REAL32; IMU_GYRO_RATEMAX, INT32) read and write `[sitl.px4.rate_pid]`, which the emulated vehicle
 //! flies when `[sitl] rate_loop = "px4"`, from the next step on.
 //!
 //! An unknown name: PX4 answers with a STATUSTEXT (the recorded PX4; PX4 main sends
@@ -66,6 +66,7 @@ const PX4: &[(&str, Source)] = &[
     ("EKF2_HGT_REF", Stored(Int(1))),
     ("IMU_DGYRO_CUTOFF", Flown),
     ("IMU_GYRO_CUTOFF", Flown),
+    ("IMU_GYRO_RATEMAX", Flown),
     ("MAV_0_MODE", Stored(Int(0))),
     ("MAV_0_RATE", Stored(Int(1200))),
     ("MAV_1_MODE", Stored(Int(2))),
@@ -219,6 +220,7 @@ impl ParamTable {
             "DISARM_DELAY" => Int8(ap.disarm_delay_s.round().clamp(0.0, 127.0) as i8),
             "GUID_OPTIONS" => Int(ap.guid_options.min(i32::MAX as u32) as i32),
             "GUID_TIMEOUT" => Real(ap.guid_timeout_s as f32),
+            "IMU_GYRO_RATEMAX" => Int(px4.rate_pid.imu_gyro_ratemax.round() as i32),
             other => Real(px4.rate_pid.get(other)? as f32),
         })
     }
@@ -335,6 +337,10 @@ impl ParamTable {
             "DISARM_DELAY" => int(0.0, 127.0).map(|x| a.disarm_delay_s = x),
             "GUID_OPTIONS" => int(0.0, 65535.0).map(|x| a.guid_options = x as u32),
             "GUID_TIMEOUT" => real(0.1, 60.0).map(|x| a.guid_timeout_s = x),
+            "IMU_GYRO_RATEMAX" => {
+                let (lo, hi) = super::rate_pid::GYRO_RATEMAX_RANGE;
+                int(lo, hi).map(|x| p.rate_pid.imu_gyro_ratemax = x)
+            }
             other => match Px4RatePid::range(other) {
                 Some((lo, hi)) => real(lo, hi).map(|x| {
                     if let Some(slot) = p.rate_pid.slot(other) {

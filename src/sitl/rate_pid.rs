@@ -39,7 +39,19 @@ pub struct Px4RatePid {
     pub mc_yr_int_lim: f64,
     pub imu_gyro_cutoff: f64,
     pub imu_dgyro_cutoff: f64,
+    /// IMU_GYRO_RATEMAX (INT32 in PX4, Hz): the rate the PID runs at (0: every sub-step).
+    /// Absent from older files: PX4's default.
+    #[serde(default = "default_gyro_ratemax")]
+    pub imu_gyro_ratemax: f64,
 }
+
+fn default_gyro_ratemax() -> f64 {
+    Px4RateGains::DEFAULTS.loop_rate_hz
+}
+
+/// IMU_GYRO_RATEMAX's range (PX4 offers 0 and 100 ... 8000 Hz; above the emulator's 1 kHz
+/// sub-step the loop runs every sub-step).
+pub const GYRO_RATEMAX_RANGE: (f64, f64) = (0.0, 8000.0);
 
 /// Each parameter's PX4 name and the range the emulator takes (PX4's own, where its
 /// parameter file gives one).
@@ -86,6 +98,7 @@ impl Px4RatePid {
             mc_yr_int_lim: y.int_lim,
             imu_gyro_cutoff: g.gyro_cutoff_hz,
             imu_dgyro_cutoff: g.dgyro_cutoff_hz,
+            imu_gyro_ratemax: g.loop_rate_hz,
         }
     }
 
@@ -124,6 +137,7 @@ impl Px4RatePid {
             ],
             gyro_cutoff_hz: self.imu_gyro_cutoff,
             dgyro_cutoff_hz: self.imu_dgyro_cutoff,
+            loop_rate_hz: self.imu_gyro_ratemax,
         }
     }
 
@@ -170,6 +184,8 @@ impl Px4RatePid {
             let key = name.to_ascii_lowercase();
             c.range(prefix, &key, self.get(name).unwrap_or(f64::NAN), lo, hi);
         }
+        let (lo, hi) = GYRO_RATEMAX_RANGE;
+        c.range(prefix, "imu_gyro_ratemax", self.imu_gyro_ratemax, lo, hi);
     }
 }
 
