@@ -40,13 +40,7 @@ pub struct Px4RatePid {
     pub imu_gyro_cutoff: f64,
     pub imu_dgyro_cutoff: f64,
     /// IMU_GYRO_RATEMAX (INT32 in PX4, Hz): the rate the PID runs at (0: every sub-step).
-    /// Absent from older files: PX4's default.
-    #[serde(default = "default_gyro_ratemax")]
     pub imu_gyro_ratemax: f64,
-}
-
-fn default_gyro_ratemax() -> f64 {
-    Px4RateGains::DEFAULTS.loop_rate_hz
 }
 
 /// IMU_GYRO_RATEMAX's range (PX4 offers 0 and 100 ... 8000 Hz; above the emulator's 1 kHz

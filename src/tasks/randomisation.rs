@@ -49,7 +49,6 @@ pub struct RandomisationConfig {
     /// them), as `eval --robustness` sweeps the envelope. false (the default): every factor is
     /// drawn at once, and the far corners compound (0.8 x mass with 0.7 x hover throttle and
     /// half the bandwidth).
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub one_factor: bool,
 }
 
