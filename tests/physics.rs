@@ -452,8 +452,7 @@ fn px4_rate_loop_runs_at_imu_gyro_ratemax_and_holds_between() {
         "250 Hz: every 4th sub-step"
     );
     let (c400, peak400, _) = fly(&at(400.0));
-    let gaps: std::collections::BTreeSet<usize> =
-        c400.windows(2).map(|w| w[1] - w[0]).collect();
+    let gaps: std::collections::BTreeSet<usize> = c400.windows(2).map(|w| w[1] - w[0]).collect();
     assert!(
         gaps.iter().all(|g| [2, 3].contains(g)),
         "400 Hz: 2 or 3 sub-steps apart, {gaps:?}"

@@ -1041,7 +1041,9 @@ fn px4_rate_gains_are_parameters_of_the_emulated_px4() {
     assert_eq!(v.param_value, 0.15, "outside PX4's range: not taken");
     // IMU_GYRO_RATEMAX, the rate the PID runs at: INT32 as in PX4, bytewise.
     let int = MavParamType::MAV_PARAM_TYPE_INT32;
-    let v = l.read_param("IMU_GYRO_RATEMAX", -1).expect("IMU_GYRO_RATEMAX");
+    let v = l
+        .read_param("IMU_GYRO_RATEMAX", -1)
+        .expect("IMU_GYRO_RATEMAX");
     assert_eq!((v.param_value.to_bits(), v.param_type), (400, int));
     let v = l
         .set_param("IMU_GYRO_RATEMAX", f32::from_bits(250), int)
@@ -1050,7 +1052,11 @@ fn px4_rate_gains_are_parameters_of_the_emulated_px4() {
     let v = l
         .set_param("IMU_GYRO_RATEMAX", f32::from_bits(9000), int)
         .expect("answered");
-    assert_eq!(v.param_value.to_bits(), 250, "above PX4's 8000 Hz: not taken");
+    assert_eq!(
+        v.param_value.to_bits(),
+        250,
+        "above PX4's 8000 Hz: not taken"
+    );
     let banner = sitl.banner.join("\n");
     assert!(
         banner.contains("rate loop: PX4 PID, MC_ROLLRATE_P 0.15")

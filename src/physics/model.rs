@@ -741,7 +741,10 @@ fn rate_loop_with<R: Real>(
         // The gyro's low-pass at the sensor's rate.
         f.rates[i] = f.rates[i] * k.gyro_keep + w * k.gyro_alpha;
         let accel = (w - f.last[i]) * k.inv_loop_h;
-        f.accel[i] = ran(f.accel[i] * k.dgyro_keep + accel * k.dgyro_alpha, f.accel[i]);
+        f.accel[i] = ran(
+            f.accel[i] * k.dgyro_keep + accel * k.dgyro_alpha,
+            f.accel[i],
+        );
         f.last[i] = ran(w, f.last[i]);
         let e = cmd.rates[i] - f.rates[i];
         let scaled = e * k.i_factor_per_rate;

@@ -189,8 +189,14 @@ impl VehicleDraw {
         // One factor kept, the others nominal: the pick is one more draw after the same ones,
         // so the factors' values are those the joint draw would have had.
         let (mass, hover_throttle, drag, bw, tau) = if c.one_factor {
-            let varied = [c.mass, c.hover_throttle, c.drag, c.rate_bandwidth, c.motor_tau]
-                .map(|r| r != [1.0, 1.0]);
+            let varied = [
+                c.mass,
+                c.hover_throttle,
+                c.drag,
+                c.rate_bandwidth,
+                c.motor_tau,
+            ]
+            .map(|r| r != [1.0, 1.0]);
             let n = varied.iter().filter(|v| **v).count();
             let pick = if n == 0 { 0 } else { rng.random_range(0..n) };
             let k = varied
@@ -266,7 +272,10 @@ mod tests {
                 *m += o as usize;
             }
         }
-        assert!((varied as f64 / 5000.0 - 0.5).abs() < 0.04, "share {varied}");
+        assert!(
+            (varied as f64 / 5000.0 - 0.5).abs() < 0.04,
+            "share {varied}"
+        );
         // About a fifth of the drawn vehicles each.
         for m in moved {
             assert!((m as f64 / varied as f64 - 0.2).abs() < 0.04, "{moved:?}");
