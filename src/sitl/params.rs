@@ -24,8 +24,8 @@
 //! `param_count` is its length, not PX4's ~980 or ArduPilot's ~1350.
 //!
 //! PX4's rate-controller gains (MC_ROLLRATE_P ... MC_YR_INT_LIM, IMU_GYRO_CUTOFF,
-//! IMU_DGYRO_CUTOFF, REAL32; IMU_GYRO_RATEMAX, INT32) read and write `[sitl.px4.rate_pid]`, which the emulated vehicle
-//! flies when `[sitl] rate_loop = "px4"`, from the next step on.
+//! IMU_DGYRO_CUTOFF, REAL32; IMU_GYRO_RATEMAX, INT32) read and write `[sitl.px4.rate_pid]`,
+//! which the emulated vehicle flies when `[sitl] rate_loop = "px4"`, from the next step on.
 //!
 //! An unknown name: PX4 answers with a STATUSTEXT (the recorded PX4; PX4 main sends
 //! PARAM_ERROR, a development-dialect message), ArduPilot with nothing.

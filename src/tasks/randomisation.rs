@@ -46,9 +46,9 @@ pub struct RandomisationConfig {
     /// Each drawn vehicle departs from the configured one in one factor only (mass, hover
     /// throttle, rate bandwidth, motor time constant or drag, picked uniformly among those
     /// whose range is not `[1, 1]`; the rate loop is still PX4's in `px4_rate_loop_share` of
-    /// them), as `eval --robustness` sweeps the envelope. false (the default): every factor is
-    /// drawn at once, and the far corners compound (0.8 x mass with 0.7 x hover throttle and
-    /// half the bandwidth).
+    /// them), as `eval --robustness` sweeps the envelope. false: every factor is drawn at
+    /// once, and the far corners compound (0.8 x mass with 0.7 x hover throttle and half the
+    /// bandwidth).
     pub one_factor: bool,
 }
 
@@ -189,30 +189,21 @@ impl VehicleDraw {
         // One factor kept, the others nominal: the pick is one more draw after the same ones,
         // so the factors' values are those the joint draw would have had.
         let (mass, hover_throttle, drag, bw, tau) = if c.one_factor {
-            let varied = [
+            let drawn = [mass, hover_throttle, drag, bw, tau];
+            let ranges = [
                 c.mass,
                 c.hover_throttle,
                 c.drag,
                 c.rate_bandwidth,
                 c.motor_tau,
-            ]
-            .map(|r| r != [1.0, 1.0]);
-            let n = varied.iter().filter(|v| **v).count();
-            let pick = if n == 0 { 0 } else { rng.random_range(0..n) };
-            let k = varied
-                .iter()
-                .enumerate()
-                .filter(|(_, v)| **v)
-                .nth(pick)
-                .map_or(usize::MAX, |(i, _)| i);
-            let keep = |i: usize, x: f64, nominal: f64| if i == k { x } else { nominal };
-            (
-                keep(0, mass, 1.0),
-                keep(1, hover_throttle, 1.0),
-                keep(2, drag, 1.0),
-                keep(3, bw, 1.0),
-                keep(4, tau, 1.0),
-            )
+            ];
+            let varied: Vec<usize> = (0..5).filter(|&i| ranges[i] != [1.0, 1.0]).collect();
+            let mut kept = [1.0; 5];
+            if !varied.is_empty() {
+                let k = varied[rng.random_range(0..varied.len())];
+                kept[k] = drawn[k];
+            }
+            (kept[0], kept[1], kept[2], kept[3], kept[4])
         } else {
             (mass, hover_throttle, drag, bw, tau)
         };
