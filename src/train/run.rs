@@ -237,6 +237,38 @@ fn seed_of_command(line: &str) -> Option<u64> {
     None
 }
 
+/// The command line a run records (checkpoint, `command.txt`, the policy's provenance), written
+/// so that it names no directory of the machine it ran on: the program as `quadpilot`, whatever
+/// path started it, and each absolute path under the working directory relative to it (also in
+/// `--flag=PATH` form). Paths outside the working directory are kept as given: they are the
+/// user's to choose, and rewriting them could point somewhere else.
+pub fn recorded_command_line(argv: impl IntoIterator<Item = String>, cwd: Option<&Path>) -> String {
+    let relative = |a: &str| -> Option<String> {
+        let rest = Path::new(a).strip_prefix(cwd?).ok()?;
+        Some(if rest.as_os_str().is_empty() {
+            ".".to_string()
+        } else {
+            rest.to_str()?.to_string()
+        })
+    };
+    let mut out = Vec::new();
+    for (i, a) in argv.into_iter().enumerate() {
+        if i == 0 {
+            out.push("quadpilot".to_string());
+            continue;
+        }
+        let rewritten = match a.split_once('=') {
+            Some((flag, value)) if flag.starts_with("--") && value.starts_with('/') => {
+                relative(value).map(|r| format!("{flag}={r}"))
+            }
+            _ if a.starts_with('/') => relative(&a),
+            _ => None,
+        };
+        out.push(rewritten.unwrap_or(a));
+    }
+    out.join(" ")
+}
+
 pub fn run(args: Args) -> crate::Result<()> {
     if args.tasks.is_empty() {
         bail!("--tasks: give at least one of racing, stabilize, track");
@@ -244,7 +276,8 @@ pub fn run(args: Args) -> crate::Result<()> {
     let mut tasks = args.tasks.clone();
     tasks.dedup();
     let setup = Setup::load(&args)?;
-    let command_line = std::env::args().collect::<Vec<_>>().join(" ");
+    let command_line =
+        recorded_command_line(std::env::args(), std::env::current_dir().ok().as_deref());
     let outcome = train(&args, &tasks, &setup, &command_line)?;
     eprintln!(
         "trained {} samples ({} in this run) in {:.0} s ({:.0} samples/s); policy: {}",
@@ -933,5 +966,60 @@ pub fn evaluate_deterministic(
     DeterministicEval {
         mean_return: sum / count.max(1) as f64,
         crash_rate: crashes as f64 / count.max(1) as f64,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::recorded_command_line;
+    use std::path::Path;
+
+    fn line(argv: &[&str], cwd: Option<&str>) -> String {
+        recorded_command_line(argv.iter().map(|a| a.to_string()), cwd.map(Path::new))
+    }
+
+    #[test]
+    fn the_recorded_command_names_no_directory_of_this_machine() {
+        let cwd = Some("/home/ann/quadpilot");
+        assert_eq!(
+            line(
+                &[
+                    "/home/ann/quadpilot/target/release/quadpilot",
+                    "train",
+                    "--config",
+                    "/home/ann/quadpilot/config/train.toml",
+                    "--out=/home/ann/quadpilot/runs/s1",
+                    "--config-dir",
+                    "/home/ann/quadpilot",
+                    "--seed",
+                    "1",
+                ],
+                cwd
+            ),
+            "quadpilot train --config config/train.toml --out=runs/s1 --config-dir . --seed 1"
+        );
+        // Outside the working directory (or with none known) a path stays as the user gave it;
+        // a prefix of a directory name is not the directory.
+        assert_eq!(
+            line(
+                &[
+                    "./target/release/quadpilot",
+                    "train",
+                    "--out",
+                    "/data/runs/s1",
+                    "--config",
+                    "/home/ann/quadpilot2/t.toml"
+                ],
+                cwd
+            ),
+            "quadpilot train --out /data/runs/s1 --config /home/ann/quadpilot2/t.toml"
+        );
+        assert_eq!(
+            line(
+                &["quadpilot", "train", "--out", "/home/ann/quadpilot/runs"],
+                None
+            ),
+            "quadpilot train --out /home/ann/quadpilot/runs"
+        );
     }
 }
