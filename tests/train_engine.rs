@@ -453,6 +453,7 @@ fn experiment_train_configs_load_and_differ_only_where_documented() {
     let finetune: PpoConfig = config::load(&dir.join("finetune/train.toml")).unwrap();
     let mut expect = shipped.clone();
     expect.learning_rate = 6e-4;
+    expect.log_std_min.stabilize = -20.0;
     assert_eq!(finetune, expect);
     let explore: PpoConfig = config::load(&dir.join("explore/train.toml")).unwrap();
     let mut expect = shipped.clone();
