@@ -491,7 +491,10 @@ fn train_config_loads_and_bad_values_name_their_key() {
     let bad = text.replace(&floor, "stabilize = 3.0");
     let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert_eq!(e.key, "log_std_min.stabilize", "{e}");
-    assert!(text.contains("track = -20.0"), "train.toml has `track = -20.0`");
+    assert!(
+        text.contains("track = -20.0"),
+        "train.toml has `track = -20.0`"
+    );
     let bad = text.replace("track = -20.0", "hover = -20.0");
     let e = config::parse::<PpoConfig>(Path::new("train.toml"), &bad).unwrap_err();
     assert!(e.to_string().contains("track"), "{e}");
