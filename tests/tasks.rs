@@ -904,6 +904,27 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
 }
 
 #[test]
+fn the_track_off_link_experiment_config_is_the_shipped_one_but_for_the_links_tasks() {
+    // docs/RESULTS.md's "Track off the degraded link" trained with this directory; it is
+    // the shipped config with track off the training link, and must stay so to mean anything.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+    let shipped = TasksConfig::load(&dir.join("tasks.toml")).unwrap();
+    let exp = TasksConfig::load(&dir.join("experiments/track-off-link/tasks.toml")).unwrap();
+    assert!(shipped.file.training_link.tasks.contains(&TaskKind::Track));
+    assert_eq!(exp.file.training_link.tasks, vec![TaskKind::Stabilize]);
+    assert_eq!(*exp.track, *shipped.track, "the same track");
+    assert_eq!(exp.training_tracks.len(), shipped.training_tracks.len());
+    for (a, b) in exp.training_tracks.iter().zip(&shipped.training_tracks) {
+        assert_eq!(**a, **b, "the same training tracks");
+    }
+    let mut patched = shipped.file.clone();
+    patched.training_link.tasks = vec![TaskKind::Stabilize];
+    patched.racing.track_file = exp.file.racing.track_file.clone();
+    patched.racing.training_tracks = exp.file.racing.training_tracks.clone();
+    assert_eq!(exp.file, patched);
+}
+
+#[test]
 fn vec_env_delays_the_actions_of_the_tasks_the_training_link_names() {
     // Every stabilize episode 2 steps late, racing and track on a perfect link (the channel's
     // own timing is unit-tested in src/tasks/channel.rs).
