@@ -949,6 +949,18 @@ fn vec_env_delays_the_actions_of_the_tasks_the_training_link_names() {
             env.task_of(i)
         );
     }
+    // A task's own share replaces `share`: track named, but at 0, flies a perfect link.
+    cfg.file.training_link.tasks = vec![TaskKind::Stabilize, TaskKind::Track];
+    cfg.file.training_link.share_by_task.track = Some(0.0);
+    let env = VecEnv::new(&cfg, &vehicle(), &TaskKind::LEARNED, 6, 3, 1);
+    for i in 0..6 {
+        let want = if env.task_of(i) == TaskKind::Stabilize {
+            2
+        } else {
+            0
+        };
+        assert_eq!(env.channel(i).delay_steps(), want, "env {i}");
+    }
     // The shipped config degrades stabilize and track only.
     let shipped = tasks().file.training_link;
     assert!(!shipped.tasks.contains(&TaskKind::Racing), "{shipped:?}");

@@ -22,7 +22,7 @@ use crate::link::thrust_curve::ThrustCurve;
 use crate::physics::sensors::SensorModel;
 use crate::physics::{ActionMap, QuadState, Quadrotor, QuadrotorFile, Variation};
 use crate::tasks::channel::CommandChannel;
-use crate::tasks::config::TrainingLinkConfig;
+use crate::tasks::config::{ShareByTask, TrainingLinkConfig};
 use crate::tasks::episode::initial_body;
 use crate::tasks::{derive_seed, Protocol, StepInfo, TaskContext, TaskEnv, TaskKind, TasksConfig};
 use crate::trace::{FlightTrace, TraceRow};
@@ -241,6 +241,7 @@ impl EvalSetup {
     pub const PERFECT_LINK: TrainingLinkConfig = TrainingLinkConfig {
         tasks: Vec::new(),
         share: 0.0,
+        share_by_task: ShareByTask::NONE,
         delay_steps: [0, 0],
         hold_probability: 0.0,
         widen_over: None,
@@ -252,6 +253,7 @@ impl EvalSetup {
         TrainingLinkConfig {
             tasks: TaskKind::LEARNED.to_vec(),
             share: 1.0,
+            share_by_task: ShareByTask::NONE,
             delay_steps: [delay_steps, delay_steps],
             hold_probability: loss,
             widen_over: None,

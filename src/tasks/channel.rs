@@ -33,6 +33,10 @@ pub struct TrainingLinkConfig {
     /// The tasks whose episodes may fly a degraded link (the others always fly a perfect one).
     pub tasks: Vec<TaskKind>,
     pub share: f64,
+    /// `[training_link.share_by_task]`: a task's own share in place of `share` (only tasks in
+    /// `tasks`); absent: `share` for every one of them.
+    #[serde(default, skip_serializing_if = "ShareByTask::is_empty")]
+    pub share_by_task: ShareByTask,
     pub delay_steps: [u32; 2],
     pub hold_probability: f64,
     /// The degradation grows from `delay_steps[0]` and no loss to the above over this run's
@@ -43,10 +47,42 @@ pub struct TrainingLinkConfig {
     pub widen_over: Option<String>,
 }
 
+/// Per-task shares of the degraded link (`[training_link.share_by_task]`), each overriding
+/// `share` for its task.
+pub type ShareByTask = super::PerTaskOverride;
+
+impl TrainingLinkConfig {
+    /// The share of `task`'s episodes that fly the degraded link.
+    pub fn share_of(&self, task: TaskKind) -> f64 {
+        if self.tasks.contains(&task) {
+            self.share_by_task.get(task).unwrap_or(self.share)
+        } else {
+            0.0
+        }
+    }
+}
+
 /// The training link's delay and lost setpoints.
 impl Validate for TrainingLinkConfig {
     fn validate(&self, c: &mut Checker, p: &str) {
         c.range(p, "share", self.share, 0.0, 1.0);
+        for task in TaskKind::LEARNED {
+            let Some(v) = self.share_by_task.get(task) else {
+                continue;
+            };
+            let key = format!("share_by_task.{task}");
+            c.range(p, &key, v, 0.0, 1.0);
+            if !self.tasks.contains(&task) {
+                c.fail(
+                    p,
+                    &key,
+                    format!(
+                        "{task} is not in training_link.tasks [{}]; allowed: a share for a task the link degrades",
+                        self.tasks.iter().map(|t| t.to_string()).collect::<Vec<_>>().join(", ")
+                    ),
+                );
+            }
+        }
         let max = MAX_DELAY_STEPS as u64;
         for (i, d) in self.delay_steps.iter().enumerate() {
             c.range_u(p, &format!("delay_steps[{i}]"), *d as u64, 0, max);
@@ -91,11 +127,7 @@ impl CommandChannel {
     /// episodes are degraded as `cfg` says when `cfg.tasks` names `task`, never otherwise.
     pub fn new(cfg: &TrainingLinkConfig, task: TaskKind, seed: u64) -> Self {
         Self {
-            share: if cfg.tasks.contains(&task) {
-                cfg.share
-            } else {
-                0.0
-            },
+            share: cfg.share_of(task),
             delay_range: cfg.delay_steps,
             loss: cfg.hold_probability,
             widen_over: cfg.widen_over.clone(),
@@ -167,6 +199,7 @@ mod tests {
         TrainingLinkConfig {
             tasks: TaskKind::LEARNED.to_vec(),
             share,
+            share_by_task: ShareByTask::NONE,
             delay_steps: delay,
             hold_probability: hold,
             widen_over: None,

@@ -3,7 +3,7 @@
 //! scenarios of the classical controller (hover, land). Parsed and range-checked here; the
 //! race track file it names is loaded next to it into a [`TasksConfig`].
 
-pub use super::channel::TrainingLinkConfig;
+pub use super::channel::{ShareByTask, TrainingLinkConfig};
 pub use super::randomisation::RandomisationConfig;
 use super::track::Track;
 use super::TaskKind;
@@ -548,6 +548,49 @@ mod tests {
         let mut f = shipped();
         f.racing.gate_outer_m = f.racing.gate_opening_m - 0.05;
         assert_eq!(first_error(&f).as_deref(), Some("racing.gate_outer_m"));
+        // A per-task share out of [0, 1], or for a task the link does not degrade.
+        let mut f = shipped();
+        f.training_link.share_by_task.track = Some(1.5);
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("training_link.share_by_task.track")
+        );
+        let mut f = shipped();
+        f.training_link.share_by_task.racing = Some(0.5);
+        assert!(!f.training_link.tasks.contains(&super::TaskKind::Racing));
+        assert_eq!(
+            first_error(&f).as_deref(),
+            Some("training_link.share_by_task.racing")
+        );
+    }
+
+    #[test]
+    fn a_share_by_task_table_parses_and_an_unknown_task_is_named() {
+        let base = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tasks.toml"),
+        )
+        .unwrap();
+        let with =
+            |table: &str| base.replace("[randomisation]", &format!("{table}\n[randomisation]"));
+        let f: TasksFile =
+            toml::from_str(&with("[training_link.share_by_task]\ntrack = 0.25\n")).unwrap();
+        assert_eq!(f.training_link.share_by_task.track, Some(0.25));
+        assert_eq!(f.training_link.share_of(super::TaskKind::Track), 0.25);
+        assert_eq!(
+            f.training_link.share_of(super::TaskKind::Stabilize),
+            f.training_link.share
+        );
+        assert_eq!(f.training_link.share_of(super::TaskKind::Racing), 0.0);
+        let e = toml::from_str::<TasksFile>(&with("[training_link.share_by_task]\nhover = 0.5\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("hover") && e.contains("track"), "{e}");
+        // Absent, the file is what it was: nothing new is written back.
+        let shipped: TasksFile = toml::from_str(&base).unwrap();
+        assert!(shipped.training_link.share_by_task.is_empty());
+        assert!(!toml::to_string(&shipped.training_link)
+            .unwrap()
+            .contains("share_by_task"));
     }
 
     #[test]

@@ -77,6 +77,42 @@ impl TaskKind {
     }
 }
 
+/// Some of the per-task values of a config key (a TOML table keyed by task name), each
+/// replacing the key's value for its task: `[training_link.share_by_task]`, a schedule
+/// phase's `log_std_min`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerTaskOverride {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub racing: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stabilize: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track: Option<f64>,
+}
+
+impl PerTaskOverride {
+    /// None set.
+    pub const NONE: Self = Self {
+        racing: None,
+        stabilize: None,
+        track: None,
+    };
+
+    pub fn is_empty(&self) -> bool {
+        *self == Self::NONE
+    }
+
+    /// The value for `task`, if one is set.
+    pub fn get(&self, task: TaskKind) -> Option<f64> {
+        match task {
+            TaskKind::Racing => self.racing,
+            TaskKind::Stabilize => self.stabilize,
+            TaskKind::Track => self.track,
+        }
+    }
+}
+
 impl fmt::Display for TaskKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())

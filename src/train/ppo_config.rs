@@ -109,17 +109,8 @@ pub struct SchedulePhase {
     pub log_std_min: Option<PerTaskChange>,
 }
 
-/// Some of the per-task values.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PerTaskChange {
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub racing: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub stabilize: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub track: Option<f64>,
-}
+/// Some of the per-task values (a task left out keeps its value).
+pub type PerTaskChange = crate::tasks::PerTaskOverride;
 
 impl SchedulePhase {
     /// The phase's start, samples (0 when `at` does not parse; validation refuses that).
