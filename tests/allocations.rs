@@ -67,6 +67,18 @@ fn thread_named(name: &str) -> Option<i32> {
     None
 }
 
+/// The control thread's allocation count and the flight time of the last tick it finished,
+/// read between two status reads of the same tick, so that no whole tick falls between them.
+fn mark(d: &mut fly::Daemon) -> (u64, f64) {
+    loop {
+        let before = d.status().t;
+        let allocs = CONTROL_ALLOCS.load(Relaxed);
+        if d.status().t == before {
+            return (allocs, before);
+        }
+    }
+}
+
 /// Hover in the task phase (a track task with a zero reference) and count the control
 /// thread's allocations over `seconds` of flight time: (allocations, ticks).
 fn count_in_flight(test: &str, controller: &str, seconds: f64) -> (u64, u64) {
@@ -95,15 +107,36 @@ fn count_in_flight(test: &str, controller: &str, seconds: f64) -> (u64, u64) {
     let s = wait_for(&mut d, "steady flight", limit, |x| x.t > s.t + 1.0);
     let tid = thread_named("fly-control").expect("the control thread by name");
     CONTROL_TID.store(tid, Relaxed);
-    let (a0, t0) = (CONTROL_ALLOCS.load(Relaxed), s.t);
-    let s = wait_for(&mut d, "the counted span", limit, |x| x.t > t0 + seconds);
-    let (a1, t1) = (CONTROL_ALLOCS.load(Relaxed), s.t);
+    // The span starts after the tid is stored: the lockstep flight runs faster than real time,
+    // so the ticks flown while /proc was read are not counted (seen in CI: 2.4 inferences).
+    let (a0, t0) = mark(&mut d);
+    wait_for(&mut d, "the counted span", limit, |x| x.t > t0 + seconds);
+    let (a1, t1) = mark(&mut d);
     CONTROL_TID.store(-1, Relaxed);
     let _ = d.send(quadpilot::operator::command::Command::Land);
     let report = d.wait().expect("flight report");
     sitl.terminate(Duration::from_secs(5));
     assert!(report.ending.clean, "{:?}", report.ending);
-    (a1 - a0, ((t1 - t0) / period).round() as u64)
+    // The ticks the controller ran in the span, from the flight log: under load the loop may
+    // skip a deadline, so the span's length over the period can count ticks that never ran.
+    let log = flight_log(&f.log_path());
+    // The log's name for a task flown by `controller` (the classical fallback is "classical").
+    let flown_by = match controller {
+        "policy" => "policy",
+        _ => "classical-task",
+    };
+    let (t, who) = (log.f64s("t").unwrap(), log.strs("controller").unwrap());
+    let ran = t
+        .iter()
+        .zip(&who)
+        .filter(|(t, c)| **t > t0 && **t <= t1 && **c == flown_by)
+        .count() as u64;
+    let nominal = ((t1 - t0) / period).round() as u64;
+    assert!(
+        ran + ran / 10 >= nominal,
+        "{ran} ticks ran of {nominal} the span's length holds"
+    );
+    (a1 - a0, ran)
 }
 
 #[test]
@@ -145,8 +178,7 @@ fn with_the_policy_a_tick_allocates_what_one_tract_inference_does() {
         per_inference > 0,
         "tract allocated nothing: the counter is broken"
     );
-    // The span's two edges may each cut an inference and the tick count is the flight time's,
-    // so up to two inferences either way; one allocation of the loop's own per tick would add
+    // The span's two edges may each cut an inference, so up to two inferences either way; one allocation of the loop's own per tick would add
     // `ticks` (over 450) and fail this.
     assert!(
         allocs.abs_diff(per_inference * ticks) <= 2 * per_inference,
