@@ -104,7 +104,7 @@ fn count_in_flight(test: &str, controller: &str, seconds: f64) -> (u64, u64) {
     let limit = Duration::from_secs(30);
     let s = wait_for(&mut d, "the task", limit, |s| s.phase == "task");
     // One second into the task: every start-up buffer is made.
-    let s = wait_for(&mut d, "steady flight", limit, |x| x.t > s.t + 1.0);
+    wait_for(&mut d, "steady flight", limit, |x| x.t > s.t + 1.0);
     let tid = thread_named("fly-control").expect("the control thread by name");
     CONTROL_TID.store(tid, Relaxed);
     // The span starts after the tid is stored: the lockstep flight runs faster than real time,
