@@ -140,6 +140,63 @@ fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("not in the grid"));
+
+    // The same grid with an archive: finished cells are recorded there, nothing rerun.
+    let archive = dir.join("archive");
+    let text = std::fs::read_to_string(&g).unwrap();
+    let g2 = dir.join("grid-archived.toml");
+    std::fs::write(&g2, format!("{text}archive = \"{}\"\n", archive.display())).unwrap();
+    let t1 = mtime(&train_log);
+    let out = bin().arg("sweep").arg(&g2).output().expect("archive");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(mtime(&train_log), t1, "trained again to archive");
+    for cell in ["mtrl-s1", "mtrl-s2", "single-s1", "single-s2"] {
+        for f in [
+            "eval-16k.jsonl",
+            "eval-33k.jsonl",
+            "returns.jsonl",
+            "cell.toml",
+            "command.txt",
+        ] {
+            assert!(archive.join(cell).join(f).exists(), "archive {cell}/{f}");
+        }
+        assert_eq!(
+            std::fs::read(archive.join(cell).join("eval-33k.jsonl")).unwrap(),
+            std::fs::read(runs.join(cell).join("eval-33k.jsonl")).unwrap(),
+            "{cell}: the archived evaluation is the run's"
+        );
+        let curve = std::fs::read_to_string(archive.join(cell).join("returns.jsonl")).unwrap();
+        assert!(
+            curve.lines().count() >= 1 && curve.contains("mean_return"),
+            "{cell}: {curve}"
+        );
+    }
+    // The run folders wiped (a reset machine): the table comes from the archive alone, and
+    // no archived cell is trained again.
+    std::fs::rename(&runs, dir.join("runs-gone")).unwrap();
+    let before = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    let out = bin()
+        .arg("sweep")
+        .arg(&g2)
+        .output()
+        .expect("from the archive");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("in the archive; not run again"), "{err}");
+    assert!(!runs.join("mtrl-s1").exists(), "an archived cell ran again");
+    let after = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    assert!(after.contains("4 of 4 cells evaluated"), "{after}");
+    let rows = |t: &str| -> Vec<String> {
+        t.lines()
+            .filter(|l| l.starts_with("| mtrl |") || l.starts_with("| single |"))
+            .map(str::to_string)
+            .collect()
+    };
+    assert_eq!(rows(&after), rows(&before), "the archive's table differs");
 }
 
 #[test]

@@ -13,6 +13,7 @@
 //! episodes = 64                             # evaluation episodes per task
 //! results = "docs/RESULTS.md"
 //! figure = "docs/figures/sweep-one-track.png"
+//! archive = "docs/sweeps/one-track"         # optional: the committed record (archive.rs)
 //! ```
 //!
 //! Budgets: each cell (arch, seed) is one run to the largest budget; a smaller budget is that
@@ -43,6 +44,8 @@ struct GridFile {
     episodes: u64,
     results: PathBuf,
     figure: PathBuf,
+    #[serde(default)]
+    archive: Option<PathBuf>,
 }
 
 /// A checked grid.
@@ -60,6 +63,8 @@ pub struct Grid {
     pub episodes: u64,
     pub results: PathBuf,
     pub figure: PathBuf,
+    /// Where finished cells' evaluations and curves are kept ([`super::archive`]).
+    pub archive: Option<PathBuf>,
 }
 
 /// One run of the grid.
@@ -164,15 +169,17 @@ impl Grid {
             episodes: f.episodes,
             results: f.results,
             figure: f.figure,
+            archive: f.archive,
         })
     }
 
-    /// Every cell, arch by arch, seed by seed.
+    /// Every cell, seed by seed, each seed's architectures in the grid's order: a sweep
+    /// stopped part-way has compared every architecture on the same seeds.
     pub fn cells(&self) -> Vec<Cell> {
-        self.archs
+        self.seeds
             .iter()
-            .flat_map(|a| {
-                self.seeds.iter().map(move |&s| Cell {
+            .flat_map(|&s| {
+                self.archs.iter().map(move |a| Cell {
                     arch: a.clone(),
                     seed: s,
                 })
@@ -243,7 +250,9 @@ figure = "f.png"
         assert_eq!(g.budgets, [20_000_000, 40_000_000]);
         assert_eq!(g.target(), 40_000_000);
         assert_eq!(g.snapshot_every(), Some(20_000_000));
-        assert_eq!(g.cells()[4].dir(&g), PathBuf::from("runs/t/single-s2"));
+        assert_eq!(g.cells()[3].dir(&g), PathBuf::from("runs/t/single-s2"));
+        assert_eq!(g.cells()[4].dir(&g), PathBuf::from("runs/t/mtrl-s3"));
+        assert_eq!(g.archive, None);
         assert_eq!(budget_name(20_000_000), "20M");
         assert_eq!(
             Cell::parse("mtrl:3").unwrap(),

@@ -65,6 +65,13 @@ fn run_logged(mut cmd: Command, log: &Path, what: &str) -> crate::Result<()> {
 
 /// Train and evaluate one cell, skipping what is done.
 pub fn run_cell(grid: &Grid, cell: &Cell, exe: &Path) -> crate::Result<()> {
+    if super::archive::has_all(grid, cell) {
+        eprintln!(
+            "sweep {}: {}:{} is in the archive; not run again",
+            grid.name, cell.arch, cell.seed
+        );
+        return Ok(());
+    }
     let dir = cell.dir(grid);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let target = grid.target();
@@ -128,7 +135,7 @@ pub fn run_cell(grid: &Grid, cell: &Cell, exe: &Path) -> crate::Result<()> {
         run_logged(cmd, &partial, &what)?;
         std::fs::rename(&partial, &out)?;
     }
-    Ok(())
+    super::archive::store(grid, cell)
 }
 
 /// Run `cells`, `jobs` at a time; every cell is tried, the failures reported together.

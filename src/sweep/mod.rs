@@ -7,7 +7,9 @@
 //! - [`jobs`]: one cell's train-then-eval steps, each skipped when its output is there.
 //! - [`results`]: the eval outputs gathered into the table and the figure.
 //! - [`slurm`]: the same grid as a Slurm array job.
+//! - [`archive`]: finished cells' evaluations and curves kept where run folders are not.
 
+pub mod archive;
 pub mod grid;
 pub mod jobs;
 pub mod results;

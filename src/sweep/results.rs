@@ -5,7 +5,6 @@
 //! rewritten whole each time; the rest of the file is left as it is.
 
 use super::grid::{budget_name, Grid};
-use super::jobs::eval_file;
 use anyhow::Context;
 use std::path::Path;
 
@@ -78,10 +77,12 @@ impl Report {
 pub fn collect(grid: &Grid) -> crate::Result<Report> {
     let mut r = Report::default();
     for cell in grid.cells() {
-        let dir = cell.dir(grid);
         let mut all = true;
         for &b in &grid.budgets {
-            let f = eval_file(&dir, b);
+            let Some(f) = super::archive::eval_path(grid, &cell, b) else {
+                all = false;
+                continue;
+            };
             match std::fs::read_to_string(&f) {
                 Ok(text) => {
                     let m = CellMetrics::parse(&text)
@@ -230,7 +231,7 @@ fn figure(grid: &Grid) -> crate::Result<Option<String>> {
             .cells()
             .iter()
             .filter(|c| &c.arch == arch)
-            .filter_map(|c| ReturnCurves::read(&c.dir(grid)).ok())
+            .filter_map(|c| read_thinned(grid, c))
             .collect();
         if let Some(mean) = mean_curves(arch, &runs) {
             curves.push(mean);
@@ -243,6 +244,33 @@ fn figure(grid: &Grid) -> crate::Result<Option<String>> {
     let base = grid.results.parent().unwrap_or(Path::new(""));
     let rel = relative(&grid.figure, base);
     Ok(Some(rel))
+}
+
+/// A cell's return curves from its run folder or the archive, thinned alike (the mean is
+/// taken point by point), x in millions of samples.
+#[cfg(feature = "plot")]
+fn read_thinned(
+    grid: &Grid,
+    cell: &super::grid::Cell,
+) -> Option<crate::plot::training::ReturnCurves> {
+    use super::archive;
+    let file = archive::curve_file(grid, cell)?;
+    let step = archive::curve_step(grid);
+    let tasks = archive::read_curves(&file)
+        .ok()?
+        .into_iter()
+        .map(|(task, pts)| {
+            let pts = archive::thin(&pts, step)
+                .into_iter()
+                .map(|(x, y)| (x as f64 / 1e6, y))
+                .collect();
+            (task, pts)
+        })
+        .collect();
+    Some(crate::plot::training::ReturnCurves {
+        name: format!("{}-s{}", cell.arch, cell.seed),
+        tasks,
+    })
 }
 
 /// The seeds' curves averaged point by point (the seeds of one grid log at the same sample

@@ -1,0 +1,180 @@
+//! A sweep's lasting record (the grid's optional `archive` folder, meant to be committed with
+//! the results it feeds). When a cell has an evaluation at every budget, its small outputs are
+//! copied there, under `ARCH-sSEED/`: each `eval-<budget>.jsonl`, the return curve thinned to
+//! about [`CURVE_POINTS`] points (`returns.jsonl`, the lines of `train.jsonl` with only
+//! `samples` and each task's `mean_return`), the training command (`command.txt`) and
+//! `cell.toml` (the code revision that archived it). A cell whose archive holds every
+//! evaluation is not trained again, and the table and the figure read the archive where the
+//! run folder is gone: run folders hold checkpoints and policies (megabytes per cell) on a
+//! disk that is wiped (a cluster's scratch, a machine that is reset), so the sweep can be run
+//! piecewise, on different machines, and its table rebuilt from the record alone.
+
+use super::grid::{budget_name, Cell, Grid};
+use super::jobs::eval_file;
+use anyhow::Context;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// About this many points of each archived return curve (one every target / CURVE_POINTS
+/// samples): enough for the figure, whose curves are smoothed over more than that.
+pub const CURVE_POINTS: u64 = 400;
+
+/// The archived return curve's name in a cell's archive folder.
+pub const RETURNS: &str = "returns.jsonl";
+
+/// A cell's folder in the archive, if the grid keeps one.
+pub fn cell_dir(grid: &Grid, cell: &Cell) -> Option<PathBuf> {
+    grid.archive
+        .as_ref()
+        .map(|a| a.join(format!("{}-s{}", cell.arch, cell.seed)))
+}
+
+/// The evaluation of `cell` at `budget`: the run folder's, else the archive's.
+pub fn eval_path(grid: &Grid, cell: &Cell, budget: u64) -> Option<PathBuf> {
+    let live = eval_file(&cell.dir(grid), budget);
+    if live.exists() {
+        return Some(live);
+    }
+    let kept = eval_file(&cell_dir(grid, cell)?, budget);
+    kept.exists().then_some(kept)
+}
+
+/// Whether the archive holds an evaluation of `cell` at every budget.
+pub fn has_all(grid: &Grid, cell: &Cell) -> bool {
+    cell_dir(grid, cell).is_some_and(|d| grid.budgets.iter().all(|&b| eval_file(&d, b).exists()))
+}
+
+/// The curve's sample spacing for a grid: points kept at the first update at or past each
+/// multiple of it.
+pub fn curve_step(grid: &Grid) -> u64 {
+    (grid.target() / CURVE_POINTS).max(1)
+}
+
+/// Keep the first point at or past each multiple of `step` (x in samples). Applying it to its
+/// own output gives the same points, so archived and live curves thin alike.
+pub fn thin(points: &[(u64, f64)], step: u64) -> Vec<(u64, f64)> {
+    let step = step.max(1);
+    let mut next = 0u64;
+    let mut out = Vec::new();
+    for &(x, y) in points {
+        if x >= next {
+            out.push((x, y));
+            next = (x / step + 1) * step;
+        }
+    }
+    out
+}
+
+/// Each task's (samples, mean return) points of a training log (`train.jsonl` or an
+/// archived `returns.jsonl`), in the order logged.
+pub fn read_curves(file: &Path) -> crate::Result<Vec<(String, Vec<(u64, f64)>)>> {
+    let text = std::fs::read_to_string(file)
+        .with_context(|| format!("cannot read training log {}", file.display()))?;
+    let mut tasks: Vec<(String, Vec<(u64, f64)>)> = Vec::new();
+    for (i, l) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value = serde_json::from_str(l)
+            .with_context(|| format!("{} line {}: not a JSON object", file.display(), i + 1))?;
+        let Some(samples) = v["samples"].as_u64() else {
+            anyhow::bail!("{} line {}: no `samples`", file.display(), i + 1);
+        };
+        let Some(per_task) = v["tasks"].as_object() else {
+            continue;
+        };
+        for (task, t) in per_task {
+            if let Some(r) = t["mean_return"].as_f64() {
+                match tasks.iter_mut().find(|(n, _)| n == task) {
+                    Some((_, pts)) => pts.push((samples, r)),
+                    None => tasks.push((task.clone(), vec![(samples, r)])),
+                }
+            }
+        }
+    }
+    Ok(tasks)
+}
+
+/// The training log of `cell`: the run folder's `train.jsonl`, else the archived curve.
+pub fn curve_file(grid: &Grid, cell: &Cell) -> Option<PathBuf> {
+    let live = cell.dir(grid).join("train.jsonl");
+    if live.exists() {
+        return Some(live);
+    }
+    let kept = cell_dir(grid, cell)?.join(RETURNS);
+    kept.exists().then_some(kept)
+}
+
+/// Copy a finished cell's record into the archive (nothing when the grid keeps none).
+pub fn store(grid: &Grid, cell: &Cell) -> crate::Result<()> {
+    let Some(to) = cell_dir(grid, cell) else {
+        return Ok(());
+    };
+    let from = cell.dir(grid);
+    std::fs::create_dir_all(&to).with_context(|| format!("creating {}", to.display()))?;
+    for &b in &grid.budgets {
+        let src = eval_file(&from, b);
+        std::fs::copy(&src, eval_file(&to, b))
+            .with_context(|| format!("archiving {}", src.display()))?;
+    }
+    let log = from.join("train.jsonl");
+    if log.exists() {
+        let step = curve_step(grid);
+        let mut by_samples: BTreeMap<u64, serde_json::Map<String, serde_json::Value>> =
+            BTreeMap::new();
+        for (task, pts) in read_curves(&log)? {
+            for (x, y) in thin(&pts, step) {
+                by_samples
+                    .entry(x)
+                    .or_default()
+                    .insert(task.clone(), serde_json::json!({ "mean_return": y }));
+            }
+        }
+        let mut text = String::new();
+        for (x, tasks) in by_samples {
+            text.push_str(&serde_json::json!({ "samples": x, "tasks": tasks }).to_string());
+            text.push('\n');
+        }
+        write_whole(&to.join(RETURNS), &text)?;
+    }
+    let command = from.join("command.txt");
+    if command.exists() {
+        std::fs::copy(&command, to.join("command.txt"))
+            .with_context(|| format!("archiving {}", command.display()))?;
+    }
+    let budgets: Vec<String> = grid.budgets.iter().map(|b| budget_name(*b)).collect();
+    let meta = format!(
+        "# Archived by `quadpilot sweep` when this cell's evaluations were all there.\n\
+         arch = \"{}\"\nseed = {}\nbudgets = {:?}\nepisodes = {}\narchived_by = \"{}\"\n\
+         archived_utc = \"{}\"\n",
+        cell.arch,
+        cell.seed,
+        budgets,
+        grid.episodes,
+        crate::policy::metadata::code_revision(),
+        crate::policy::metadata::rfc3339_utc(std::time::SystemTime::now()),
+    );
+    write_whole(&to.join("cell.toml"), &meta)
+}
+
+fn write_whole(path: &Path, text: &str) -> crate::Result<()> {
+    let partial = path.with_extension("partial");
+    std::fs::write(&partial, text).with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thinning_keeps_the_first_point_past_each_step_and_is_idempotent() {
+        let pts: Vec<(u64, f64)> = (1..=20).map(|i| (i * 3, i as f64)).collect();
+        let once = thin(&pts, 10);
+        let xs: Vec<u64> = once.iter().map(|p| p.0).collect();
+        assert_eq!(xs, [3, 12, 21, 30, 42, 51, 60]);
+        assert_eq!(thin(&once, 10), once);
+    }
+}
