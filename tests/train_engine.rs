@@ -331,6 +331,22 @@ fn same_seed_gives_bit_identical_parameters_at_any_thread_count() {
 }
 
 #[test]
+fn normalisation_over_all_tasks_trains_differently_from_per_task() {
+    let run = |per_task: bool| {
+        let mut c = small_config(2);
+        c.norm_per_task = per_task;
+        let mut l = Learner::new(Arch::Mtrl, &c).unwrap();
+        let b = rollout(&mut l, c.n_envs, c.rollout_steps, 4);
+        let mut rng = Rng::new(c.seed);
+        ppo_update(&mut l, &b, &c, 3e-4, &mut rng);
+        l.net.params.clone()
+    };
+    let (a, b) = (run(true), run(false));
+    assert!(a.iter().chain(&b).all(|p| p.is_finite()));
+    assert_ne!(a, b, "norm_per_task = false changed nothing");
+}
+
+#[test]
 fn resume_from_checkpoint_continues_bit_for_bit() {
     let cfg = small_config(2);
     let dir = std::env::temp_dir().join(format!("quadpilot-ckpt-{}", std::process::id()));
@@ -470,6 +486,13 @@ fn experiment_train_configs_load_and_differ_only_where_documented() {
     (expect.target_kl, expect.init_log_std) = (0.01, -3.0);
     expect.log_std_min.stabilize = -1.6;
     assert_eq!(robust, expect);
+    let joint: PpoConfig = config::load(&dir.join("one-track/train-joint-norm.toml")).unwrap();
+    let mut expect = shipped.clone();
+    expect.norm_per_task = false;
+    assert_eq!(
+        joint, expect,
+        "the ablation's train.toml differs only in norm_per_task"
+    );
 }
 
 #[test]

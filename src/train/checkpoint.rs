@@ -389,6 +389,7 @@ impl Reader<'_> {
             gamma: f64::from_bits(self.scalar("reward.gamma")?),
             returns: self.f64s("reward.returns", None)?,
             stats,
+            per_task: true,
         }))
     }
 

@@ -285,6 +285,9 @@ pub struct RewardScaler {
     pub returns: Vec<f64>,
     /// Per task, over the discounted returns of its environments.
     pub stats: Vec<RunningMeanStd>,
+    /// One scale per task (true) or the first task's statistics for every task, over all
+    /// environments (`norm_per_task = false`; set from the config, not checkpointed).
+    pub per_task: bool,
 }
 
 impl RewardScaler {
@@ -294,6 +297,7 @@ impl RewardScaler {
             gamma,
             returns: vec![0.0; n_envs],
             stats: (0..N_TASKS).map(|_| RunningMeanStd::new(1)).collect(),
+            per_task: true,
         }
     }
 
@@ -304,9 +308,10 @@ impl RewardScaler {
             return reward;
         }
         let g = self.returns[env] * self.gamma + reward as f64;
-        self.stats[task].update_one(&[g]);
+        let group = if self.per_task { task } else { 0 };
+        self.stats[group].update_one(&[g]);
         self.returns[env] = if done { 0.0 } else { g };
-        (reward as f64 / (self.stats[task].var[0] + VAR_EPS).sqrt()) as f32
+        (reward as f64 / (self.stats[group].var[0] + VAR_EPS).sqrt()) as f32
     }
 }
 
@@ -388,5 +393,20 @@ mod tests {
         // the warm-up; both tasks end on the same scale although the rewards differ by 1e4.
         let ratio = last[0] / last[1];
         assert!((ratio - 1.0).abs() < 1e-3, "{ratio}");
+    }
+
+    #[test]
+    fn reward_scale_over_all_tasks_keeps_their_ratio() {
+        let mut s = RewardScaler::new(true, 0.9, 2);
+        s.per_task = false;
+        let mut last = [0.0f32; 2];
+        for _ in 0..2000 {
+            last[0] = s.scale(0, 0, 1000.0, false);
+            last[1] = s.scale(1, 2, 0.1, false);
+        }
+        // One scale for both: the rewards keep the 1e4 between them.
+        let ratio = last[0] / last[1];
+        assert!((ratio / 1e4 - 1.0).abs() < 1e-3, "{ratio}");
+        assert_eq!(s.stats[2].count, 0.0, "task 2's own statistics were used");
     }
 }

@@ -18,6 +18,10 @@ pub enum LrSchedule {
     Linear,
 }
 
+fn per_task_default() -> bool {
+    true
+}
+
 /// PPO hyperparameters: `config/train.toml` (every key documented there).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -66,6 +70,12 @@ pub struct PpoConfig {
     pub norm_obs: bool,
     /// Scale rewards per task by the running std of the discounted return.
     pub norm_returns: bool,
+    /// Whether `norm_adv` and `norm_returns` keep one group per task (true, the default) or
+    /// one over all tasks together (false: a minibatch's advantages share one mean and std,
+    /// and every task's rewards one return scale, as single-task CleanRL does): the
+    /// ablation of what per-task normalisation does to the benefit of sharing.
+    #[serde(default = "per_task_default")]
+    pub norm_per_task: bool,
     /// Normalised observations are clipped to +- this.
     pub obs_clip: f64,
     /// Initial log standard deviation of the Gaussian policy (every task and action).
@@ -300,6 +310,23 @@ mod tests {
 
     fn shipped() -> PpoConfig {
         crate::config::load(&crate::config::default_config_dir().join("train.toml")).unwrap()
+    }
+
+    #[test]
+    fn normalisation_is_per_task_unless_the_file_says_otherwise() {
+        assert!(shipped().norm_per_task);
+        let path = crate::config::default_config_dir().join("train.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let without: String = text
+            .lines()
+            .filter(|l| !l.starts_with("norm_per_task"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let c: PpoConfig = toml::from_str(&without).unwrap();
+        assert!(c.norm_per_task, "a file without the key is per task");
+        let c: PpoConfig =
+            toml::from_str(&text.replace("norm_per_task = true", "norm_per_task = false")).unwrap();
+        assert!(!c.norm_per_task);
     }
 
     #[test]

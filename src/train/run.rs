@@ -330,7 +330,10 @@ impl RunState {
                 learner,
                 // shuffling and exploration noise get their own stream, apart from initialisation
                 rng: Rng::new(cfg.seed ^ 0x5EED_0F_5A3B_1E5u64),
-                scaler: RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs),
+                scaler: RewardScaler {
+                    per_task: cfg.norm_per_task,
+                    ..RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs)
+                },
                 samples: 0,
                 iteration: 0,
                 curriculum_offset,
@@ -341,10 +344,11 @@ impl RunState {
         let learner = Learner::from_checkpoint(&ck, cfg.threads)?;
         tracing::info!(log_std = ?learner.log_std(), "resumed checkpoint's log-std per task");
         let rng = Rng::from_state(ck.rng.context("checkpoint has no generator state")?);
-        let scaler = ck
+        let mut scaler = ck
             .reward_scaler
             .clone()
             .unwrap_or_else(|| RewardScaler::new(cfg.norm_returns, cfg.gamma, cfg.n_envs));
+        scaler.per_task = cfg.norm_per_task;
         Ok(Self {
             learner,
             rng,
