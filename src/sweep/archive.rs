@@ -9,8 +9,7 @@
 //! disk that is wiped (a cluster's scratch, a machine that is reset), so the sweep can be run
 //! piecewise, on different machines, and its table rebuilt from the record alone.
 
-use super::grid::{budget_name, Cell, Grid};
-use super::jobs::eval_file;
+use super::grid::{budget_name, eval_file, Cell, Grid};
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

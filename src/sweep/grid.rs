@@ -199,6 +199,11 @@ impl Grid {
     }
 }
 
+/// The evaluation file of `budget` in a cell's folder (its run folder or its archive).
+pub fn eval_file(dir: &Path, budget: u64) -> PathBuf {
+    dir.join(format!("eval-{}.jsonl", budget_name(budget)))
+}
+
 fn gcd(a: u64, b: u64) -> u64 {
     if b == 0 {
         a

@@ -4,7 +4,7 @@
 //! was: a finished run leaves `train.done`, an evaluation `eval-<budget>.jsonl` (written
 //! whole, then renamed). Cells run as separate processes, `jobs` at a time.
 
-use super::grid::{budget_name, Cell, Grid};
+use super::grid::{budget_name, eval_file, Cell, Grid};
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -13,11 +13,6 @@ use std::sync::Mutex;
 
 /// Marker of a finished training run in a cell's folder.
 pub const TRAIN_DONE: &str = "train.done";
-
-/// The evaluation file of `budget` in a cell's folder.
-pub fn eval_file(dir: &Path, budget: u64) -> PathBuf {
-    dir.join(format!("eval-{}.jsonl", budget_name(budget)))
-}
 
 /// The policy a budget is evaluated with: the final one for the target, else the first
 /// snapshot at or past the budget.

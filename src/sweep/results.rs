@@ -220,8 +220,8 @@ pub fn write(grid: &Grid, grid_file: &Path, r: &Report) -> crate::Result<()> {
     Ok(())
 }
 
-/// The return-curve figure; its path relative to the results file, None when no run has a
-/// log yet.
+/// The return-curve figure of the evaluated cells; its path relative to the results file,
+/// None when no evaluated cell has a log.
 #[cfg(feature = "plot")]
 fn figure(grid: &Grid) -> crate::Result<Option<String>> {
     use crate::plot::training::ReturnCurves;
@@ -231,6 +231,12 @@ fn figure(grid: &Grid) -> crate::Result<Option<String>> {
             .cells()
             .iter()
             .filter(|c| &c.arch == arch)
+            // The cells of the table only: a run still training would stretch the mean.
+            .filter(|c| {
+                grid.budgets
+                    .iter()
+                    .all(|&b| super::archive::eval_path(grid, c, b).is_some())
+            })
             .filter_map(|c| read_thinned(grid, c))
             .collect();
         if let Some(mean) = mean_curves(arch, &runs) {
