@@ -26,6 +26,7 @@ pub mod tasks;
 pub mod trace;
 #[cfg(feature = "train")]
 pub mod train;
+pub mod training_log;
 
 /// The error every subcommand returns to `main`, printed as a chain of causes.
 pub type Result<T> = anyhow::Result<T>;

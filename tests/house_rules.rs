@@ -22,7 +22,7 @@ const LAYERS: &[&[&str]] = &[
     &["frames", "tasks"],
     &["control", "link"],
     &["policy"],
-    &["trace", "train", "sim"],
+    &["trace", "training_log", "train", "sim"],
     &["plot"],
     &["eval"],
     &["operator"],

@@ -3,7 +3,6 @@
 
 use super::flight::{line, series_panel, Area, Line};
 use super::{drawing, ensure_parent, PlotStyle};
-use anyhow::Context;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -22,36 +21,17 @@ impl ReturnCurves {
         } else {
             path.to_path_buf()
         };
-        let text = std::fs::read_to_string(&file)
-            .with_context(|| format!("cannot read training log {}", file.display()))?;
         let name = file.parent().and_then(|p| p.file_name()).map_or_else(
             || file.display().to_string(),
             |n| n.to_string_lossy().into_owned(),
         );
-        let mut tasks: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
-        for (i, l) in text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty())
-        {
-            let v: serde_json::Value = serde_json::from_str(l)
-                .with_context(|| format!("{} line {}: not a JSON object", file.display(), i + 1))?;
-            let samples = v["samples"]
-                .as_f64()
-                .with_context(|| format!("{} line {}: no `samples`", file.display(), i + 1))?
-                / 1e6;
-            let Some(per_task) = v["tasks"].as_object() else {
-                continue;
-            };
-            for (task, t) in per_task {
-                if let Some(r) = t["mean_return"].as_f64() {
-                    match tasks.iter_mut().find(|(n, _)| n == task) {
-                        Some((_, pts)) => pts.push((samples, r)),
-                        None => tasks.push((task.clone(), vec![(samples, r)])),
-                    }
-                }
-            }
-        }
+        let tasks = crate::training_log::return_curves(&file)?
+            .into_iter()
+            .map(|(task, pts)| {
+                let pts = pts.into_iter().map(|(x, y)| (x as f64 / 1e6, y)).collect();
+                (task, pts)
+            })
+            .collect();
         Ok(Self { name, tasks })
     }
 }

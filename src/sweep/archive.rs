@@ -64,37 +64,6 @@ pub fn thin(points: &[(u64, f64)], step: u64) -> Vec<(u64, f64)> {
     out
 }
 
-/// Each task's (samples, mean return) points of a training log (`train.jsonl` or an
-/// archived `returns.jsonl`), in the order logged.
-pub fn read_curves(file: &Path) -> crate::Result<Vec<(String, Vec<(u64, f64)>)>> {
-    let text = std::fs::read_to_string(file)
-        .with_context(|| format!("cannot read training log {}", file.display()))?;
-    let mut tasks: Vec<(String, Vec<(u64, f64)>)> = Vec::new();
-    for (i, l) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        let v: serde_json::Value = serde_json::from_str(l)
-            .with_context(|| format!("{} line {}: not a JSON object", file.display(), i + 1))?;
-        let Some(samples) = v["samples"].as_u64() else {
-            anyhow::bail!("{} line {}: no `samples`", file.display(), i + 1);
-        };
-        let Some(per_task) = v["tasks"].as_object() else {
-            continue;
-        };
-        for (task, t) in per_task {
-            if let Some(r) = t["mean_return"].as_f64() {
-                match tasks.iter_mut().find(|(n, _)| n == task) {
-                    Some((_, pts)) => pts.push((samples, r)),
-                    None => tasks.push((task.clone(), vec![(samples, r)])),
-                }
-            }
-        }
-    }
-    Ok(tasks)
-}
-
 /// The training log of `cell`: the run folder's `train.jsonl`, else the archived curve.
 pub fn curve_file(grid: &Grid, cell: &Cell) -> Option<PathBuf> {
     let live = cell.dir(grid).join("train.jsonl");
@@ -122,7 +91,7 @@ pub fn store(grid: &Grid, cell: &Cell) -> crate::Result<()> {
         let step = curve_step(grid);
         let mut by_samples: BTreeMap<u64, serde_json::Map<String, serde_json::Value>> =
             BTreeMap::new();
-        for (task, pts) in read_curves(&log)? {
+        for (task, pts) in crate::training_log::return_curves(&log)? {
             for (x, y) in thin(&pts, step) {
                 by_samples
                     .entry(x)

@@ -262,7 +262,7 @@ fn read_thinned(
     use super::archive;
     let file = archive::curve_file(grid, cell)?;
     let step = archive::curve_step(grid);
-    let tasks = archive::read_curves(&file)
+    let tasks = crate::training_log::return_curves(&file)
         .ok()?
         .into_iter()
         .map(|(task, pts)| {
