@@ -169,6 +169,13 @@ fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
             std::fs::read(runs.join(cell).join("eval-33k.jsonl")).unwrap(),
             "{cell}: the archived evaluation is the run's"
         );
+        let record = std::fs::read_to_string(archive.join(cell).join("cell.toml")).unwrap();
+        let record: toml::Table = toml::from_str(&record).unwrap();
+        assert_eq!(
+            record["budgets"].as_array().map(Vec::len),
+            Some(2),
+            "{record}"
+        );
         let curve = std::fs::read_to_string(archive.join(cell).join("returns.jsonl")).unwrap();
         assert!(
             curve.lines().count() >= 1 && curve.contains("mean_return"),

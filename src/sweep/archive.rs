@@ -111,19 +111,30 @@ pub fn store(grid: &Grid, cell: &Cell) -> crate::Result<()> {
         std::fs::copy(&command, to.join("command.txt"))
             .with_context(|| format!("archiving {}", command.display()))?;
     }
-    let budgets: Vec<String> = grid.budgets.iter().map(|b| budget_name(*b)).collect();
+    let record = CellRecord {
+        arch: &cell.arch,
+        seed: cell.seed,
+        budgets: grid.budgets.iter().map(|b| budget_name(*b)).collect(),
+        episodes: grid.episodes,
+        archived_by: crate::policy::metadata::code_revision(),
+        archived_utc: crate::policy::metadata::rfc3339_utc(std::time::SystemTime::now()),
+    };
     let meta = format!(
-        "# Archived by `quadpilot sweep` when this cell's evaluations were all there.\n\
-         arch = \"{}\"\nseed = {}\nbudgets = {:?}\nepisodes = {}\narchived_by = \"{}\"\n\
-         archived_utc = \"{}\"\n",
-        cell.arch,
-        cell.seed,
-        budgets,
-        grid.episodes,
-        crate::policy::metadata::code_revision(),
-        crate::policy::metadata::rfc3339_utc(std::time::SystemTime::now()),
+        "# Archived by `quadpilot sweep` when this cell's evaluations were all there.\n{}",
+        toml::to_string(&record).context("writing cell.toml")?
     );
     write_whole(&to.join("cell.toml"), &meta)
+}
+
+/// `cell.toml`: what was archived and by which build.
+#[derive(serde::Serialize)]
+struct CellRecord<'a> {
+    arch: &'a str,
+    seed: u64,
+    budgets: Vec<String>,
+    episodes: u64,
+    archived_by: String,
+    archived_utc: String,
 }
 
 fn write_whole(path: &Path, text: &str) -> crate::Result<()> {

@@ -250,18 +250,16 @@ pub fn ppo_update(
     let lr: Rates = lr.into();
     let n = buf.len();
     let mb = cfg.minibatch_size.clamp(1, n.max(1));
-    let tasks: Vec<u8> = (0..n).map(|i| buf.task(i) as u8).collect();
-    // One group for every task when the normalisation is not per task.
-    let one_group: Vec<u8> = if cfg.norm_per_task {
-        Vec::new()
-    } else {
-        vec![0; n]
-    };
-    let groups: &[u8] = if cfg.norm_per_task {
-        &tasks
-    } else {
-        &one_group
-    };
+    // Each sample's normalisation group: its task, or one group for all when not per task.
+    let groups: Vec<u8> = (0..n)
+        .map(|i| {
+            if cfg.norm_per_task {
+                buf.task(i) as u8
+            } else {
+                0
+            }
+        })
+        .collect();
     let mut indices: Vec<u32> = (0..n as u32).collect();
     let batch = buf.batch();
     let log_std_min = cfg.log_std_min.by_index();
@@ -273,7 +271,7 @@ pub fn ppo_update(
         for mb_idx in indices.chunks(mb) {
             let mut coefs = cfg.loss_coefs();
             if cfg.norm_adv {
-                coefs.adv_norm = advantage_moments(&buf.advantages, groups, mb_idx);
+                coefs.adv_norm = advantage_moments(&buf.advantages, &groups, mb_idx);
                 if !cfg.norm_per_task {
                     coefs.adv_norm = [coefs.adv_norm[0]; N_TASKS];
                 }
