@@ -279,3 +279,42 @@ fn the_slurm_array_script_runs_each_cell_as_its_task() {
         "{results}"
     );
 }
+
+/// The grids in config/experiments load from the checkout's root (where the sweep runs), and
+/// each ablation is the one-track comparison's cells under one change: the same seeds, budgets,
+/// threads and evaluation, architectures among one-track's, its own name, runs and archive.
+#[test]
+fn the_committed_grids_load_and_each_ablation_runs_the_comparisons_cells() {
+    use quadpilot::sweep::grid::Grid;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    std::env::set_current_dir(root).unwrap();
+    let exp = Path::new("config/experiments");
+    let one = Grid::load(&exp.join("one-track/sweep.toml")).unwrap();
+    let ablations = [
+        "one-track/sweep-joint-norm.toml",
+        "one-track-paper-rewards/sweep.toml",
+        "one-track-no-curriculum/sweep.toml",
+    ];
+    let mut names = vec![one.name.clone()];
+    let mut archives = vec![one.archive.clone().unwrap()];
+    for a in ablations {
+        let g = Grid::load(&exp.join(a)).unwrap_or_else(|e| panic!("{a}: {e:#}"));
+        assert_eq!(
+            (&g.seeds, &g.budgets, g.threads, g.episodes, &g.results),
+            (&one.seeds, &one.budgets, one.threads, one.episodes, &one.results),
+            "{a}"
+        );
+        assert!(g.archs.iter().all(|x| one.archs.contains(x)), "{a}");
+        assert!(
+            g.archs.contains(&"mtrl".to_string()) && g.archs.contains(&"single".to_string()),
+            "{a}: the paper's question is mtrl against single"
+        );
+        assert!(!names.contains(&g.name), "{a}: its own results section");
+        assert_ne!(g.out, one.out, "{a}: its own runs");
+        let archive = g.archive.clone().expect("archived");
+        assert!(archive.starts_with("docs/sweeps"), "{a}");
+        assert!(!archives.contains(&archive), "{a}: its own archive");
+        names.push(g.name);
+        archives.push(archive);
+    }
+}

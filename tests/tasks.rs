@@ -904,6 +904,60 @@ fn the_one_track_experiment_config_is_the_shipped_one_but_for_the_keys_it_turns_
 }
 
 #[test]
+fn the_ablation_configs_are_one_track_but_for_what_they_ablate() {
+    // docs/RESULTS.md's ablations of the architecture comparison: each folder is one-track
+    // with one thing changed, so a difference in its table is that thing's.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/experiments");
+    let one = TasksConfig::load(&dir.join("one-track/tasks.toml")).unwrap();
+    let paper = TasksConfig::load(&dir.join("one-track-paper-rewards/tasks.toml")).unwrap();
+    let f = &paper.file;
+    // The paper's Table "reward parameters": alpha2, beta1, beta3, lambda1.
+    assert_eq!(
+        (
+            f.racing.perception,
+            f.stabilize.height,
+            f.stabilize.velocity,
+            f.track.velocity
+        ),
+        (0.025, -2e-3, -4e-5, -2e-4)
+    );
+    let mut patched = one.file.clone();
+    assert_ne!(patched.stabilize.height, f.stabilize.height, "one-track rescales");
+    patched.racing.perception = f.racing.perception;
+    patched.stabilize.height = f.stabilize.height;
+    patched.stabilize.velocity = f.stabilize.velocity;
+    patched.track.velocity = f.track.velocity;
+    assert_eq!(*f, patched);
+
+    let flat = TasksConfig::load(&dir.join("one-track-no-curriculum/tasks.toml")).unwrap();
+    let (s, t) = (
+        &flat.file.stabilize.curriculum,
+        &flat.file.track.curriculum,
+    );
+    // From the first sample, the starts and references evaluation draws.
+    for samples in [0, 1_000_000] {
+        let l = stabilize_limits(s, samples);
+        assert_eq!((l.xy, l.z), (s.max_xy_mps, s.max_z_mps), "stabilize at {samples}");
+        let l = track_limits(t, samples);
+        assert_eq!((l.xy, l.z), (t.max_xy_mps, t.max_z_mps), "track at {samples}");
+    }
+    let l = stabilize_limits(&one.file.stabilize.curriculum, 0);
+    assert!(l.xy < s.max_xy_mps, "one-track starts slow: {l:?}");
+    let mut patched = one.file.clone();
+    patched.stabilize.curriculum = s.clone();
+    patched.track.curriculum = t.clone();
+    assert_eq!(flat.file, patched);
+
+    // The rest of each folder is one-track's, byte for byte.
+    for exp in ["one-track-paper-rewards", "one-track-no-curriculum"] {
+        for file in ["classical.toml", "quadrotor.toml", "train.toml"] {
+            let read = |d: &str| std::fs::read_to_string(dir.join(d).join(file)).unwrap();
+            assert_eq!(read(exp), read("one-track"), "{exp}/{file}");
+        }
+    }
+}
+
+#[test]
 fn the_track_off_link_experiment_config_is_the_shipped_one_but_for_the_links_tasks() {
     // docs/RESULTS.md's "Track off the degraded link" trained with this directory; it is
     // the shipped config with track off the training link, and must stay so to mean anything.

@@ -157,6 +157,23 @@ impl Grid {
         budgets.dedup();
         let mut seeds = f.seeds.clone();
         seeds.dedup();
+        // Every cell would fail at its start on a missing config; say so once, here.
+        if !f.config_dir.join("tasks.toml").is_file() {
+            bail!(
+                "{}: config_dir = {:?} holds no tasks.toml; allowed: a folder of quadpilot's config \
+                 files (quadrotor, tasks, classical, train .toml), relative to the directory the \
+                 sweep runs in",
+                path.display(),
+                f.config_dir
+            );
+        }
+        if let Some(tc) = f.train_config.as_ref().filter(|tc| !tc.is_file()) {
+            bail!(
+                "{}: train_config = {tc:?} is not a file; allowed: a train.toml, relative to the \
+                 directory the sweep runs in",
+                path.display()
+            );
+        }
         Ok(Self {
             name: f.name,
             out: f.out,
@@ -277,6 +294,12 @@ figure = "f.png"
         let bad = OK.replace("\"20M\"", "\"20Q\"");
         let e = Grid::load(&write(&bad)).unwrap_err().to_string();
         assert!(e.contains("samples[1]"), "{e}");
+        let bad = OK.replace("config_dir = \"config\"", "config_dir = \"config/no-such\"");
+        let e = Grid::load(&write(&bad)).unwrap_err().to_string();
+        assert!(e.contains("config_dir") && e.contains("no tasks.toml"), "{e}");
+        let bad = format!("{OK}train_config = \"config/no-such.toml\"\n");
+        let e = Grid::load(&write(&bad)).unwrap_err().to_string();
+        assert!(e.contains("train_config") && e.contains("not a file"), "{e}");
     }
 
     #[cfg(feature = "train")]
