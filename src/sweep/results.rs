@@ -1,7 +1,7 @@
 //! A sweep's evaluations gathered into its section of the results file: per budget, a table
 //! of each architecture's mean, standard deviation (over seeds, n - 1) and n per metric, the
-//! seed-by-seed rows under it, and the return-curve figure (each architecture's mean over its
-//! seeds). The section sits between `<!-- sweep:NAME -->` and `<!-- /sweep:NAME -->` and is
+//! first architecture against each other paired by seed, the seed-by-seed rows, and the
+//! return-curve figure (each architecture's mean over its seeds). The section sits between `<!-- sweep:NAME -->` and `<!-- /sweep:NAME -->` and is
 //! rewritten whole each time; the rest of the file is left as it is.
 
 use super::grid::{budget_name, Grid};
@@ -166,6 +166,7 @@ pub fn section(grid: &Grid, grid_path_note: &str, r: &Report) -> String {
             s.push('\n');
         }
     }
+    s.push_str(&paired(grid, r));
     s.push_str("\nSeed by seed:\n\n| architecture | budget | seed ");
     s.push_str(HEADER);
     s.push_str("\n|---|---|---|---|---|---|---|---|---|\n");
@@ -179,6 +180,68 @@ pub fn section(grid: &Grid, grid_path_note: &str, r: &Report) -> String {
         }
         s.push_str(&line);
         s.push('\n');
+    }
+    s
+}
+
+/// Whether a larger value of column k is better (success rates) or a smaller (errors, times).
+const HIGHER_IS_BETTER: [bool; 6] = [true, false, true, false, false, false];
+
+/// The grid's first architecture against each other one, seed by seed: per budget and metric,
+/// the mean and standard deviation of (first - other) over the seeds both have the metric for,
+/// and on how many of those seeds the first is better (and how many tie). Empty with one
+/// architecture.
+pub fn paired(grid: &Grid, r: &Report) -> String {
+    let Some((base, others)) = grid.archs.split_first().filter(|(_, o)| !o.is_empty()) else {
+        return String::new();
+    };
+    let mut s = format!(
+        "\n**{base} against each other architecture, seed by seed**: {base} - other, mean ± \
+         standard deviation over the seeds both have (n - 1), then on how many of them {base} \
+         is better (higher success rate; lower gate error, times and velocity error) and, if \
+         any, on how many the two are equal.\n\n\
+         | budget | {base} against {HEADER}\n|---|---|---|---|---|---|---|---|\n"
+    );
+    let metrics = |arch: &str, b: u64, seed: u64| {
+        r.rows
+            .iter()
+            .find(|(a, bb, sd, _)| a == arch && *bb == b && *sd == seed)
+            .map(|(_, _, _, m)| m.columns())
+    };
+    for &b in &grid.budgets {
+        for other in others {
+            let mut line = format!("| {} | {other} |", budget_name(b));
+            for (k, d) in DIGITS.iter().enumerate() {
+                let pairs: Vec<(f64, f64)> = grid
+                    .seeds
+                    .iter()
+                    .filter_map(|&seed| {
+                        let x = metrics(base, b, seed)?[k]?;
+                        let y = metrics(other, b, seed)?[k]?;
+                        (x.is_finite() && y.is_finite()).then_some((x, y))
+                    })
+                    .collect();
+                let diffs: Vec<Option<f64>> = pairs.iter().map(|(x, y)| Some(x - y)).collect();
+                let better = pairs
+                    .iter()
+                    .filter(|(x, y)| if HIGHER_IS_BETTER[k] { x > y } else { x < y })
+                    .count();
+                let tied = pairs.iter().filter(|(x, y)| x == y).count();
+                let tied = match tied {
+                    0 => String::new(),
+                    t => format!(", {t} tied"),
+                };
+                match spread(&diffs) {
+                    Some((m, sd, n)) => line.push_str(&format!(
+                        " {m:+.d$} ± {sd:.d$} ({better}/{n} better{tied}) |",
+                        d = *d
+                    )),
+                    None => line.push_str(" - |"),
+                }
+            }
+            s.push_str(&line);
+            s.push('\n');
+        }
     }
     s
 }
@@ -352,6 +415,57 @@ mod tests {
         assert!(!twice.contains("one"));
         let other = splice(&twice, "b", "x\n");
         assert!(other.contains("two") && other.contains("<!-- sweep:b -->\nx\n"));
+    }
+
+    #[test]
+    fn the_first_architecture_is_paired_seed_by_seed_with_each_other() {
+        let grid = Grid {
+            name: "p".into(),
+            out: "runs/p".into(),
+            config_dir: "config".into(),
+            train_config: None,
+            archs: vec!["mtrl".into(), "single".into()],
+            seeds: vec![1, 2, 3],
+            budgets: vec![40_000_000],
+            threads: 1,
+            episodes: 8,
+            results: "R.md".into(),
+            figure: "f.png".into(),
+            archive: None,
+        };
+        let m = |mge: f64, t_full: Option<f64>| CellMetrics {
+            mge: Some(mge),
+            t_full,
+            ..Default::default()
+        };
+        let b = 40_000_000;
+        let mut r = Report::default();
+        // Seed 3 of single is missing: only seeds 1 and 2 pair. t_full pairs on seed 1 only.
+        r.rows = vec![
+            ("mtrl".into(), b, 1, m(0.2, Some(1.0))),
+            ("mtrl".into(), b, 2, m(0.5, Some(2.0))),
+            ("mtrl".into(), b, 3, m(0.1, None)),
+            ("single".into(), b, 1, m(0.3, Some(1.5))),
+            ("single".into(), b, 2, m(0.4, None)),
+        ];
+        let s = paired(&grid, &r);
+        let row = s
+            .lines()
+            .find(|l| l.starts_with("| 40M | single |"))
+            .unwrap();
+        let cols: Vec<&str> = row.split('|').map(str::trim).collect();
+        // MGE: diffs -0.1 and +0.1, mean 0, sd sqrt(0.02); lower is better: seed 1 only.
+        assert_eq!(cols[4], "+0.000 ± 0.141 (1/2 better)", "{row}");
+        assert_eq!(cols[7], "-0.50 ± 0.00 (1/1 better)", "{row}");
+        assert_eq!(cols[3], "-", "no success rates: {row}");
+        r.rows[1].3.mge = Some(0.4);
+        let s = paired(&grid, &r);
+        assert!(s.contains("(1/2 better, 1 tied)"), "{s}");
+        let one = Grid {
+            archs: vec!["mtrl".into()],
+            ..grid
+        };
+        assert_eq!(paired(&one, &r), "");
     }
 
     #[test]
