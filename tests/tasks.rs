@@ -922,7 +922,10 @@ fn the_ablation_configs_are_one_track_but_for_what_they_ablate() {
         (0.025, -2e-3, -4e-5, -2e-4)
     );
     let mut patched = one.file.clone();
-    assert_ne!(patched.stabilize.height, f.stabilize.height, "one-track rescales");
+    assert_ne!(
+        patched.stabilize.height, f.stabilize.height,
+        "one-track rescales"
+    );
     patched.racing.perception = f.racing.perception;
     patched.stabilize.height = f.stabilize.height;
     patched.stabilize.velocity = f.stabilize.velocity;
@@ -930,16 +933,21 @@ fn the_ablation_configs_are_one_track_but_for_what_they_ablate() {
     assert_eq!(*f, patched);
 
     let flat = TasksConfig::load(&dir.join("one-track-no-curriculum/tasks.toml")).unwrap();
-    let (s, t) = (
-        &flat.file.stabilize.curriculum,
-        &flat.file.track.curriculum,
-    );
+    let (s, t) = (&flat.file.stabilize.curriculum, &flat.file.track.curriculum);
     // From the first sample, the starts and references evaluation draws.
     for samples in [0, 1_000_000] {
         let l = stabilize_limits(s, samples);
-        assert_eq!((l.xy, l.z), (s.max_xy_mps, s.max_z_mps), "stabilize at {samples}");
+        assert_eq!(
+            (l.xy, l.z),
+            (s.max_xy_mps, s.max_z_mps),
+            "stabilize at {samples}"
+        );
         let l = track_limits(t, samples);
-        assert_eq!((l.xy, l.z), (t.max_xy_mps, t.max_z_mps), "track at {samples}");
+        assert_eq!(
+            (l.xy, l.z),
+            (t.max_xy_mps, t.max_z_mps),
+            "track at {samples}"
+        );
     }
     let l = stabilize_limits(&one.file.stabilize.curriculum, 0);
     assert!(l.xy < s.max_xy_mps, "one-track starts slow: {l:?}");
@@ -948,7 +956,7 @@ fn the_ablation_configs_are_one_track_but_for_what_they_ablate() {
     patched.track.curriculum = t.clone();
     assert_eq!(flat.file, patched);
 
-    // The rest of each folder is one-track's, byte for byte.
+    // The rest of each folder is one-track's (links to it), byte for byte.
     for exp in ["one-track-paper-rewards", "one-track-no-curriculum"] {
         for file in ["classical.toml", "quadrotor.toml", "train.toml"] {
             let read = |d: &str| std::fs::read_to_string(dir.join(d).join(file)).unwrap();
