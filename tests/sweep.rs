@@ -301,7 +301,13 @@ fn the_committed_grids_load_and_each_ablation_runs_the_comparisons_cells() {
         let g = Grid::load(&exp.join(a)).unwrap_or_else(|e| panic!("{a}: {e:#}"));
         assert_eq!(
             (&g.seeds, &g.budgets, g.threads, g.episodes, &g.results),
-            (&one.seeds, &one.budgets, one.threads, one.episodes, &one.results),
+            (
+                &one.seeds,
+                &one.budgets,
+                one.threads,
+                one.episodes,
+                &one.results
+            ),
             "{a}"
         );
         assert!(g.archs.iter().all(|x| one.archs.contains(x)), "{a}");

@@ -296,10 +296,16 @@ figure = "f.png"
         assert!(e.contains("samples[1]"), "{e}");
         let bad = OK.replace("config_dir = \"config\"", "config_dir = \"config/no-such\"");
         let e = Grid::load(&write(&bad)).unwrap_err().to_string();
-        assert!(e.contains("config_dir") && e.contains("no tasks.toml"), "{e}");
+        assert!(
+            e.contains("config_dir") && e.contains("no tasks.toml"),
+            "{e}"
+        );
         let bad = format!("{OK}train_config = \"config/no-such.toml\"\n");
         let e = Grid::load(&write(&bad)).unwrap_err().to_string();
-        assert!(e.contains("train_config") && e.contains("not a file"), "{e}");
+        assert!(
+            e.contains("train_config") && e.contains("not a file"),
+            "{e}"
+        );
     }
 
     #[cfg(feature = "train")]
