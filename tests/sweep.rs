@@ -159,6 +159,7 @@ fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
             "eval-16k.jsonl",
             "eval-33k.jsonl",
             "returns.jsonl",
+            "updates.jsonl",
             "cell.toml",
             "command.txt",
         ] {
@@ -182,6 +183,24 @@ fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
             "{cell}: {curve}"
         );
     }
+    // A cell archived before the archive kept update diagnostics gets them from its run
+    // folder while that is there; its evaluations are not touched.
+    let kept = archive.join("single-s2/updates.jsonl");
+    let updates = std::fs::read(&kept).unwrap();
+    std::fs::remove_file(&kept).unwrap();
+    let t_eval = mtime(&archive.join("single-s2/eval-33k.jsonl"));
+    let out = bin().arg("sweep").arg(&g2).output().expect("backfill");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        std::fs::read(&kept).unwrap(),
+        updates,
+        "backfilled as archived"
+    );
+    assert_eq!(mtime(&archive.join("single-s2/eval-33k.jsonl")), t_eval);
     // The run folders wiped (a reset machine): the table comes from the archive alone, and
     // no archived cell is trained again.
     std::fs::rename(&runs, dir.join("runs-gone")).unwrap();
@@ -203,6 +222,9 @@ fn a_grid_trains_evaluates_resumes_and_writes_its_table() {
             .map(str::to_string)
             .collect()
     };
+    // The training diagnostics too (their rows start like the table's): the archive's thinned
+    // updates give what the live logs gave.
+    assert!(after.contains("**Training diagnostics**"), "{after}");
     assert_eq!(rows(&after), rows(&before), "the archive's table differs");
 }
 

@@ -247,7 +247,10 @@ mod tests {
     fn write(text: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("qp-grid-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(format!("g{}.toml", text.len()));
+        // One file per call: tests run in parallel, and two grids may have the same length.
+        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let p = dir.join(format!("g{n}.toml"));
         std::fs::write(&p, text).unwrap();
         p
     }

@@ -65,7 +65,7 @@ pub fn run_cell(grid: &Grid, cell: &Cell, exe: &Path) -> crate::Result<()> {
             "sweep {}: {}:{} is in the archive; not run again",
             grid.name, cell.arch, cell.seed
         );
-        return Ok(());
+        return super::archive::backfill_updates(grid, cell);
     }
     let dir = cell.dir(grid);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -167,6 +167,7 @@ pub fn section(grid: &Grid, grid_path_note: &str, r: &Report) -> String {
         }
     }
     s.push_str(&paired(grid, r));
+    s.push_str(&diagnostics(grid));
     s.push_str("\nSeed by seed:\n\n| architecture | budget | seed ");
     s.push_str(HEADER);
     s.push_str("\n|---|---|---|---|---|---|---|---|---|\n");
@@ -246,6 +247,85 @@ pub fn paired(grid: &Grid, r: &Report) -> String {
     s
 }
 
+/// The cells of `arch` with an evaluation at every budget (the table's).
+fn evaluated_cells(grid: &Grid, arch: &str) -> Vec<super::grid::Cell> {
+    grid.cells()
+        .into_iter()
+        .filter(|c| c.arch == arch)
+        .filter(|c| {
+            grid.budgets
+                .iter()
+                .all(|&b| super::archive::eval_path(grid, c, b).is_some())
+        })
+        .collect()
+}
+
+/// The tasks of the diagnostics table, in its column order.
+const DIAGNOSED_TASKS: [&str; 3] = ["racing", "stabilize", "track"];
+
+/// One run's training diagnostics from its thinned update lines: mean approx KL and clip
+/// fraction per update, and each of [`DIAGNOSED_TASKS`]' log-std at the last line that has it
+/// (the mean over its actions).
+pub fn run_diagnostics(lines: &[(u64, serde_json::Value)]) -> [Option<f64>; 5] {
+    let mean_of = |k: &str| {
+        let v: Vec<f64> = lines.iter().filter_map(|(_, l)| l[k].as_f64()).collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let last_log_std = |task: &str| {
+        lines.iter().rev().find_map(|(_, l)| {
+            let a = l["tasks"][task]["log_std"].as_array()?;
+            let v: Vec<f64> = a.iter().filter_map(|x| x.as_f64()).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        })
+    };
+    [
+        mean_of("approx_kl"),
+        mean_of("clip_fraction"),
+        last_log_std(DIAGNOSED_TASKS[0]),
+        last_log_std(DIAGNOSED_TASKS[1]),
+        last_log_std(DIAGNOSED_TASKS[2]),
+    ]
+}
+
+/// Per architecture, the table's cells' training diagnostics (mean ± std over the runs whose
+/// log is kept): how far each update moved the policy, and how much exploration each task
+/// kept. Empty when no run's log is there (cells archived before `updates.jsonl` existed).
+pub fn diagnostics(grid: &Grid) -> String {
+    let mut rows = String::new();
+    for arch in &grid.archs {
+        let runs: Vec<[Option<f64>; 5]> = evaluated_cells(grid, arch)
+            .iter()
+            .filter_map(|c| super::archive::updates_of(grid, c))
+            .map(|lines| run_diagnostics(&lines))
+            .collect();
+        if runs.is_empty() {
+            continue;
+        }
+        let mut line = format!("| {arch} | {} |", runs.len());
+        for k in 0..5 {
+            let col: Vec<Option<f64>> = runs.iter().map(|d| d[k]).collect();
+            let d = if k == 0 { 4 } else { 2 };
+            match spread(&col) {
+                Some((m, sd, n)) => line.push_str(&format!(" {m:.d$} ± {sd:.d$} (n={n}) |")),
+                None => line.push_str(" - |"),
+            }
+        }
+        rows.push_str(&line);
+        rows.push('\n');
+    }
+    if rows.is_empty() {
+        return rows;
+    }
+    format!(
+        "\n**Training diagnostics** of the runs whose log is kept (each run's updates thinned as \
+         its return curve; mean ± standard deviation over runs): mean approx KL and clip \
+         fraction per update, and each task's log-std at the end of the run (the mean over its \
+         four actions).\n\n\
+         | architecture | runs | approx KL | clip fraction | log-std racing | log-std stabilize \
+         | log-std track |\n|---|---|---|---|---|---|---|\n{rows}"
+    )
+}
+
 /// Put `body` between the section's markers in `text` (appended under a heading if absent).
 pub fn splice(text: &str, name: &str, body: &str) -> String {
     let open = format!("<!-- sweep:{name} -->");
@@ -290,16 +370,9 @@ fn figure(grid: &Grid) -> crate::Result<Option<String>> {
     use crate::plot::training::ReturnCurves;
     let mut curves = Vec::new();
     for arch in &grid.archs {
-        let runs: Vec<ReturnCurves> = grid
-            .cells()
+        // The cells of the table only: a run still training would stretch the mean.
+        let runs: Vec<ReturnCurves> = evaluated_cells(grid, arch)
             .iter()
-            .filter(|c| &c.arch == arch)
-            // The cells of the table only: a run still training would stretch the mean.
-            .filter(|c| {
-                grid.budgets
-                    .iter()
-                    .all(|&b| super::archive::eval_path(grid, c, b).is_some())
-            })
             .filter_map(|c| read_thinned(grid, c))
             .collect();
         if let Some(mean) = mean_curves(arch, &runs) {
@@ -466,6 +539,21 @@ mod tests {
             ..grid
         };
         assert_eq!(paired(&one, &r), "");
+    }
+
+    #[test]
+    fn diagnostics_are_the_mean_update_and_the_last_log_std() {
+        let line = |kl: f64, ls: f64| {
+            serde_json::json!({"approx_kl": kl, "clip_fraction": 0.2,
+                "tasks": {"racing": {"log_std": [ls, ls, ls + 1.0, ls - 1.0]}, "track": {}}})
+        };
+        let lines = vec![(1, line(0.01, -1.0)), (2, line(0.03, -2.0))];
+        let d = run_diagnostics(&lines);
+        assert!((d[0].unwrap() - 0.02).abs() < 1e-12, "{d:?}");
+        assert_eq!(d[1], Some(0.2));
+        assert_eq!(d[2], Some(-2.0), "racing's last log-std, its actions' mean");
+        assert_eq!((d[3], d[4]), (None, None), "no log-std, no figure");
+        assert_eq!(run_diagnostics(&[]), [None; 5]);
     }
 
     #[test]
