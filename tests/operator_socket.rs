@@ -883,7 +883,7 @@ fn a_flood_a_stranger_and_too_many_clients_leave_the_loop_alone_and_kill_disarms
     );
     // The fly issue's bound, p99 < 200 us at 500 Hz, is held where the host lets it be judged:
     // calm ticks of the same flight under 100 us before and after the flood. On a shared 2-vCPU
-    // VM the host's own p99 moves between ~25 us and ~1.5 ms from one second to the next (a
+    // VM the host's own p99 moves between ~25 us and ~1.9 ms from one second to the next (a
     // SCHED_FIFO thread waking on a halted vCPU waits for the hypervisor; it is lowest with
     // both vCPUs busy), so a comparison of two 1.5 s windows there measures the host, not the
     // daemon: the project's CI failed on one (calm 198 / 142 us, flooded 855 us).
