@@ -188,19 +188,35 @@ pub fn section(grid: &Grid, grid_path_note: &str, r: &Report) -> String {
 /// Whether a larger value of column k is better (success rates) or a smaller (errors, times).
 const HIGHER_IS_BETTER: [bool; 6] = [true, false, true, false, false, false];
 
+/// Two-sided 95 % quantile of Student's t with `df` degrees of freedom (df >= 1): the table
+/// for df <= 30, beyond it 1.96 + 2.5 / df (within 0.002 of the quantile).
+pub fn t95(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        _ => 1.96 + 2.5 / df as f64,
+    }
+}
+
 /// The grid's first architecture against each other one, seed by seed: per budget and metric,
 /// the mean and standard deviation of (first - other) over the seeds both have the metric for,
-/// and on how many of those seeds the first is better (and how many tie). Empty with one
-/// architecture.
+/// the mean's 95 % Student-t interval (with two seeds or more), and on how many of those seeds
+/// the first is better (and how many tie). Empty with one architecture.
 pub fn paired(grid: &Grid, r: &Report) -> String {
     let Some((base, others)) = grid.archs.split_first().filter(|(_, o)| !o.is_empty()) else {
         return String::new();
     };
     let mut s = format!(
         "\n**{base} against each other architecture, seed by seed**: {base} - other, mean ± \
-         standard deviation over the seeds both have (n - 1), then on how many of them {base} \
-         is better (higher success rate; lower gate error, times and velocity error) and, if \
-         any, on how many the two are equal.\n\n\
+         standard deviation over the seeds both have (n - 1), the mean's 95 % Student-t \
+         interval in brackets (an interval that holds 0: no difference beyond the seeds' \
+         spread), then on how many of them {base} is better (higher success rate; lower gate \
+         error, times and velocity error) and, if any, on how many the two are equal.\n\n\
          | budget | {base} against {HEADER}\n|---|---|---|---|---|---|---|---|\n"
     );
     let metrics = |arch: &str, b: u64, seed: u64| {
@@ -233,10 +249,18 @@ pub fn paired(grid: &Grid, r: &Report) -> String {
                     t => format!(", {t} tied"),
                 };
                 match spread(&diffs) {
-                    Some((m, sd, n)) => line.push_str(&format!(
-                        " {m:+.d$} ± {sd:.d$} ({better}/{n} better{tied}) |",
-                        d = *d
-                    )),
+                    Some((m, sd, n)) => {
+                        let interval = if n > 1 {
+                            let h = t95(n - 1) * sd / (n as f64).sqrt();
+                            format!(" [{:+.d$}, {:+.d$}]", m - h, m + h, d = *d)
+                        } else {
+                            String::new()
+                        };
+                        line.push_str(&format!(
+                            " {m:+.d$} ± {sd:.d$}{interval} ({better}/{n} better{tied}) |",
+                            d = *d
+                        ))
+                    }
                     None => line.push_str(" - |"),
                 }
             }
@@ -527,8 +551,12 @@ mod tests {
             .find(|l| l.starts_with("| 40M | single |"))
             .unwrap();
         let cols: Vec<&str> = row.split('|').map(str::trim).collect();
-        // MGE: diffs -0.1 and +0.1, mean 0, sd sqrt(0.02); lower is better: seed 1 only.
-        assert_eq!(cols[4], "+0.000 ± 0.141 (1/2 better)", "{row}");
+        // MGE: diffs -0.1 and +0.1, mean 0, sd sqrt(0.02); lower is better: seed 1 only. The
+        // interval: t(1) 12.706 x sd / sqrt(2) = 12.706 x 0.1. One pair: no interval.
+        assert_eq!(
+            cols[4], "+0.000 ± 0.141 [-1.271, +1.271] (1/2 better)",
+            "{row}"
+        );
         assert_eq!(cols[7], "-0.50 ± 0.00 (1/1 better)", "{row}");
         assert_eq!(cols[3], "-", "no success rates: {row}");
         r.rows[1].3.mge = Some(0.4);
@@ -539,6 +567,17 @@ mod tests {
             ..grid
         };
         assert_eq!(paired(&one, &r), "");
+    }
+
+    #[test]
+    fn t95_is_students_quantile() {
+        assert_eq!(t95(4), 2.776);
+        assert_eq!(t95(30), 2.042);
+        // Beyond the table, against the quantiles for 40, 60 and 120 degrees of freedom.
+        for (df, q) in [(40, 2.021), (60, 2.000), (120, 1.980)] {
+            assert!((t95(df) - q).abs() < 0.002, "df {df}: {} vs {q}", t95(df));
+        }
+        assert!(t95(0).is_nan());
     }
 
     #[test]
